@@ -1,0 +1,191 @@
+"""The true plant: the nominal model plus chosen effects, noise and contact, in closed loop.
+
+The controller runs at the command rate with its output held (zero-order hold); between
+commands the system module's ``plant_segment`` integrates the plant with RK4 at the fine
+step ``dt`` (default 1 ms for the quadrotor, 0.5 ms for the cart-pole, well below the
+10 ms sensor period). The result is the dense true trajectory; sensors sample it later.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.signal
+
+from ..systems import System
+from ..systems.expr import evaluate
+from .controllers import CONTROLLERS, Controller
+
+
+@dataclass
+class Truth:
+    """A simulated flight as it really happened.
+
+    ``t`` (N,) fine-step times [s]; ``x`` (N, n) states at those times; ``d`` (N, k) the
+    true disturbance (effects plus turbulence) there; ``contact`` (N,) whether the step
+    ended in contact; ``cmd_t`` (K,) command times and ``cmd_u`` (K, m) the commands
+    (clipped to U) held from each; ``signals`` per name (K,) at command times;
+    ``reference`` per name (K,) at command times.
+    """
+
+    system: str
+    t: np.ndarray
+    x: np.ndarray
+    d: np.ndarray
+    contact: np.ndarray
+    cmd_t: np.ndarray
+    cmd_u: np.ndarray
+    signals: dict[str, np.ndarray]
+    reference: dict[str, np.ndarray]
+    effects: dict[str, dict[str, float]]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def effect_parameters(
+    system: System, effects: Mapping[str, Mapping[str, float] | float]
+) -> tuple[np.ndarray, np.ndarray, dict[str, dict[str, float]]]:
+    """Active mask (E,), parameter matrix (E, pmax) and the resolved settings.
+
+    ``effects`` maps an effect name to its parameters (a dict, or a bare number for a
+    one-parameter effect); missing parameters take their defaults. Values outside the
+    physical range of the vocabulary are allowed (a user may test an extreme plant).
+    """
+    names = list(system.effects)
+    pmax = max((len(e.params) for e in system.effects.values()), default=0)
+    active = np.zeros(len(names), dtype=np.bool_)
+    P = np.zeros((len(names), max(pmax, 1)))
+    resolved: dict[str, dict[str, float]] = {}
+    for name, given in effects.items():
+        eff = system.effect(name)
+        values = {p.name: p.default for p in eff.params}
+        if isinstance(given, Mapping):
+            unknown = set(given) - set(values)
+            if unknown:
+                raise KeyError(f"effect {name!r} has no parameter(s) {sorted(unknown)}")
+            values |= {k: float(v) for k, v in given.items()}
+        else:
+            if len(eff.params) != 1:
+                raise ValueError(f"effect {name!r} needs named parameters")
+            values[eff.params[0].name] = float(given)
+        active[eff.index] = True
+        P[eff.index, : len(values)] = [values[p.name] for p in eff.params]
+        resolved[name] = values
+    return active, P, resolved
+
+
+def _unit_ou(n: int, dt: float, tau: float, rng: np.random.Generator) -> np.ndarray:
+    """A stationary unit-variance Ornstein-Uhlenbeck sequence with correlation time tau."""
+    a = np.exp(-dt / tau)
+    white = rng.standard_normal(n)
+    white[0] /= np.sqrt(1 - a * a)
+    return scipy.signal.lfilter([np.sqrt(1 - a * a)], [1.0, -a], white)
+
+
+def _constant(system: System, value: Any) -> float:
+    return evaluate(value, system.constants, f"{system.source}: simulator")
+
+
+def simulate_flight(
+    system: System,
+    effects: Mapping[str, Mapping[str, float] | float] | None = None,
+    duration: float | None = None,
+    seed: int = 0,
+    noise: bool = True,
+    controller: Controller | None = None,
+    initial: np.ndarray | None = None,
+) -> Truth:
+    """Fly the true plant of ``system`` with its task controller.
+
+    ``noise=False`` switches off turbulence and the controller's estimation noise (an
+    exact run of the deterministic plant). The seed fixes everything random.
+    """
+    cfg = system.simulator
+    if not cfg:
+        raise ValueError(f"system {system.name!r} has no [simulator] section")
+    rng = np.random.default_rng(seed)
+    duration = float(duration if duration is not None else cfg.get("duration", 60.0))
+    active, P, resolved = effect_parameters(system, effects or {})
+    if controller is None:
+        name = cfg["controller"]
+        if name not in CONTROLLERS:
+            raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+        controller = CONTROLLERS[name](system, cfg.get("gains", {}), rng, duration)
+    rate = system.rates["cmd"]
+    period = 1.0 / rate
+    per_tick = max(1, round(period / float(cfg.get("dt", 0.001))))
+    dt = period / per_tick
+    ticks = int(np.ceil(duration * rate - 1e-9))
+    steps = ticks * per_tick
+
+    turb = cfg.get("turbulence", {})
+    ou_channel = system.channel_index(turb["channel"]) if noise and turb else -1
+    ou = (
+        _unit_ou(steps, dt, float(turb.get("tau", 0.05)), rng)
+        if ou_channel >= 0
+        else np.zeros(steps)
+    )
+    contact_cfg = cfg.get("contact", {})
+    if contact_cfg:
+        ci = system.state_index(contact_cfg["state"])
+        vi = system.state_index(contact_cfg["velocity"])
+        lower = _constant(system, contact_cfg["lower"])
+        upper = _constant(system, contact_cfg["upper"])
+    else:
+        ci = vi = -1
+        lower = upper = 0.0
+    est_std = np.asarray(cfg.get("estimate_noise", np.zeros(system.nx)), dtype=float)
+
+    battery = cfg.get("battery")
+    if battery is not None:
+        v0 = float(battery["v0"])
+        decay = resolved.get("battery_sag", {}).get("decay", float(battery.get("decay", 0.0)))
+
+    x = np.asarray(initial if initial is not None else cfg["initial"], dtype=np.float64).copy()
+    X = np.empty((steps, system.nx))
+    D = np.empty((steps, system.nd))
+    C = np.zeros(steps, dtype=np.bool_)
+    cmd_t = np.arange(ticks) * period
+    cmd_u = np.empty((ticks, system.nu))
+    sig = np.zeros((ticks, len(system.signal_names)))
+    refs: dict[str, list[float]] = {}
+    delays = np.array(
+        [
+            resolved[e.name][e.delay_param] if e.delay_param and e.name in resolved else 0.0
+            for e in system.effects.values()
+        ]
+    )
+    ulag = np.empty((per_tick, len(system.effects), system.nu))
+    for k in range(ticks):
+        t = k * period
+        x_est = x + (rng.normal(0.0, est_std) if noise and est_std.any() else 0.0)
+        u = np.clip(controller.command(t, x_est), system.u_min, system.u_max)
+        cmd_u[k] = u
+        for name, value in controller.reference(t).items():
+            refs.setdefault(name, []).append(value)
+        if battery is not None:
+            values = {"v": v0 - decay * t / 60.0, "v0": v0}
+            sig[k] = [values[n] for n in system.signal_names]
+        # The command in force at t_i - tau, for each fine step and each delayed effect.
+        t_steps = t + np.arange(per_tick) * dt
+        idx = np.floor((t_steps[:, None] - delays[None, :]) / period + 1e-9).astype(int)
+        ulag[:] = cmd_u[np.clip(idx, 0, k)]
+        sl = slice(k * per_tick, (k + 1) * per_tick)
+        x, X[sl], D[sl], C[sl] = system.module.plant_segment(
+            x, u, ulag, sig[k], P, active, ou[sl], ou_channel, dt, lower, upper, ci, vi
+        )
+    return Truth(
+        system=system.name,
+        t=np.arange(steps) * dt,
+        x=X,
+        d=D,
+        contact=C,
+        cmd_t=cmd_t,
+        cmd_u=cmd_u,
+        signals={n: sig[:, i] for i, n in enumerate(system.signal_names)},
+        reference={n: np.asarray(v) for n, v in refs.items()},
+        effects=resolved,
+        settings={"dt": dt, "duration": duration, "seed": seed, "noise": noise},
+    )
