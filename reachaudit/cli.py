@@ -1,0 +1,234 @@
+"""The ``reachaudit`` command line (CLI.md): thin commands over the library.
+
+Progress goes to stderr, results to files, and with ``--json`` a summary to stdout.
+Exit codes: 0 done and nothing unsafe, 1 done with a safety finding, 2 bad usage,
+bad config or unreadable input.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from . import __version__
+
+err = Console(stderr=True)
+
+app = typer.Typer(
+    name="reachaudit",
+    help=(
+        "Reachability-based safety audits of robot flight logs: ingest MCAP and ROS bags, "
+        "learn GP disturbance models, compute HJI safe sets, replay flights under safety "
+        "supervisors, and diagnose the sim-to-real gap."
+    ),
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+class UsageError(Exception):
+    """Bad usage, config or input: reported on stderr with exit code 2."""
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"reachaudit {__version__}")
+        raise typer.Exit(0)
+
+
+def _load_config(ctx: typer.Context, path: Path | None) -> None:
+    """Options from a TOML file: top-level keys per command, e.g. ``[simulate] seed = 3``."""
+    if path is None:
+        return
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        err.print(f"[red]error:[/] cannot read config {path}: {exc}")
+        raise typer.Exit(2) from None
+    ctx.default_map = {k.replace("-", "_"): v for k, v in doc.items()}
+
+
+@app.callback()
+def main(
+    ctx: typer.Context,
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="TOML file of options, one table per command (\\[simulate] seed = 3).",
+            exists=False,
+        ),
+    ] = None,
+) -> None:
+    """reachaudit: was this flight safe, would it have been under a learned supervisor?"""
+    _load_config(ctx, config)
+
+
+def _parse_effects(items: list[str], gap_file: Path | None) -> dict[str, dict[str, float] | float]:
+    """``NAME=VALUE`` or ``NAME.PARAM=VALUE`` items, plus the effects a gap.json selected."""
+    effects: dict[str, Any] = {}
+    if gap_file is not None:
+        try:
+            doc = json.loads(gap_file.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UsageError(f"cannot read {gap_file}: {exc}") from None
+        by_name = {e["name"]: e for e in doc.get("effects", [])}
+        for name in doc.get("selected", []):
+            effects[name] = dict(by_name.get(name, {}).get("params", {}))
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--effect {item!r}: write NAME=VALUE or NAME.PARAM=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = float(raw)
+        except ValueError:
+            raise UsageError(f"--effect {item!r}: {raw!r} is not a number") from None
+        if "." in key:
+            name, param = key.split(".", 1)
+            current = effects.get(name)
+            effects[name] = (current if isinstance(current, dict) else {}) | {param: value}
+        else:
+            effects[key] = value
+    return effects
+
+
+def _run(fn: Any) -> Any:
+    """Run a command body; turn expected input problems into exit code 2."""
+    from .systems import SystemFileError
+
+    try:
+        return fn()
+    except (UsageError, SystemFileError, KeyError, ValueError, FileNotFoundError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        err.print(f"[red]error:[/] {msg}")
+        raise typer.Exit(2) from None
+
+
+SystemOpt = Annotated[
+    str,
+    typer.Option(
+        "--system",
+        "-s",
+        help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file.",
+    ),
+]
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the logs and truth.json.")],
+    system: SystemOpt = "quadrotor",
+    flights: Annotated[int, typer.Option(min=1, help="Number of flights.")] = 1,
+    duration: Annotated[
+        float | None, typer.Option(min=0.1, help="Flight length [s] (default: system file).")
+    ] = None,
+    effect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--effect",
+            "-e",
+            help="Unmodelled effect of EFFECTS.md: NAME=VALUE or NAME.PARAM=VALUE; repeatable.",
+        ),
+    ] = None,
+    effects_from: Annotated[
+        Path | None, typer.Option(help="Add the effects selected in a gap.json.")
+    ] = None,
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format", "-f", help="mcap, mcap-ros1, mcap-json, bag, ros2-db3 or ros2-mcap."
+        ),
+    ] = "mcap",
+    seed: Annotated[int, typer.Option(help="Campaign seed; the same seed, the same logs.")] = 0,
+    noise: Annotated[bool, typer.Option(help="Turbulence and estimation noise.")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Simulate flights of the true plant and write them as logs.
+
+    Example: reachaudit simulate --system quadrotor --flights 3 --effect ground_effect=0.4
+    --effect linear_drag=0.3 --format mcap --seed 7 --out logs/
+    """
+    from .replay.campaign import simulate_campaign
+    from .systems import load_system
+
+    def body() -> None:
+        sys_model = load_system(system)
+        effects = _parse_effects(effect or [], effects_from)
+        start = time.perf_counter()
+        with err.status(f"simulating {flights} {sys_model.name} flight(s)") as status:
+            records = simulate_campaign(
+                sys_model,
+                out,
+                flights=flights,
+                duration=duration,
+                effects=effects,
+                fmt=fmt,
+                seed=seed,
+                noise=noise,
+                progress=lambda i, fid: status.update(f"wrote {fid} ({i}/{flights})"),
+            )
+        seconds = time.perf_counter() - start
+        for r in records:
+            err.print(f"wrote [bold]{r.path}[/]")
+        err.print(f"{len(records)} flight(s) in {seconds:.1f} s; truth in {out / 'truth.json'}")
+        if as_json:
+            summary = {
+                "system": sys_model.name,
+                "format": fmt,
+                "logs": [str(r.path) for r in records],
+                "truth": str(out / "truth.json"),
+                "seconds": round(seconds, 3),
+            }
+            typer.echo(json.dumps(summary, indent=2))
+
+    _run(body)
+
+
+def _pending(command: str, issue: int) -> None:
+    err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
+    raise typer.Exit(2)
+
+
+_PENDING = {
+    "ingest": (3, "Read logs, align, differentiate and compute residuals."),
+    "learn": (5, "Fit GP disturbance models batch after batch."),
+    "kernel": (4, "Compute a discriminating kernel (HJI safe set)."),
+    "replay": (6, "Replay flights counterfactually under the safety supervisors."),
+    "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
+    "gap": (8, "Diagnose the sim-to-real gap."),
+    "paper": (9, "Re-run the paper's experiments (fig1, fig3, fig4, fig5)."),
+    "demo": (7, "Audit and gap diagnosis of the bundled sample logs."),
+}
+
+
+def _register_pending(name: str, issue: int, text: str) -> None:
+    def command(
+        args: Annotated[list[str] | None, typer.Argument(hidden=True)] = None,
+    ) -> None:
+        _pending(name, issue)
+
+    command.__doc__ = f"{text} [not implemented yet]"
+    app.command(
+        name,
+        context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    )(command)
+
+
+for _name, (_issue, _text) in _PENDING.items():
+    _register_pending(_name, _issue, _text)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

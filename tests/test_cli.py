@@ -1,0 +1,124 @@
+"""The command line contract of CLI.md: options, outputs, exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit import __version__
+from reachaudit.cli import app
+
+runner = CliRunner()
+
+
+def test_version_and_help() -> None:
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.stdout.strip() == f"reachaudit {__version__}"
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("simulate", "ingest", "learn", "kernel", "replay", "audit", "gap", "demo"):
+        assert command in result.stdout
+    result = runner.invoke(app, ["simulate", "--help"])
+    assert "Example:" in result.stdout and "--effect" in result.stdout
+
+
+def test_simulate_writes_logs_truth_and_json_summary(tmp_path) -> None:
+    out = tmp_path / "logs"
+    result = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--system",
+            "cartpole",
+            "--flights",
+            "2",
+            "--duration",
+            "3",
+            "--effect",
+            "coulomb_friction=1.2",
+            "--effect",
+            "actuator_delay.tau=0.02",
+            "--format",
+            "ros2-db3",
+            "--seed",
+            "4",
+            "--out",
+            str(out),
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert len(summary["logs"]) == 2
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["flights"][0]["effects"] == {
+        "coulomb_friction": {"mu": 1.2},
+        "actuator_delay": {"tau": 0.02},
+    }
+    assert (out / "cartpole_s4_f001" / "metadata.yaml").exists()
+
+
+def test_effects_from_gap_json(tmp_path) -> None:
+    gap = tmp_path / "gap.json"
+    gap.write_text(
+        json.dumps(
+            {
+                "selected": ["linear_drag"],
+                "effects": [
+                    {"name": "linear_drag", "params": {"c": 0.25}},
+                    {"name": "bias", "params": {"c": 0.1}},
+                ],
+            }
+        )
+    )
+    out = tmp_path / "logs"
+    result = runner.invoke(
+        app,
+        ["simulate", "--duration", "2", "--effects-from", str(gap), "--out", str(out)],
+    )
+    assert result.exit_code == 0, result.output
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["flights"][0]["effects"] == {"linear_drag": {"c": 0.25}}
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--effect", "wind=3"], "no effect 'wind'"),
+        (["--effect", "bias"], "NAME=VALUE"),
+        (["--effect", "bias=much"], "is not a number"),
+        (["--system", "blimp"], "neither a built-in"),
+        (["--format", "csv"], "unknown format 'csv'"),
+    ],
+)
+def test_bad_simulate_usage_exits_2_with_a_message(tmp_path, args, message) -> None:
+    result = runner.invoke(app, ["simulate", "--duration", "1", "--out", str(tmp_path), *args])
+    assert result.exit_code == 2
+    assert message in " ".join(result.output.split())
+
+
+def test_config_file_supplies_options(tmp_path) -> None:
+    cfg = tmp_path / "run.toml"
+    out = tmp_path / "logs"
+    cfg.write_text(f'[simulate]\nseed = 9\nduration = 2.0\nout = "{out}"\n')
+    result = runner.invoke(app, ["--config", str(cfg), "simulate"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "truth.json").read_text())["seed"] == 9
+
+
+@pytest.mark.parametrize("command", ["ingest", "learn", "kernel", "replay", "audit", "gap", "demo"])
+def test_unbuilt_commands_say_so_and_exit_2(command: str) -> None:
+    result = runner.invoke(app, [command, "some.mcap"])
+    assert result.exit_code == 2
+    assert "not implemented yet" in result.output
+
+
+def test_console_script_is_installed() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "reachaudit", "--version"], capture_output=True, text=True
+    )
+    assert done.returncode == 0 and __version__ in done.stdout
