@@ -153,6 +153,13 @@ def simulate(
     ] = "mcap",
     seed: Annotated[int, typer.Option(help="Campaign seed; the same seed, the same logs.")] = 0,
     noise: Annotated[bool, typer.Option(help="Turbulence and estimation noise.")] = True,
+    mocap_latency: Annotated[
+        float | None,
+        typer.Option(min=0.0, help="Motion-capture latency [s] (quadrotor pose; e.g. 0.007)."),
+    ] = None,
+    bag_compression: Annotated[
+        str, typer.Option(help="Chunk compression of ROS 1 bags: none, lz4 or bz2.")
+    ] = "lz4",
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
     """Simulate flights of the true plant and write them as logs.
@@ -161,10 +168,15 @@ def simulate(
     --effect linear_drag=0.3 --format mcap --seed 7 --out logs/
     """
     from .replay.campaign import simulate_campaign
+    from .replay.simulator import with_simulator_settings
     from .systems import load_system
 
     def body() -> None:
         sys_model = load_system(system)
+        if mocap_latency is not None:
+            sys_model = with_simulator_settings(sys_model, {"latency": {"pose": mocap_latency}})
+        if bag_compression not in ("none", "lz4", "bz2"):
+            raise UsageError(f"--bag-compression {bag_compression!r}: use none, lz4 or bz2")
         effects = _parse_effects(effect or [], effects_from)
         start = time.perf_counter()
         with err.status(f"simulating {flights} {sys_model.name} flight(s)") as status:
@@ -178,6 +190,7 @@ def simulate(
                 seed=seed,
                 noise=noise,
                 progress=lambda i, fid: status.update(f"wrote {fid} ({i}/{flights})"),
+                bag_compression=bag_compression,
             )
         seconds = time.perf_counter() - start
         for r in records:

@@ -52,11 +52,13 @@ def simulate_campaign(
     seed: int = 0,
     noise: bool = True,
     progress: Callable[[int, str], None] | None = None,
+    bag_compression: str = "lz4",
 ) -> list[FlightRecord]:
     """Simulate ``flights`` flights of ``system`` and write them to ``out`` in ``fmt``.
 
     Flight ``i`` is named ``<system>_s<seed>_f<i>``; each has its own seed from
-    :func:`flight_seeds`. Returns the records written to ``out/truth.json``.
+    :func:`flight_seeds`. ``bag_compression`` (``none``, ``lz4``, ``bz2``) applies to
+    ROS 1 bags. Returns the records written to ``out/truth.json``.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
@@ -77,7 +79,7 @@ def simulate_campaign(
             "system": system.name,
             "source": f"reachaudit {__version__} simulate",
         }
-        path = write_log(messages, log_path(out, flight_id, fmt), fmt, meta)
+        path = write_log(messages, log_path(out, flight_id, fmt), fmt, meta, bag_compression)
         records.append(FlightRecord(flight_id, path, fseed, start_ns, truth))
         if progress is not None:
             progress(i, flight_id)
@@ -96,6 +98,7 @@ def _write_truth(
         "format": fmt,
         "seed": seed,
         "noise": noise,
+        "sensors": {k: system.simulator.get(k) for k in ("latency", "drops", "noise")},
         "flights": [
             {
                 "flight_id": r.flight_id,

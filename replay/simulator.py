@@ -8,6 +8,7 @@ step ``dt`` (default 1 ms for the quadrotor, 0.5 ms for the cart-pole, well belo
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,6 +75,21 @@ def effect_parameters(
         P[eff.index, : len(values)] = [values[p.name] for p in eff.params]
         resolved[name] = values
     return active, P, resolved
+
+
+def with_simulator_settings(system: System, updates: Mapping[str, Any]) -> System:
+    """A copy of ``system`` whose ``[simulator]`` tables are updated (one level deep).
+
+    ``{"latency": {"pose": 0.007}}`` changes the mocap latency and keeps the other
+    latency settings.
+    """
+    merged = dict(system.simulator)
+    for key, value in updates.items():
+        old = merged.get(key)
+        merged[key] = (
+            {**old, **value} if isinstance(old, dict) and isinstance(value, Mapping) else value
+        )
+    return dataclasses.replace(system, simulator=merged)
 
 
 def _unit_ou(n: int, dt: float, tau: float, rng: np.random.Generator) -> np.ndarray:

@@ -93,6 +93,7 @@ def test_effects_from_gap_json(tmp_path) -> None:
         (["--effect", "bias=much"], "is not a number"),
         (["--system", "blimp"], "neither a built-in"),
         (["--format", "csv"], "unknown format 'csv'"),
+        (["--bag-compression", "zip"], "use none, lz4 or bz2"),
     ],
 )
 def test_bad_simulate_usage_exits_2_with_a_message(tmp_path, args, message) -> None:

@@ -17,6 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 from reachaudit.pipeline.logwriters import FORMATS, write_log
 from reachaudit.pipeline.messages import Message
 from reachaudit.replay.campaign import simulate_campaign
+from reachaudit.replay.simulator import with_simulator_settings
 from reachaudit.systems import load_system
 
 QUAD_TOPICS = {
@@ -150,11 +151,7 @@ def test_logged_altitude_is_the_simulated_altitude(quad_logs, fmt: str) -> None:
 
 
 def test_cartpole_logs_with_bz2_and_empty_velocities(tmp_path) -> None:
-    system = load_system("cartpole")
-    import dataclasses
-
-    sim = dict(system.simulator, joint_velocity="empty")
-    system = dataclasses.replace(system, simulator=sim)
+    system = with_simulator_settings(load_system("cartpole"), {"joint_velocity": "empty"})
     (rec,) = simulate_campaign(system, tmp_path, 1, DURATION, {}, fmt="bag", seed=2)
     inv = _anyreader_inventory(rec.path)
     _check_inventory(inv, CART_TOPICS)
@@ -208,6 +205,18 @@ def test_sixty_second_quadrotor_flight_simulates_and_writes_under_five_seconds(t
     start = time.perf_counter()
     simulate_campaign(system, tmp_path / "timed", 1, 60.0, {"ground_effect": 0.4}, fmt="mcap")
     assert time.perf_counter() - start < 5.0
+
+
+def test_mocap_latency_delays_the_logged_pose(tmp_path) -> None:
+    system = with_simulator_settings(load_system("quadrotor"), {"latency": {"pose": 0.05}})
+    (rec,) = simulate_campaign(system, tmp_path, 1, DURATION, {}, fmt="mcap", seed=6)
+    stamp, _, z = _decoded_pose(rec.path, "mcap")
+    t = stamp - rec.start_ns / 1e9
+    late = np.std(z - np.interp(t - 0.05, rec.truth.t, rec.truth.x[:, 0]))
+    on_time = np.std(z - np.interp(t, rec.truth.t, rec.truth.x[:, 0]))
+    assert late < 0.003 < on_time
+    doc = json.loads((tmp_path / "truth.json").read_text())
+    assert doc["sensors"]["latency"]["pose"] == 0.05
 
 
 def test_truth_json_records_effects_and_seeds(quad_logs) -> None:
