@@ -209,13 +209,73 @@ def simulate(
     _run(body)
 
 
+@app.command()
+def ingest(
+    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    system: SystemOpt = "quadrotor",
+    profile: Annotated[
+        str | None,
+        typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
+    ] = None,
+    batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
+    batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
+    max_samples: Annotated[
+        int, typer.Option(min=10, help="Samples per GP batch after grid thinning.")
+    ] = 4000,
+    seed: Annotated[int, typer.Option(help="Seed of the batch thinning.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Read logs, align, differentiate, compute residuals and GP training batches.
+
+    Example: reachaudit ingest data/sample/quadrotor/*.mcap --system quadrotor --out ingested/
+
+    Writes OUT/<flight>/signals.parquet, OUT/<flight>/residuals.parquet,
+    OUT/batches/batch_<k>.parquet and OUT/ingest.json. A log that cannot be read is
+    listed with the reason and the others go on; the exit code is then 2.
+    """
+    from .pipeline.ingest import ingest_logs
+    from .pipeline.profiles import ProfileError, load_profile
+    from .systems import load_system
+
+    def body() -> int:
+        sys_model = load_system(system)
+        try:
+            prof = load_profile(profile or sys_model.name)
+        except ProfileError as exc:
+            raise UsageError(str(exc)) from None
+        with err.status("ingesting") as status:
+            result = ingest_logs(
+                logs, sys_model, prof, out,
+                progress=lambda p: status.update(f"ingesting {p}"),
+                batch_mode=batch_mode, batch_window=batch_window,
+                max_samples=max_samples, seed=seed,
+            )  # fmt: skip
+        for f in result.flights:
+            rows = f.report["rows"]
+            nwarn = len(f.report["warnings"])
+            err.print(f"[green]ok[/] {f.log} -> {f.folder} ({rows} rows, {nwarn} warnings)")
+        for fail in result.failures:
+            err.print(f"[red]failed[/] {fail['error']}")
+        err.print(f"report: {out / 'ingest.json'}")
+        if as_json:
+            summary = {
+                "ingested": [str(f.folder) for f in result.flights],
+                "failures": result.failures,
+                "report": str(out / "ingest.json"),
+            }
+            typer.echo(json.dumps(summary, indent=2))
+        return 2 if result.failures else 0
+
+    raise typer.Exit(_run(body))
+
+
 def _pending(command: str, issue: int) -> None:
     err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
     raise typer.Exit(2)
 
 
 _PENDING = {
-    "ingest": (3, "Read logs, align, differentiate and compute residuals."),
     "learn": (5, "Fit GP disturbance models batch after batch."),
     "kernel": (4, "Compute a discriminating kernel (HJI safe set)."),
     "replay": (6, "Replay flights counterfactually under the safety supervisors."),

@@ -67,6 +67,7 @@ class ModelSource:
     gd: tuple[tuple[str, ...], ...]
     l: str
     collision: str
+    contact: str
     effects: tuple[EffectSource, ...]
     turbulence_std: str
     impact: tuple[tuple[int, str], ...]
@@ -192,6 +193,15 @@ def l_batch(X):
     for i in prange(X.shape[0]):
         out[i] = l(X[i])
     return out
+
+
+@njit(parallel=True, **JIT)
+def contact_batch(X):
+    """Whether each of N states is in contact (floor, ceiling, end stop), shape (N,)."""
+    out = np.empty(X.shape[0], np.bool_)
+    for i in prange(X.shape[0]):
+        out[i] = contact(X[i])
+    return out
 '''
 
 
@@ -263,6 +273,7 @@ def generate(src: ModelSource) -> str:
         _vector_function(src, "gd", [list(r) for r in src.gd], "dynamics.gd"),
         _scalar_function(src, "l", src.l, "constraint.l"),
         _scalar_function(src, "collision", src.collision, "constraint.collision"),
+        _scalar_function(src, "contact", src.contact, "constraint.contact"),
         _FIXED,
     ]
     parts += [_effect_function(src, i, e) for i, e in enumerate(src.effects)]

@@ -159,6 +159,10 @@ class System:
         """The constraint function at states ``X`` (N, n), shape (N,)."""
         return self.module.l_batch(np.ascontiguousarray(X, dtype=np.float64))
 
+    def contact_batch(self, X: np.ndarray) -> np.ndarray:
+        """Whether each state of ``X`` (N, n) touches a wall (floor, ceiling, end stop)."""
+        return self.module.contact_batch(np.ascontiguousarray(X, dtype=np.float64))
+
     def collision(self, x: np.ndarray) -> bool:
         """Whether state ``x`` is a physical collision (floor contact, end stop)."""
         return bool(self.module.collision(np.asarray(x, dtype=np.float64)))
@@ -312,6 +316,7 @@ def load_system(system: str | Path, variant: str | None = None) -> System:
         gd=_check_matrix(_require(dyn, "gd", where), n, k, "dynamics.gd", where),
         l=str(_require(cons, "l", where)),
         collision=str(cons.get("collision", "0 > 1")),
+        contact=str(cons.get("contact", "0 > 1")),
         effects=tuple(effect_sources),
         turbulence_std=str(doc.get("simulator", {}).get("turbulence", {}).get("std", "0")),
         impact=tuple(

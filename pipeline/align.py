@@ -1,0 +1,130 @@
+"""Alignment: clean each variable's series, find gaps, resample onto a common time base.
+
+Each series is sorted, de-duplicated and cleared of NaN and absurd values (all counted);
+a gap is a step longer than ``max_gap_periods`` nominal periods. Contiguous segments are
+the stretches where every required variable is present and has no gap; each segment is
+resampled onto a uniform grid ``k / rate``: linear interpolation for measured signals,
+zero-order hold for commands. Nothing is ever interpolated across a gap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .profiles import Series
+
+
+@dataclass
+class Clean:
+    """A cleaned series: ``t`` [s from the flight's start], ``v``, and what was removed."""
+
+    name: str
+    t: np.ndarray
+    v: np.ndarray
+    period: float
+    gaps: list[tuple[float, float]]
+    hold: bool
+    report: dict[str, object] = field(default_factory=dict)
+
+
+def clean(
+    series: Series,
+    t0_ns: int,
+    valid: tuple[float, float],
+    max_gap_periods: float = 3.0,
+    periodic: bool = False,
+) -> Clean:
+    """Sort, de-duplicate, drop NaN and values outside ``valid``; find gaps.
+
+    ``periodic`` values (angles) are unwrapped after sorting so that they can be
+    interpolated and differentiated.
+    """
+    t = (series.t_ns - t0_ns).astype(np.float64) / 1e9
+    v = np.asarray(series.values, dtype=np.float64)
+    report: dict[str, object] = {"topic": series.topic, "time_source": series.time_source}
+    steps = np.diff(t)
+    report["out_of_order"] = int(np.sum(steps < 0))
+    backwards = steps < -0.5
+    report["clock_jumps_backward"] = [round(float(t[i]), 6) for i in np.flatnonzero(backwards)]
+    order = np.argsort(series.t_ns, kind="stable")
+    t, v, t_ns = t[order], v[order], series.t_ns[order]
+    dup = np.r_[False, np.diff(t_ns) == 0]
+    report["duplicates"] = int(dup.sum())
+    t, v = t[~dup], v[~dup]
+    bad = ~np.isfinite(v)
+    report["nan"] = int(bad.sum())
+    absurd = np.isfinite(v) & ((v < valid[0]) | (v > valid[1]))
+    report["absurd"] = int(absurd.sum())
+    keep = ~(bad | absurd)
+    t, v = t[keep], v[keep]
+    if periodic and len(v):
+        v = np.unwrap(v)
+    period = float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
+    gaps: list[tuple[float, float]] = []
+    if len(t) > 1:
+        big = np.flatnonzero(np.diff(t) > max_gap_periods * period)
+        gaps = [(float(t[i]), float(t[i + 1])) for i in big]
+    report |= {
+        "messages": len(series.t_ns),
+        "kept": len(t),
+        "rate_hz": round(1.0 / period, 3) if period > 0 else None,
+        "gaps": [[round(a, 6), round(b, 6)] for a, b in gaps],
+        "start_s": round(float(t[0]), 6) if len(t) else None,
+        "end_s": round(float(t[-1]), 6) if len(t) else None,
+    }
+    return Clean(series.name, t, v, period, gaps, series.hold, report)
+
+
+def segments(series: list[Clean], min_length: float) -> list[tuple[float, float]]:
+    """Stretches where every series is present and none has a gap, at least ``min_length``."""
+    if not series or any(len(s.t) < 2 for s in series):
+        return []
+    start = max(s.t[0] for s in series)
+    end = min(s.t[-1] for s in series)
+    pieces = [(start, end)] if end > start else []
+    for gap in sorted(g for s in series for g in s.gaps):
+        nxt = []
+        for a, b in pieces:
+            if gap[1] <= a or gap[0] >= b:
+                nxt.append((a, b))
+                continue
+            if gap[0] > a:
+                nxt.append((a, gap[0]))
+            if gap[1] < b:
+                nxt.append((gap[1], b))
+        pieces = nxt
+    return [(a, b) for a, b in pieces if b - a >= min_length]
+
+
+def grid(segment: tuple[float, float], rate: float) -> np.ndarray:
+    """The common time base ``k / rate`` inside a segment [s]."""
+    k0 = int(np.ceil(segment[0] * rate - 1e-9))
+    k1 = int(np.floor(segment[1] * rate + 1e-9))
+    return np.arange(k0, k1 + 1) / rate
+
+
+def resample(series: Clean, t: np.ndarray) -> np.ndarray:
+    """Values at ``t``: linear interpolation, or zero-order hold for commands."""
+    if series.hold:
+        idx = np.searchsorted(series.t, t, side="right") - 1
+        return series.v[np.clip(idx, 0, len(series.v) - 1)]
+    return np.interp(t, series.t, series.v)
+
+
+def bin_average(series: Clean, t: np.ndarray, dt: float) -> np.ndarray:
+    """A held command averaged exactly over each sample's bin ``[t - dt/2, t + dt/2]``.
+
+    The plant integrates the command between samples; its steps fall between grid
+    points, and the bin average keeps their timing where a point sample would move each
+    step by up to half a sample.
+    """
+    tk, vk = series.t, series.v
+    cumulative = np.r_[0.0, np.cumsum(vk[:-1] * np.diff(tk))]
+
+    def integral(x: np.ndarray) -> np.ndarray:
+        i = np.clip(np.searchsorted(tk, x, side="right") - 1, 0, len(tk) - 1)
+        return cumulative[i] + vk[i] * (x - tk[i])
+
+    return (integral(t + dt / 2) - integral(t - dt / 2)) / dt

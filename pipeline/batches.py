@@ -1,0 +1,95 @@
+"""GP training batches: the paper's iterations over flights, subsampled to a budget.
+
+Batch k holds the valid residual samples of flights 1..k (``cumulative``, the paper's
+rule) or of the last ``window`` flights (``sliding``). A batch larger than
+``max_samples`` is thinned by grid binning over the GP's input dimensions: each occupied
+bin keeps an equal share, so rarely visited regions (the floor, the ceiling) keep their
+few samples while the crowded cruise region is thinned.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One GP training batch and where its samples came from."""
+
+    index: int
+    flights: tuple[str, ...]
+    table: pl.DataFrame
+    samples_before_thinning: int
+
+
+def thin_by_bins(
+    table: pl.DataFrame,
+    inputs: Sequence[str],
+    max_samples: int,
+    bins: int = 24,
+    seed: int = 0,
+) -> pl.DataFrame:
+    """At most ``max_samples`` rows, spread evenly over a ``bins``-per-dimension grid.
+
+    Each occupied bin keeps at most ``q`` rows, ``q`` the largest share that fits the
+    budget; rows within a bin are drawn at random with ``seed`` (reproducible).
+    """
+    n = table.height
+    if n <= max_samples:
+        return table
+    X = table.select(inputs).to_numpy()
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    cell = np.minimum(((X - lo) / span * bins).astype(np.int64), bins - 1)
+    key = np.ravel_multi_index(cell.T, (bins,) * len(inputs))
+    order = np.random.default_rng(seed).permutation(n)
+    key_perm = key[order]
+    # rank of each row within its bin, in the random order
+    sort = np.argsort(key_perm, kind="stable")
+    sorted_keys = key_perm[sort]
+    starts = np.r_[0, np.flatnonzero(np.diff(sorted_keys)) + 1]
+    counts = np.diff(np.r_[starts, n])
+    rank = np.empty(n, dtype=np.int64)
+    rank[sort] = np.arange(n) - np.repeat(starts, counts)
+    # the largest per-bin quota q with sum(min(count, q)) <= max_samples
+    lo_q, hi_q = 0, int(counts.max())
+    while lo_q < hi_q:
+        mid = (lo_q + hi_q + 1) // 2
+        if np.minimum(counts, mid).sum() <= max_samples:
+            lo_q = mid
+        else:
+            hi_q = mid - 1
+    keep = np.sort(order[rank < max(lo_q, 1)])
+    return table[keep]
+
+
+def make_batches(
+    flights: Sequence[tuple[str, pl.DataFrame]],
+    inputs: Sequence[str],
+    mode: str = "cumulative",
+    window: int = 3,
+    max_samples: int = 4000,
+    seed: int = 0,
+) -> list[Batch]:
+    """Batches over ``flights`` (id, residual table) in flight order.
+
+    Only valid samples enter; each row keeps its ``flight`` id for provenance.
+    """
+    if mode not in ("cumulative", "sliding"):
+        raise ValueError(f"batch mode {mode!r}: use cumulative or sliding")
+    valid = [
+        (fid, t.filter(pl.col("valid")).with_columns(pl.lit(fid).alias("flight")))
+        for fid, t in flights
+    ]
+    out = []
+    for k in range(1, len(valid) + 1):
+        first = 0 if mode == "cumulative" else max(0, k - window)
+        members = valid[first:k]
+        table = pl.concat([t for _, t in members], how="diagonal_relaxed")
+        thinned = thin_by_bins(table, inputs, max_samples, seed=seed + k)
+        out.append(Batch(k, tuple(f for f, _ in members), thinned, table.height))
+    return out

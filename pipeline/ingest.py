@@ -1,0 +1,202 @@
+"""``reachaudit ingest``: logs to ``signals.parquet``, ``residuals.parquet``, ``ingest.json``.
+
+Each log is read, aligned, differentiated and turned into residuals independently; a log
+that fails is listed with its reason and the others go on. Every output is written to a
+staging path and renamed when complete, so a folder that exists is whole.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from .. import __version__
+from ..systems import System
+from .batches import make_batches
+from .containers import LogError, read_log
+from .profiles import Profile, ProfileError, apply_profile
+from .residuals import FlightTables, flight_tables
+
+
+@dataclass
+class IngestedFlight:
+    """One log that went through: where its tables are and its report."""
+
+    flight_id: str
+    log: Path
+    folder: Path
+    start_ns: int
+    report: dict[str, Any]
+
+
+@dataclass
+class IngestResult:
+    """All logs of one run: those that went through, in time order, and those that failed."""
+
+    flights: list[IngestedFlight] = field(default_factory=list)
+    failures: list[dict[str, str]] = field(default_factory=list)
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 of a log file, or of a bag folder's files in name order."""
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        h.update(f.name.encode())
+        with f.open("rb") as stream:
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def write_json(path: Path, doc: Any) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=False, default=str) + "\n")
+    tmp.replace(path)
+
+
+def _flight_id(path: Path, metadata: dict[str, str], taken: set[str]) -> str:
+    base = metadata.get("flight_id") or (path.name if path.is_dir() else path.stem)
+    fid, k = base, 2
+    while fid in taken:
+        fid, k = f"{base}_{k}", k + 1
+    taken.add(fid)
+    return fid
+
+
+def _write_flight(out: Path, flight_id: str, tables: FlightTables) -> Path:
+    folder = out / flight_id
+    staging = out / f".{flight_id}.{os.getpid()}.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        tables.signals.write_parquet(staging / "signals.parquet")
+        if tables.residuals is not None:
+            tables.residuals.write_parquet(staging / "residuals.parquet")
+        if folder.exists():
+            shutil.rmtree(folder)
+        staging.rename(folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return folder
+
+
+def ingest_one(
+    system: System, profile: Profile, path: Path
+) -> tuple[FlightTables, dict[str, str], dict[str, Any]]:
+    """Read and process one log; raises :class:`LogError` with a specific reason."""
+    contents = read_log(path, profile.requests())
+    series = apply_profile(profile, contents)
+    if not series:
+        raise LogError(path, "the profile found none of its topics in the log")
+    tables = flight_tables(system, profile, series, str(path))
+    info = {
+        "container": contents.container,
+        "topics_used": {
+            t: {"type": d.msgtype, "messages": len(d.log_ns), "connections": d.connections}
+            for t, d in sorted(contents.topics.items())
+        },
+    }
+    tables.report["warnings"] = contents.warnings + tables.report["warnings"]  # type: ignore[operator]
+    return tables, contents.metadata, info
+
+
+def ingest_logs(
+    paths: Sequence[Path],
+    system: System,
+    profile: Profile,
+    out: Path,
+    progress: Callable[[str], None] | None = None,
+    batch_mode: str = "cumulative",
+    batch_window: int = 3,
+    max_samples: int = 4000,
+    seed: int = 0,
+) -> IngestResult:
+    """Ingest every log into ``out``; failures are listed, never fatal to the others.
+
+    Flights are ordered by their first timestamp; GP training batches (see
+    :mod:`reachaudit.pipeline.batches`) go to ``out/batches/batch_<k>.parquet``.
+    """
+    if profile.system != system.name:
+        raise ProfileError(
+            f"{profile.source}: profile is for system {profile.system!r}, not {system.name!r}"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    result = IngestResult()
+    taken: set[str] = set()
+    for path in map(Path, paths):
+        if progress is not None:
+            progress(str(path))
+        try:
+            tables, metadata, info = ingest_one(system, profile, path)
+        except (LogError, ProfileError) as exc:
+            result.failures.append({"log": str(path), "error": str(exc)})
+            continue
+        fid = _flight_id(path, metadata, taken)
+        folder = _write_flight(out, fid, tables)
+        report = {
+            "flight_id": fid,
+            "log": str(path),
+            "sha256": file_digest(path),
+            **info,
+            **tables.report,
+            "residuals": tables.residuals is not None,
+        }
+        result.flights.append(
+            IngestedFlight(fid, path, folder, int(tables.report["start_ns"]), report)
+        )
+    result.flights.sort(key=lambda f: (f.start_ns, f.flight_id))
+    with_residuals = [
+        (f.flight_id, pl.read_parquet(f.folder / "residuals.parquet"))
+        for f in result.flights
+        if f.report["residuals"]
+    ]
+    batches = make_batches(
+        with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed
+    )
+    batch_dir = out / "batches"
+    shutil.rmtree(batch_dir, ignore_errors=True)
+    batch_dir.mkdir()
+    for b in batches:
+        tmp = batch_dir / f".batch_{b.index}.parquet.tmp"
+        b.table.write_parquet(tmp)
+        tmp.replace(batch_dir / f"batch_{b.index}.parquet")
+    write_json(
+        out / "ingest.json",
+        {
+            "reachaudit": __version__,
+            "system": system.name,
+            "system_digest": system.digest,
+            "profile": profile.name,
+            "profile_sha256": hashlib.sha256(profile.text.encode()).hexdigest(),
+            "flights": [f.report for f in result.flights],
+            "failures": result.failures,
+            "batches": {
+                "mode": batch_mode,
+                "window": batch_window if batch_mode == "sliding" else None,
+                "max_samples": max_samples,
+                "inputs": list(system.gp_inputs),
+                "seed": seed,
+                "list": [
+                    {
+                        "batch": b.index,
+                        "file": f"batches/batch_{b.index}.parquet",
+                        "flights": list(b.flights),
+                        "samples": b.table.height,
+                        "samples_before_thinning": b.samples_before_thinning,
+                    }
+                    for b in batches
+                ],
+            },
+        },
+    )
+    return result

@@ -1,0 +1,254 @@
+"""Profiles: which topic and field of a log is each variable of a system.
+
+A profile is a small TOML file (``data/profiles/quadrotor.toml`` documents the keys).
+Applying it to what :func:`~reachaudit.pipeline.containers.read_log` read gives one time
+series per variable, in seconds and the system's units, with the time source reported.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .containers import LogContents, LogError
+
+_KEYS = {
+    "topic", "field", "reduce", "index", "select", "scale", "offset", "time", "hold",
+    "optional", "derivative_of", "unit",
+}  # fmt: skip
+#: A header stamp further than this from the log time is not the recorder's clock.
+MAX_STAMP_OFFSET_S = 1.0
+
+
+class ProfileError(ValueError):
+    """A malformed profile: names the file, the variable and the problem."""
+
+
+@dataclass(frozen=True)
+class Variable:
+    """How one variable is read: see ``data/profiles/quadrotor.toml`` for the keys."""
+
+    name: str
+    topic: str | None = None
+    field: str | None = None
+    reduce: str | None = None
+    index: tuple[int | None, int | None] | None = None
+    select: tuple[str, str] | None = None
+    scale: float = 1.0
+    offset: float = 0.0
+    time: str = "auto"
+    hold: bool = False
+    optional: bool = False
+    derivative_of: str | None = None
+
+    def fields(self) -> list[str]:
+        """Field paths to read from the topic."""
+        if self.field is None:
+            return []
+        if self.select is None:
+            return [self.field]
+        parent = self.field.rsplit(".", 1)[0] if "." in self.field else ""
+        return [self.field, f"{parent}.{self.select[0]}" if parent else self.select[0]]
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A mapping from topics to the variables of one system."""
+
+    name: str
+    system: str
+    rate: float
+    variables: dict[str, Variable]
+    source: str
+    text: str = field(repr=False, default="")
+
+    def requests(self) -> dict[str, list[str]]:
+        """``{topic: [field paths]}`` to read."""
+        out: dict[str, list[str]] = {}
+        for v in self.variables.values():
+            if v.topic is not None:
+                out.setdefault(v.topic, [])
+                out[v.topic] += [f for f in v.fields() if f not in out[v.topic]]
+        return out
+
+
+def _parse_index(text: str, where: str) -> tuple[int | None, int | None]:
+    """``"0:4"`` -> (0, 4), ``"2"`` -> (2, 3), ``":3"`` -> (None, 3)."""
+    try:
+        if ":" not in text:
+            return int(text), int(text) + 1
+        lo, hi = text.split(":", 1)
+        return (int(lo) if lo else None, int(hi) if hi else None)
+    except ValueError:
+        raise ProfileError(f"{where}: index {text!r} is not 'a:b' or 'k'") from None
+
+
+def load_profile(profile: str | Path) -> Profile:
+    """A built-in profile by system name (``quadrotor``) or a profile file."""
+    if isinstance(profile, str) and not Path(profile).exists() and "/" not in profile:
+        ref = resources.files("reachaudit.data") / "profiles" / f"{profile}.toml"
+        if not ref.is_file():
+            raise ProfileError(f"no built-in profile {profile!r} and no such file")
+        text, where = ref.read_text(), f"<builtin profile {profile}>"
+    else:
+        path = Path(profile)
+        if not path.is_file():
+            raise ProfileError(f"profile {str(profile)!r}: no such file")
+        text, where = path.read_text(), str(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{where}: not valid TOML: {exc}") from None
+    variables: dict[str, Variable] = {}
+    for name, spec in doc.get("variables", {}).items():
+        vwhere = f"{where}: variables.{name}"
+        unknown = set(spec) - _KEYS
+        if unknown:
+            raise ProfileError(f"{vwhere}: unknown keys {sorted(unknown)}")
+        if ("topic" in spec) != ("field" in spec):
+            raise ProfileError(f"{vwhere}: give both topic and field, or neither")
+        if "topic" not in spec and "derivative_of" not in spec:
+            raise ProfileError(f"{vwhere}: needs a topic and field, or derivative_of")
+        reduce = spec.get("reduce")
+        if reduce not in (None, "mean", "select", "index"):
+            raise ProfileError(f"{vwhere}: reduce must be mean, select or index")
+        select = spec.get("select")
+        if reduce == "select" and (not isinstance(select, dict) or set(select) != {"by", "equals"}):
+            raise ProfileError(f'{vwhere}: reduce = "select" needs select = {{by, equals}}')
+        if spec.get("time", "auto") not in ("auto", "header", "log"):
+            raise ProfileError(f"{vwhere}: time must be auto, header or log")
+        variables[name] = Variable(
+            name=name,
+            topic=spec.get("topic"),
+            field=spec.get("field"),
+            reduce=reduce,
+            index=_parse_index(str(spec["index"]), vwhere) if "index" in spec else None,
+            select=(str(select["by"]), str(select["equals"])) if reduce == "select" else None,
+            scale=float(spec.get("scale", 1.0)),
+            offset=float(spec.get("offset", 0.0)),
+            time=spec.get("time", "auto"),
+            hold=bool(spec.get("hold", False)),
+            optional=bool(spec.get("optional", False)),
+            derivative_of=spec.get("derivative_of"),
+        )
+    for v in variables.values():
+        if v.derivative_of is not None and v.derivative_of not in variables:
+            raise ProfileError(f"{where}: {v.name} is the derivative of unknown {v.derivative_of}")
+    if "system" not in doc:
+        raise ProfileError(f"{where}: missing 'system'")
+    return Profile(
+        name=str(doc.get("name", Path(where).stem)),
+        system=str(doc["system"]),
+        rate=float(doc.get("rate", 100.0)),
+        variables=variables,
+        source=where,
+        text=text,
+    )
+
+
+@dataclass
+class Series:
+    """One variable read from a log: times in ns since the epoch, values as floats."""
+
+    name: str
+    topic: str
+    t_ns: np.ndarray
+    values: np.ndarray
+    time_source: str
+    hold: bool
+    warnings: list[str] = field(default_factory=list)
+
+
+def _reduce(var: Variable, raw: list[Any], names: list[Any] | None, where: str) -> np.ndarray:
+    out = np.full(len(raw), np.nan)
+    if var.reduce is None:
+        try:
+            return np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise LogError(where, f"field {var.field!r} is not a number; use reduce") from None
+    for i, value in enumerate(raw):
+        arr = np.asarray(value, dtype=np.float64).ravel()
+        if var.reduce == "select":
+            assert names is not None and var.select is not None
+            labels = list(names[i])
+            if var.select[1] in labels:
+                k = labels.index(var.select[1])
+                if k < len(arr):
+                    out[i] = arr[k]
+            continue
+        lo, hi = var.index if var.index is not None else (None, None)
+        part = arr[lo:hi]
+        if var.reduce == "mean" and len(part):
+            out[i] = part.mean()
+        elif var.reduce == "index" and len(part):
+            out[i] = part[0]
+    return out
+
+
+def _times(var: Variable, data: Any, path: Path) -> tuple[np.ndarray, str, list[str]]:
+    """Which clock to use for this topic, following the variable's ``time`` setting."""
+    warnings: list[str] = []
+    if var.time == "log" or data.stamp_ns is None:
+        if var.time == "header":
+            raise LogError(path, "time = 'header' but the type has no header", var.topic)
+        return data.log_ns, "log", warnings
+    stamp = data.stamp_ns
+    offset = np.median((data.log_ns - stamp) / 1e9) if len(stamp) else 0.0
+    if var.time == "auto":
+        if np.all(stamp == 0):
+            warnings.append(f"{var.topic}: header stamps are all zero; using log time")
+            return data.log_ns, "log", warnings
+        if abs(offset) > MAX_STAMP_OFFSET_S:
+            warnings.append(
+                f"{var.topic}: header stamps are {offset:.3g} s from the log time "
+                "(another clock, e.g. simulation time); using log time"
+            )
+            return data.log_ns, "log", warnings
+        if np.any(stamp == 0):
+            warnings.append(f"{var.topic}: {int(np.sum(stamp == 0))} zero header stamps dropped")
+    return stamp, "header", warnings
+
+
+def apply_profile(profile: Profile, contents: LogContents) -> dict[str, Series]:
+    """One :class:`Series` per variable found (derived variables are not included).
+
+    Raises :class:`LogError` naming the file and topic when a required topic is missing.
+    """
+    out: dict[str, Series] = {}
+    for var in profile.variables.values():
+        if var.topic is None:
+            continue
+        data = contents.topics.get(var.topic)
+        if data is None or len(data.log_ns) == 0:
+            if var.optional or var.derivative_of is not None:
+                continue
+            present = ", ".join(f"{t} ({m})" for t, m in sorted(contents.available.items()))
+            raise LogError(
+                contents.path,
+                f"required topic {var.topic} (variable {var.name}) is not in the log; "
+                f"topics present: {present or 'none'}. Map your topics with --profile FILE.",
+            )
+        names = data.fields.get(var.fields()[1]) if var.select else None
+        values = _reduce(var, data.fields[var.field], names, str(contents.path))
+        values = values * var.scale + var.offset
+        t_ns, source, warnings = _times(var, data, contents.path)
+        keep = ~((t_ns == 0) & (source == "header"))
+        if np.all(np.isnan(values)):
+            if var.derivative_of is not None:
+                continue  # e.g. empty velocity arrays: differentiate instead
+            if not var.optional:
+                raise LogError(
+                    contents.path,
+                    f"variable {var.name}: field {var.field} holds no values",
+                    var.topic,
+                )
+            continue
+        out[var.name] = Series(
+            var.name, var.topic, t_ns[keep], values[keep], source, var.hold, warnings
+        )
+    return out

@@ -1,0 +1,228 @@
+"""From one log's variables to aligned signals and residual disturbances.
+
+Per contiguous segment: resample onto the common time base, filter every signal of the
+residual with one Savitzky-Golay window, and measure the disturbance
+
+    d_hat = argmin_d || W^(1/2) (xdot_hat - h(x) - g(x) u - G_d(x) d) ||
+
+(the weighted pseudo-inverse of SYSTEMS.md, rows weighted by the inverse noise variance
+of their derivative estimate) at the filtered state. Samples at contact, at command
+saturation and at segment edges are flagged, not dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import polars as pl
+
+from ..systems import System
+from . import align, derivatives
+from .containers import LogError
+from .profiles import Profile, Series
+
+#: Samples within this many seconds of a saturated command are flagged.
+SATURATION_MARGIN_S = 0.05
+
+
+@dataclass
+class FlightTables:
+    """The tables of one flight and what happened on the way."""
+
+    signals: pl.DataFrame
+    residuals: pl.DataFrame | None
+    report: dict[str, object] = field(default_factory=dict)
+
+
+def _valid_range(system: System, name: str) -> tuple[float, float]:
+    """Values outside this range are absurd (a sensor glitch), not physics."""
+    if name in system.state_names:
+        i = system.state_index(name)
+        lo, hi = system.grid_min[i], system.grid_max[i]
+    elif name in system.control_names:
+        i = system.control_names.index(name)
+        lo, hi = system.u_min[i], system.u_max[i]
+    else:
+        return (-np.inf, np.inf)
+    span = hi - lo
+    if name in system.state_names and system.periodic[system.state_index(name)]:
+        return (-np.inf, np.inf)  # encoders count turns
+    return (lo - span, hi + span)
+
+
+def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
+    if half <= 0 or not mask.any():
+        return mask
+    kernel = np.ones(2 * half + 1)
+    return np.convolve(mask.astype(float), kernel, mode="same") > 0
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _measure(
+    system: System,
+    raw: dict[str, np.ndarray],
+    derived: dict[str, str],
+    u_bin: np.ndarray,
+    sigma: float,
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Raw and filtered states (N, n), derivatives, filtered controls (N, m), residuals (N, k).
+
+    With one smoothing kernel L: ``xdot = D(L x)`` and every model term is smoothed after
+    it is computed, ``L(h(x) + g(x) u)``, so ``xdot - L(h + g u) = L(G_d d)`` holds
+    for a constant ``G_d`` and nonlinear terms cannot create a residual.
+    """
+    filt = derivatives.filt
+    n = system.nx
+    X_raw, X, Xdot = (np.empty((len(u_bin), n)) for _ in range(3))
+    var = np.empty(n)
+    for i, name in enumerate(system.state_names):
+        src = derived.get(name)
+        if src is None:
+            X_raw[:, i] = raw[name]
+            X[:, i] = filt(raw[name], sigma, dt, 0)
+            Xdot[:, i] = filt(raw[name], sigma, dt, 1)
+            noise, nu = derivatives.noise_std(raw[name]), 1
+        else:
+            X_raw[:, i] = X[:, i] = filt(raw[src], sigma, dt, 1)
+            Xdot[:, i] = filt(raw[src], sigma, dt, 2)
+            noise, nu = derivatives.noise_std(raw[src]), 2
+        var[i] = (noise * derivatives.noise_gain(sigma, dt, nu)) ** 2
+    for i in np.flatnonzero(system.periodic):
+        X_raw[:, i], X[:, i] = _wrap(X_raw[:, i]), _wrap(X[:, i])
+    H, G, _ = system.dynamics_batch(X_raw)
+    terms = filt(H + np.einsum("nij,nj->ni", G, u_bin), sigma, dt, 0)
+    _, _, GD = system.dynamics_batch(X)
+    weight = 1.0 / np.sqrt(var + 1e-12 * (1.0 + var.max()))
+    A = GD * weight[None, :, None]
+    d = np.einsum("nij,nj->ni", np.linalg.pinv(A), (Xdot - terms) * weight[None, :])
+    return X_raw, X, Xdot, filt(u_bin, sigma, dt, 0), d
+
+
+def flight_tables(
+    system: System,
+    profile: Profile,
+    series: dict[str, Series],
+    path: str,
+    max_gap_periods: float = 3.0,
+    min_segment_s: float = 1.0,
+) -> FlightTables:
+    """Signals and residuals of one flight from its variables' series."""
+    report: dict[str, object] = {"warnings": []}
+    warnings: list[str] = report["warnings"]  # type: ignore[assignment]
+    t0_ns = int(min(s.t_ns.min() for s in series.values() if len(s.t_ns)))
+    periodic = {n: bool(system.periodic[i]) for i, n in enumerate(system.state_names)}
+    cleaned = {
+        name: align.clean(
+            s, t0_ns, _valid_range(system, name), max_gap_periods, periodic.get(name, False)
+        )
+        for name, s in series.items()
+    }
+    report["start_ns"] = t0_ns
+    report["variables"] = {n: c.report for n, c in cleaned.items()}
+    for name, c in cleaned.items():
+        for key in ("duplicates", "nan", "absurd", "out_of_order"):
+            if c.report[key]:
+                warnings.append(f"{c.report['topic']} ({name}): {c.report[key]} {key} samples")
+        if c.report["clock_jumps_backward"]:
+            warnings.append(
+                f"{c.report['topic']} ({name}): clock jumped backwards at "
+                f"t = {c.report['clock_jumps_backward']} s"
+            )
+        warnings += series[name].warnings
+
+    derived = {
+        v.name: v.derivative_of
+        for v in profile.variables.values()
+        if v.derivative_of is not None and v.name not in series
+    }
+    needed = [*system.state_names, *system.control_names]
+    missing = [n for n in needed if n not in series and n not in derived]
+    required = [n for n, v in profile.variables.items() if n in series and not v.optional]
+    segs = align.segments([cleaned[n] for n in required], min_segment_s)
+    if not segs:
+        raise LogError(
+            path,
+            "no stretch of at least "
+            f"{min_segment_s} s where every required variable ({', '.join(required)}) "
+            "is present without gaps",
+        )
+    rate = profile.rate
+    dt = 1.0 / rate
+    sig_frames, res_frames, seg_reports = [], [], []
+    for k, seg in enumerate(segs):
+        t = align.grid(seg, rate)
+        raw = {n: align.resample(c, t) for n, c in cleaned.items()}
+        sig = {"t": t, "segment": np.full(len(t), k, dtype=np.int32)}
+        seg_report: dict[str, object] = {
+            "segment": k,
+            "start_s": round(float(seg[0]), 6),
+            "end_s": round(float(seg[1]), 6),
+        }
+        if missing:
+            for n, v in raw.items():
+                sig[n] = _wrap(v) if periodic.get(n) else v
+            sig_frames.append(pl.DataFrame(sig))
+            seg_reports.append(seg_report | {"rows": len(t)})
+            continue
+        # One filter for every signal of the residual: the widest any of them needs.
+        orders = {n: (2 if n in derived.values() else 1) for n in system.state_names if n in raw}
+        sigma = max(derivatives.choose_sigma(raw[n], dt, nu) for n, nu in orders.items())
+        half = derivatives.reach(sigma)
+        if len(t) <= 4 * half:
+            warnings.append(f"segment {k} ({len(t)} samples) too short to differentiate; skipped")
+            continue
+        u_bin = np.column_stack(
+            [align.bin_average(cleaned[n], t, dt) for n in system.control_names]
+        )
+        X_raw, Xm, Xdot, U, d = _measure(system, raw, derived, u_bin, sigma, dt)
+
+        flags: dict[str, np.ndarray] = {}
+        # Impacts last a sample or two: test the raw samples, not the smoothed state.
+        flags["contact"] = _dilate(system.contact_batch(X_raw), half)
+        raw_u = np.column_stack([raw[n] for n in system.control_names])
+        at_bound = np.any((raw_u <= system.u_min + 1e-9) | (raw_u >= system.u_max - 1e-9), axis=1)
+        flags["saturation"] = _dilate(at_bound, half + round(SATURATION_MARGIN_S * rate))
+        edge = np.zeros(len(t), dtype=bool)
+        edge[:half] = edge[-half:] = True
+        flags["edge"] = edge
+        flags["nan"] = ~np.all(np.isfinite(d), axis=1)
+        reason = np.full(len(t), "", dtype=object)
+        for name in ("nan", "contact", "saturation", "edge"):
+            reason = np.where(flags[name] & (reason == ""), name, reason)
+
+        for i, n in enumerate(system.state_names):
+            sig[n] = Xm[:, i] if n in derived else (_wrap(raw[n]) if periodic[n] else raw[n])
+        for n in raw:
+            if n not in sig:
+                sig[n] = raw[n]
+        sig_frames.append(pl.DataFrame(sig))
+        res = {"t": t, "segment": sig["segment"]}
+        res |= {n: Xm[:, i] for i, n in enumerate(system.state_names)}
+        res |= {n: U[:, j] for j, n in enumerate(system.control_names)}
+        res |= {f"xdot_{n}": Xdot[:, i] for i, n in enumerate(system.state_names)}
+        res |= {f"d_{c}": d[:, j] for j, c in enumerate(system.channel_names)}
+        res["valid"] = reason == ""
+        res["flag"] = reason.astype(str)
+        res_frames.append(pl.DataFrame(res))
+        seg_reports.append(
+            seg_report
+            | {
+                "rows": len(t),
+                "filter_sigma_s": round(sigma * dt, 5),
+                "valid_fraction": round(float(np.mean(reason == "")), 4),
+                "flagged": {n: int(m.sum()) for n, m in flags.items()},
+            }
+        )
+    report["segments"] = seg_reports
+    report["rate_hz"] = rate
+    report["rows"] = int(sum(f.height for f in sig_frames))
+    if missing:
+        warnings.append(f"residuals not computed: the profile maps no {', '.join(missing)}")
+    signals = pl.concat(sig_frames, how="diagonal_relaxed")
+    residuals = pl.concat(res_frames) if res_frames else None
+    return FlightTables(signals, residuals, report)
