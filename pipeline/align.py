@@ -106,11 +106,21 @@ def grid(segment: tuple[float, float], rate: float) -> np.ndarray:
 
 
 def resample(series: Clean, t: np.ndarray) -> np.ndarray:
-    """Values at ``t``: linear interpolation, or zero-order hold for commands."""
+    """Values at ``t``: linear interpolation, or zero-order hold for commands.
+
+    Inside the series' own gaps and outside its span the value is NaN: an optional
+    signal (which does not split segments) is never bridged across a gap either.
+    """
     if series.hold:
         idx = np.searchsorted(series.t, t, side="right") - 1
-        return series.v[np.clip(idx, 0, len(series.v) - 1)]
-    return np.interp(t, series.t, series.v)
+        out = series.v[np.clip(idx, 0, len(series.v) - 1)].astype(np.float64)
+    else:
+        out = np.interp(t, series.t, series.v)
+    outside = (t < series.t[0]) | (t > series.t[-1])
+    for a, b in series.gaps:
+        outside |= (t > a) & (t < b)
+    out[outside] = np.nan
+    return out
 
 
 def bin_average(series: Clean, t: np.ndarray, dt: float) -> np.ndarray:

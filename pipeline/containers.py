@@ -65,6 +65,7 @@ class LogContents:
     available: dict[str, str]
     metadata: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    partial: bool = False  # damage stopped reading early: what came before is kept
 
 
 def _get(obj: Any, name: str) -> Any:
@@ -181,11 +182,13 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 "reading the file from the start"
             )
             channels, schemas, metadata = {}, {}, {}
+            # file order: sorting by log time would read everything before yielding
             records = NonSeekingReader(stream, validate_crcs=True).iter_messages(
-                topics=list(requests)
+                topics=list(requests), log_time_order=False
             )
         collectors: dict[str, _Collector] = {}
         decoders: dict[int, Any] = {}
+        partial = False
         seen_channels: dict[str, set[int]] = {}
         try:
             for schema, channel, message in records:
@@ -226,15 +229,15 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 f"{path}: {what} near byte {stream.tell()} after {got} messages; "
                 "kept the messages before it"
             )
+            partial = True
     available = {}
     for ch in channels.values():
         sch = schemas.get(ch.schema_id)
         available[ch.topic] = sch.name if sch is not None else ch.message_encoding
     for topic, col in collectors.items():
         col.connections = len(seen_channels.get(topic, ()))
-    return LogContents(
-        path, "mcap", {t: c.result() for t, c in collectors.items()}, available, metadata, warnings
-    )
+    topics = {t: c.result() for t, c in collectors.items()}
+    return LogContents(path, "mcap", topics, available, metadata, warnings, partial)
 
 
 def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -> LogContents:

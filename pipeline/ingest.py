@@ -101,6 +101,7 @@ def ingest_one(
     tables = flight_tables(system, profile, series, str(path))
     info = {
         "container": contents.container,
+        "partial": contents.partial,
         "topics_used": {
             t: {"type": d.msgtype, "messages": len(d.log_ns), "connections": d.connections}
             for t, d in sorted(contents.topics.items())

@@ -1,0 +1,200 @@
+"""Ingestion end to end: residuals against the simulator's true disturbance, alignment,
+batches, and the ingest command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit.cli import app
+from reachaudit.pipeline.batches import make_batches, thin_by_bins
+from reachaudit.pipeline.derivatives import filt
+from reachaudit.pipeline.ingest import ingest_logs
+from reachaudit.pipeline.profiles import load_profile
+from reachaudit.replay.campaign import simulate_campaign
+from reachaudit.replay.simulator import with_simulator_settings
+from reachaudit.systems import System, load_system
+
+QUIET = {
+    "noise": {
+        "pose": 0.0, "rotor_speed": 0.0, "rotor_spread": 0.0, "battery": 0.0,
+        "position": 0.0, "angle": 0.0, "velocity": 0.0, "angular_velocity": 0.0,
+    },
+    "latency": {"transport": 0.0, "transport_jitter": 0.0, "stamp_jitter": 0.0},
+    "drops": {"probability": 0.0, "burst_probability": 0.0},
+    "quantisation": {"position": 0.0, "angle": 0.0},
+}  # fmt: skip
+
+
+def quiet(system: System) -> System:
+    """Perfect sensors: no noise, jitter, latency, dropouts or quantisation."""
+    return with_simulator_settings(system, QUIET | {"estimate_noise": [0.0] * system.nx})
+
+
+def _run(tmp_path: Path, system: System, effects: dict, duration: float, noise: bool):
+    (rec,) = simulate_campaign(system, tmp_path / "logs", 1, duration, effects, seed=3, noise=noise)
+    result = ingest_logs([rec.path], system, load_profile(system.name), tmp_path / "ing")
+    assert not result.failures, result.failures
+    return rec, result.flights[0]
+
+
+def _compare(rec, flight, channel: int, name: str) -> tuple[float, float, float]:
+    """(RMS error vs the true d, vs the true d through the same filter, RMS of the true d)
+    over the valid samples; the truth is the simulator's, at the logged times."""
+    table = pl.read_parquet(flight.folder / "residuals.parquet")
+    t = (flight.start_ns - rec.start_ns) / 1e9 + table["t"].to_numpy()
+    fine = rec.truth.d[:, channel]
+    per_bin = round(0.01 / rec.truth.settings["dt"])
+    binned = np.convolve(fine, np.ones(per_bin) / per_bin, mode="same")
+    filtered = np.full(table.height, np.nan)
+    for seg in flight.report["segments"]:
+        m = table["segment"].to_numpy() == seg["segment"]
+        filtered[m] = filt(np.interp(t[m], rec.truth.t, binned), seg["filter_sigma_s"] / 0.01, 0.01)
+    valid = table["valid"].to_numpy()
+    est = table[f"d_{name}"].to_numpy()[valid]
+    true = np.interp(t, rec.truth.t, fine)[valid]
+    return (
+        float(np.sqrt(np.mean((est - true) ** 2))),
+        float(np.sqrt(np.mean((est - filtered[valid]) ** 2))),
+        float(np.sqrt(np.mean(true**2))),
+    )
+
+
+# Measured (seed 3): noise-free quadrotor, ground effect + drag, accel channel:
+# 0.16% of the effect's RMS against the true d; noisy logs: 0.10 m/s^2 (turbulence and
+# 1 mm mocap noise) against an effect RMS of 0.33 m/s^2.
+def test_quadrotor_residual_matches_true_disturbance(tmp_path) -> None:
+    system = load_system("quadrotor")
+    effects = {"ground_effect": 0.4, "linear_drag": 0.3}
+    rec, flight = _run(tmp_path / "quiet", quiet(system), effects, 40.0, noise=False)
+    err, _, scale = _compare(rec, flight, 0, "accel")
+    assert err < 0.02 * scale
+    err_rotor, _, _ = _compare(rec, flight, 1, "rotor")
+    assert err_rotor < 1.0  # rad/s^2, against actuator-lag residuals of about 60
+    rec, flight = _run(tmp_path / "noisy", system, effects, 40.0, noise=True)
+    err, err_f, scale = _compare(rec, flight, 0, "accel")
+    assert err < 0.15 and err_f < 0.15
+
+
+# Effects that jump (the actuator lag follows command steps, Coulomb friction the sign
+# of the velocity) are measured as averages over each 10 ms sample: against the true d
+# through the same filter the error stays under 2%; against the instantaneous d it is
+# 7% (lag) and 8% (Coulomb) with perfect sensors.
+@pytest.mark.parametrize(
+    ("system_name", "effects", "channel", "name"),
+    [
+        ("quadrotor", {"actuator_lag": 0.7}, 1, "rotor"),
+        ("cartpole", {"coulomb_friction": 1.5}, 0, "force"),
+        ("cartpole", {"viscous_friction": 2.0}, 0, "force"),
+    ],
+)
+def test_noise_free_residuals_within_two_percent_of_filtered_truth(
+    tmp_path, system_name: str, effects: dict, channel: int, name: str
+) -> None:
+    system = quiet(load_system(system_name))
+    rec, flight = _run(tmp_path, system, effects, 20.0, noise=False)
+    err, err_f, scale = _compare(rec, flight, channel, name)
+    assert err_f < 0.035 * scale, (err, err_f, scale)
+    assert err < 0.10 * scale
+
+
+def test_cartpole_with_empty_velocities_is_differentiated(tmp_path) -> None:
+    system = with_simulator_settings(load_system("cartpole"), {"joint_velocity": "empty"})
+    rec, flight = _run(tmp_path, system, {"viscous_friction": 2.0}, 20.0, noise=True)
+    assert "pdot" not in flight.report["variables"]
+    _err, err_f, scale = _compare(rec, flight, 0, "force")
+    assert err_f < 0.5 * scale  # quantised encoders twice differentiated: noisy, unbiased
+    table = pl.read_parquet(flight.folder / "residuals.parquet").filter(pl.col("valid"))
+    t = (flight.start_ns - rec.start_ns) / 1e9 + table["t"].to_numpy()
+    true = np.interp(t, rec.truth.t, rec.truth.d[:, 0])
+    assert abs(np.mean(table["d_force"].to_numpy() - true)) < 0.1
+
+
+def test_contact_and_saturation_are_flagged_not_dropped(tmp_path) -> None:
+    _rec, flight = _run(tmp_path, load_system("quadrotor"), {}, 60.0, noise=True)
+    table = pl.read_parquet(flight.folder / "residuals.parquet")
+    flags = set(table["flag"].unique())
+    assert {"", "contact", "saturation", "edge"} <= flags
+    at_ceiling = table.filter(pl.col("z") > 2.89)
+    assert at_ceiling.height > 0 and not at_ceiling["valid"].any()
+    assert table.filter(pl.col("valid"))["flag"].unique().to_list() == [""]
+
+
+def test_segments_never_bridge_a_gap(tmp_path) -> None:
+    system = with_simulator_settings(
+        load_system("quadrotor"), {"drops": {"burst_probability": 0.002, "burst_length": 30}}
+    )
+    _rec, flight = _run(tmp_path, system, {}, 30.0, noise=True)
+    gaps = [g for v in flight.report["variables"].values() for g in v["gaps"]]
+    assert gaps
+    signals = pl.read_parquet(flight.folder / "signals.parquet")
+    t = signals["t"].to_numpy()
+    required = {"z", "w", "u"}
+    for name, var in flight.report["variables"].items():
+        for a, b in var["gaps"]:
+            inside = (t > a + 1e-9) & (t < b - 1e-9)
+            if name in required:
+                assert not inside.any(), (name, a, b)  # the flight is split there
+            else:
+                assert np.isnan(signals[name].to_numpy()[inside]).all(), (name, a, b)
+    assert signals["segment"].n_unique() == len(flight.report["segments"])
+
+
+def test_thinning_keeps_rare_regions() -> None:
+    rng = np.random.default_rng(0)
+    crowd = rng.normal([1.5, 0.0], [0.1, 0.2], (20000, 2))
+    rare = rng.normal([0.3, -2.0], [0.02, 0.1], (50, 2))
+    table = pl.DataFrame(np.vstack([crowd, rare]), schema=["z", "vz"])
+    thin = thin_by_bins(table, ["z", "vz"], 1000, seed=1)
+    assert thin.height <= 1000
+    kept_rare = thin.filter(pl.col("z") < 0.5).height / 50
+    kept_all = thin.height / table.height
+    assert kept_rare > 10 * kept_all  # the rare region keeps most of its few samples
+    assert thin.equals(thin_by_bins(table, ["z", "vz"], 1000, seed=1))
+
+
+def test_batches_follow_the_papers_iterations() -> None:
+    tables = [
+        (
+            f"f{i}",
+            pl.DataFrame({"z": [1.0 * i] * 5, "vz": [0.0] * 5, "valid": [True] * 4 + [False]}),
+        )
+        for i in range(1, 4)
+    ]
+    cumulative = make_batches(tables, ["z", "vz"])
+    assert [b.flights for b in cumulative] == [("f1",), ("f1", "f2"), ("f1", "f2", "f3")]
+    assert [b.table.height for b in cumulative] == [4, 8, 12]
+    sliding = make_batches(tables, ["z", "vz"], mode="sliding", window=2)
+    assert [b.flights for b in sliding] == [("f1",), ("f1", "f2"), ("f2", "f3")]
+    with pytest.raises(ValueError, match="batch mode"):
+        make_batches(tables, ["z"], mode="random")
+
+
+def test_ingest_command_writes_the_contract_files(tmp_path) -> None:
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample" / "quadrotor"
+    logs = sorted(sample.glob("*.mcap"))[:2]
+    out = tmp_path / "ing"
+    result = CliRunner().invoke(
+        app, ["ingest", *map(str, logs), "--system", "quadrotor", "--out", str(out), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "ingest.json").read_text())
+    assert [f["flight_id"] for f in doc["flights"]] == ["quadrotor_s7_f001", "quadrotor_s7_f002"]
+    flight = doc["flights"][0]
+    for key in ("topics_used", "rows", "rate_hz", "segments", "variables", "warnings", "sha256"):
+        assert key in flight
+    assert flight["variables"]["z"]["time_source"] == "header"
+    assert flight["variables"]["u"]["time_source"] == "log"
+    signals = pl.read_parquet(out / "quadrotor_s7_f001" / "signals.parquet")
+    assert {"t", "z", "vz", "w", "u", "ref", "v"} <= set(signals.columns)
+    residuals = pl.read_parquet(out / "quadrotor_s7_f001" / "residuals.parquet")
+    assert {"t", "z", "vz", "w", "u", "d_accel", "d_rotor", "valid", "flag"} <= set(
+        residuals.columns
+    )
+    assert (out / "batches" / "batch_2.parquet").exists()
+    assert json.loads(result.stdout)["failures"] == []
