@@ -10,17 +10,24 @@ message only the requested fields are kept. Several connections on one topic are
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+import struct
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
+from mcap.records import Chunk
+from mcap.stream_reader import get_chunk_data_stream
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
+
+from . import bag1
+from .fastdecode import extract_group
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG1_MAGIC = b"#ROSBAG V2.0\n"
@@ -91,64 +98,104 @@ def _stamp(message: Any) -> int | None:
         return int(_get(st, "secs")) * 1_000_000_000 + int(_get(st, "nsecs"))
 
 
-class _Collector:
-    """Accumulates the requested fields of one topic's messages."""
+@dataclass(frozen=True)
+class _Codec:
+    """How to decode one topic's raw messages: a decoder, and for the bulk path the
+    typestore holding the type and the wire format."""
 
-    def __init__(self, topic: str, msgtype: str, paths: Sequence[str]) -> None:
-        self.topic, self.msgtype, self.paths = topic, msgtype, list(paths)
+    decode: Any
+    store: Any = None
+    ros1: bool = False
+
+
+class _Collector:
+    """Accumulates one topic's raw messages; decodes the requested fields at the end,
+    in bulk where the layout can be proved (:mod:`reachaudit.pipeline.fastdecode`)."""
+
+    def __init__(self, topic: str, msgtype: str, paths: Sequence[str], codec: _Codec) -> None:
+        self.topic, self.msgtype, self.paths, self.codec = topic, msgtype, list(paths), codec
         self.log: list[int] = []
-        self.stamp: list[int | None] = []
-        self.values: dict[str, list[Any]] = {p: [] for p in self.paths}
+        self.raws: list[bytes] = []
         self.connections = 0
 
-    def add(self, path: Path, log_ns: int, message: Any) -> None:
+    def add(self, log_ns: int, raw: bytes) -> None:
         self.log.append(log_ns)
-        self.stamp.append(_stamp(message))
+        self.raws.append(bytes(raw))
+
+    def _decode_one(self, path: Path, raw: bytes, index: int) -> tuple[list[Any], int | None]:
+        try:
+            message = self.codec.decode(raw)
+        except Exception as exc:  # each encoding's decoder raises its own error types
+            reason = f"message {index} cannot be decoded: {type(exc).__name__}: {exc}"
+            raise LogError(path, reason, self.topic) from None
+        values = []
         for p in self.paths:
             try:
-                value = extract(message, p)
-            except (AttributeError, KeyError, TypeError):
-                raise LogError(
-                    path, f"messages of type {self.msgtype} have no field {p!r}", self.topic
-                ) from None
-            self.values[p].append(value)
+                values.append(extract(message, p))
+            except (AttributeError, KeyError, TypeError, IndexError):
+                reason = f"messages of type {self.msgtype} have no field {p!r}"
+                raise LogError(path, reason, self.topic) from None
+        return values, _stamp(message)
 
-    def result(self) -> TopicData:
-        has_header = bool(self.stamp) and all(s is not None for s in self.stamp)
+    def result(self, path: Path) -> TopicData:
+        n = len(self.raws)
+        values: dict[str, list[Any]] = {p: [None] * n for p in self.paths}
+        stamps: list[int | None] = [None] * n
+        groups: dict[int, list[int]] = {}
+        for i, raw in enumerate(self.raws):
+            groups.setdefault(len(raw), []).append(i)
+        for idx in groups.values():
+            got = None
+            if self.codec.store is not None:
+                got = extract_group(
+                    self.codec.store, self.msgtype, [self.raws[i] for i in idx], self.paths,
+                    self.codec.ros1, self.codec.decode, extract,
+                )  # fmt: skip
+            if got is None:
+                for i in idx:
+                    row, stamps[i] = self._decode_one(path, self.raws[i], i)
+                    for p, v in zip(self.paths, row, strict=True):
+                        values[p][i] = v
+                continue
+            for p in self.paths:
+                for i, v in zip(idx, got[p], strict=True):
+                    values[p][i] = v
+            if "header.stamp.sec" in got:
+                for k, i in enumerate(idx):
+                    stamps[i] = int(got["header.stamp.sec"][k]) * 1_000_000_000 + int(
+                        got["header.stamp.nanosec"][k]
+                    )
+        has_header = n > 0 and all(s is not None for s in stamps)
         return TopicData(
             self.topic,
             self.msgtype,
             np.asarray(self.log, dtype=np.int64),
-            np.asarray(self.stamp, dtype=np.int64) if has_header else None,
-            self.values,
+            np.asarray(stamps, dtype=np.int64) if has_header else None,
+            values,
             self.connections,
         )
 
 
-def _mcap_decoder(path: Path, schema: Any, channel: Any) -> Any:
-    """A function raw bytes -> decoded message for one MCAP channel."""
+def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
+    """How to decode one MCAP channel's messages."""
     enc = channel.message_encoding
     if enc == "json":
-        return lambda data: json.loads(data)
+        return _Codec(json.loads)
     if schema is None or not schema.data:
         raise LogError(path, f"message encoding {enc!r} without a schema", channel.topic)
     text = schema.data.decode()
+    store = get_typestore(Stores.EMPTY)
+    name = _msgtype_name(schema.name)
     try:
         if schema.encoding == "ros2msg" and enc == "cdr":
-            store = get_typestore(Stores.EMPTY)
-            store.register(get_types_from_msg(text, schema.name))
-            name = schema.name
-            return lambda data: store.deserialize_cdr(data, name)
-        if schema.encoding == "ros2idl" and enc == "cdr":
-            store = get_typestore(Stores.EMPTY)
-            store.register(get_types_from_idl(text))
-            name = schema.name
-            return lambda data: store.deserialize_cdr(data, name)
-        if schema.encoding == "ros1msg" and enc == "ros1":
-            store = get_typestore(Stores.EMPTY)
-            name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
             store.register(get_types_from_msg(text, name))
-            return lambda data: store.deserialize_ros1(data, name)
+            return _Codec(lambda data: store.deserialize_cdr(data, name), store)
+        if schema.encoding == "ros2idl" and enc == "cdr":
+            store.register(get_types_from_idl(text))
+            return _Codec(lambda data: store.deserialize_cdr(data, name), store)
+        if schema.encoding == "ros1msg" and enc == "ros1":
+            store.register(get_types_from_msg(text, name))
+            return _Codec(lambda data: store.deserialize_ros1(data, name), store, ros1=True)
     except TypesysError as exc:
         raise LogError(
             path, f"cannot parse the schema {schema.name!r}: {exc}", channel.topic
@@ -158,6 +205,48 @@ def _mcap_decoder(path: Path, schema: Any, channel: Any) -> Any:
         f"unsupported encoding: schema {schema.encoding!r}, messages {enc!r}",
         channel.topic,
     )
+
+
+def _msgtype_name(name: str) -> str:
+    """``geometry_msgs/PoseStamped`` -> ``geometry_msgs/msg/PoseStamped``."""
+    return name if "/msg/" in name or "/" not in name else name.replace("/", "/msg/", 1)
+
+
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_HEADER = 22  # channel id u16, sequence u32, log time u64, publish time u64
+
+
+def _chunk_messages(
+    stream: Any, summary: Any, wanted: set[int]
+) -> Iterator[tuple[Any, Any, tuple[int, bytes]]]:
+    """Messages of the wanted channels, chunk by chunk in file order.
+
+    The mcap library reads each chunk (and checks its CRC); walking the records inside
+    is done here in one tight loop, without building a record object per message.
+    """
+    unpack = struct.unpack_from
+    for index in summary.chunk_indexes:
+        if not wanted & set(index.message_index_offsets):
+            continue
+        stream.seek(index.chunk_start_offset + 9)  # past the opcode and record length
+        chunk = Chunk.read(ReadDataStream(stream))
+        data_stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+        data = data_stream.read(length)
+        pos = 0
+        while pos < length:
+            opcode, size = unpack("<BQ", data, pos)
+            pos += 9
+            if opcode == _MESSAGE_OPCODE:
+                (cid,) = unpack("<H", data, pos)
+                if cid in wanted:
+                    (log_time,) = unpack("<Q", data, pos + 6)
+                    channel = summary.channels[cid]
+                    yield (
+                        summary.schemas.get(channel.schema_id),
+                        channel,
+                        (log_time, data[pos + _MESSAGE_HEADER : pos + size]),
+                    )
+            pos += size
 
 
 def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents:
@@ -173,7 +262,11 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
             metadata = {}
             for m in reader.iter_metadata():
                 metadata |= dict(m.metadata)
-            records = reader.iter_messages(topics=list(requests), log_time_order=True)
+            if summary.chunk_indexes:
+                wanted = {cid for cid, ch in channels.items() if ch.topic in requests}
+                records = _chunk_messages(stream, summary, wanted)
+            else:
+                records = reader.iter_messages(topics=list(requests), log_time_order=False)
         except (McapError, ValueError, EOFError, OSError) as exc:
             # No usable summary (a truncated file): read front to back what is intact.
             stream.seek(0)
@@ -187,7 +280,7 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 topics=list(requests), log_time_order=False
             )
         collectors: dict[str, _Collector] = {}
-        decoders: dict[int, Any] = {}
+        codecs: dict[int, _Codec] = {}
         partial = False
         seen_channels: dict[str, set[int]] = {}
         try:
@@ -195,14 +288,13 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 channels.setdefault(channel.id, channel)
                 if schema is not None:
                     schemas.setdefault(schema.id, schema)
-                if channel.id not in decoders:
-                    decoders[channel.id] = _mcap_decoder(path, schema, channel)
-                    name = schema.name if schema is not None else "json"
-                    name = name if "/msg/" in name else name.replace("/", "/msg/", 1)
+                if channel.id not in codecs:
+                    codecs[channel.id] = _mcap_codec(path, schema, channel)
+                    name = _msgtype_name(schema.name) if schema is not None else "json"
                     col = collectors.get(channel.topic)
                     if col is None:
                         col = collectors[channel.topic] = _Collector(
-                            channel.topic, name, requests[channel.topic]
+                            channel.topic, name, requests[channel.topic], codecs[channel.id]
                         )
                     elif col.msgtype != name:
                         raise LogError(
@@ -211,13 +303,10 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                             channel.topic,
                         )
                 seen_channels.setdefault(channel.topic, set()).add(channel.id)
-                try:
-                    decoded = decoders[channel.id](message.data)
-                except Exception as exc:  # a decoder's own error types vary by encoding
-                    raise LogError(
-                        path, f"message cannot be decoded: {exc}", channel.topic, stream.tell()
-                    ) from None
-                collectors[channel.topic].add(path, message.log_time, decoded)
+                log_time, data = (
+                    message if isinstance(message, tuple) else (message.log_time, message.data)
+                )
+                collectors[channel.topic].add(log_time, data)
         except LogError:
             raise
         except Exception as exc:  # mcap, zstd and lz4 each raise their own error types
@@ -236,8 +325,41 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
         available[ch.topic] = sch.name if sch is not None else ch.message_encoding
     for topic, col in collectors.items():
         col.connections = len(seen_channels.get(topic, ()))
-    topics = {t: c.result() for t, c in collectors.items()}
+    topics = {t: c.result(path) for t, c in collectors.items()}
     return LogContents(path, "mcap", topics, available, metadata, warnings, partial)
+
+
+def _read_bag1_fast(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents:
+    """A ROS 1 bag through :mod:`reachaudit.pipeline.bag1`; raises BagLayoutError."""
+    index = bag1.read_index(path)
+    available = {c.topic: c.msgtype for c in index.connections.values()}
+    collectors: dict[str, _Collector] = {}
+    for conn in index.connections.values():
+        if conn.topic not in requests:
+            continue
+        col = collectors.get(conn.topic)
+        if col is None:
+            store = get_typestore(Stores.EMPTY)
+            try:
+                store.register(get_types_from_msg(conn.msgdef, conn.msgtype))
+            except TypesysError as exc:
+                raise bag1.BagLayoutError(str(exc)) from None
+
+            def decode(raw: bytes, store: Any = store, msgtype: str = conn.msgtype) -> Any:
+                return store.deserialize_ros1(raw, msgtype)
+
+            col = collectors[conn.topic] = _Collector(
+                conn.topic, conn.msgtype, requests[conn.topic], _Codec(decode, store, ros1=True)
+            )
+        elif col.msgtype != conn.msgtype:
+            raise LogError(
+                path, f"connections of types {col.msgtype} and {conn.msgtype}", conn.topic
+            )
+        col.connections += 1
+    for topic, t, raw in bag1.messages(path, set(collectors), index):
+        collectors[topic].add(t, raw)
+    topics = {t: c.result(path) for t, c in collectors.items()}
+    return LogContents(path, "ROS 1 bag", topics, available)
 
 
 def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -> LogContents:
@@ -251,32 +373,34 @@ def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -
     try:
         available = {c.topic: c.msgtype for c in reader.connections}
         wanted = [c for c in reader.connections if c.topic in requests]
+        store = reader.typestore
         collectors: dict[str, _Collector] = {}
         for conn in wanted:
             col = collectors.get(conn.topic)
             if col is None:
-                collectors[conn.topic] = _Collector(conn.topic, conn.msgtype, requests[conn.topic])
+                msgtype = conn.msgtype
+
+                def decode(raw: bytes, msgtype: str = msgtype) -> Any:
+                    return reader.deserialize(raw, msgtype)
+
+                codec = _Codec(decode, store, ros1=not reader.is2)
+                col = collectors[conn.topic] = _Collector(
+                    conn.topic, conn.msgtype, requests[conn.topic], codec
+                )
             elif col.msgtype != conn.msgtype:
                 raise LogError(
                     path, f"connections of types {col.msgtype} and {conn.msgtype}", conn.topic
                 )
-            collectors[conn.topic].connections += 1
+            col.connections += 1
         try:
             # rosbags reads every connection when given none: ask only when some match.
             for conn, t, raw in reader.messages(connections=wanted) if wanted else ():
-                try:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                except Exception as exc:  # rosbags raises several types for bad bytes
-                    reason = f"message at t={t} ns cannot be decoded: {exc}"
-                    raise LogError(path, reason, conn.topic) from None
-                collectors[conn.topic].add(path, t, msg)
-        except LogError:
-            raise
+                collectors[conn.topic].add(t, raw)
         except Exception as exc:  # rosbags' reader errors for a damaged file
             raise LogError(path, f"damaged {kind}: {type(exc).__name__}: {exc}") from None
+        topics = {t: c.result(path) for t, c in collectors.items()}
     finally:
         reader.close()
-    topics = {t: c.result() for t, c in collectors.items()}
     return LogContents(path, kind, topics, available)
 
 
@@ -309,4 +433,9 @@ def read_log(path: Path | str, requests: Mapping[str, Sequence[str]]) -> LogCont
     kind = container_of(path)
     if kind == "mcap":
         return _read_mcap(path, requests)
+    if kind == "ROS 1 bag":
+        try:
+            return _read_bag1_fast(path, requests)
+        except bag1.BagLayoutError:
+            pass  # rosbags reads it, or says precisely what is wrong with it
     return _read_rosbag(path, requests, kind)

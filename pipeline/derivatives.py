@@ -17,6 +17,8 @@ the ``nu``-th derivative:
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.ndimage import correlate1d
 from scipy.signal import savgol_filter
@@ -34,6 +36,7 @@ def noise_std(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d3 - np.median(d3))) / np.sqrt(20.0))
 
 
+@lru_cache(maxsize=512)
 def kernel(sigma: float, deriv: int) -> np.ndarray:
     """Correlation weights of the Gaussian filter of ``sigma`` samples, order 0, 1 or 2.
 
@@ -43,7 +46,7 @@ def kernel(sigma: float, deriv: int) -> np.ndarray:
     which divided by dt^2 swamps the answer.)
     """
     r = reach(sigma)
-    m = np.arange(-r, r + 1, dtype=np.float64)
+    m = np.arange(-r, r + 1, dtype=np.float64)  # (cached: treat the result as read-only)
     g = np.exp(-0.5 * (m / sigma) ** 2)
     if deriv == 0:
         return g / g.sum()
@@ -77,16 +80,18 @@ def noise_gain(sigma: float, dt: float, deriv: int) -> float:
 def choose_sigma(x: np.ndarray, dt: float, deriv: int, max_s: float = 0.3) -> float:
     """The Gaussian width [samples] minimising the estimated MSE of the ``deriv``-th derivative."""
     n = len(x)
-    candidates = np.geomspace(MIN_SIGMA, max(MIN_SIGMA, min(max_s / dt, n / 10)), 40)
+    candidates = np.geomspace(MIN_SIGMA, max(MIN_SIGMA, min(max_s / dt, n / 10)), 24).round(3)
     sigma_noise = noise_std(x)
     pilot = round(PILOT_SECONDS / dt) | 1
     order = deriv + 3
     if pilot >= n or pilot <= order + 1:
         return float(candidates[0])
-    m = savgol_filter(np.asarray(x, dtype=np.float64), pilot, order, deriv=deriv + 2, delta=dt)
+    m = savgol_filter(
+        np.asarray(x, dtype=np.float64), pilot, order, deriv=deriv + 2, delta=dt, mode="nearest"
+    )[pilot // 2 : -(pilot // 2) or None]
     moment = float(np.sqrt(np.mean(m**2)))
     mse = [
-        (sigma_noise * noise_gain(s, dt, deriv)) ** 2 + (0.5 * (s * dt) ** 2 * moment) ** 2
+        (sigma_noise * noise_gain(float(s), dt, deriv)) ** 2 + (0.5 * (s * dt) ** 2 * moment) ** 2
         for s in candidates
     ]
     return float(candidates[int(np.argmin(mse))])

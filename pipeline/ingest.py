@@ -35,6 +35,7 @@ class IngestedFlight:
     folder: Path
     start_ns: int
     report: dict[str, Any]
+    residuals: pl.DataFrame | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -152,15 +153,10 @@ def ingest_logs(
             **tables.report,
             "residuals": tables.residuals is not None,
         }
-        result.flights.append(
-            IngestedFlight(fid, path, folder, int(tables.report["start_ns"]), report)
-        )
+        start = int(tables.report["start_ns"])
+        result.flights.append(IngestedFlight(fid, path, folder, start, report, tables.residuals))
     result.flights.sort(key=lambda f: (f.start_ns, f.flight_id))
-    with_residuals = [
-        (f.flight_id, pl.read_parquet(f.folder / "residuals.parquet"))
-        for f in result.flights
-        if f.report["residuals"]
-    ]
+    with_residuals = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
     batches = make_batches(
         with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed
     )

@@ -165,28 +165,39 @@ class Series:
 
 
 def _reduce(var: Variable, raw: list[Any], names: list[Any] | None, where: str) -> np.ndarray:
-    out = np.full(len(raw), np.nan)
+    """One number per message from the field's value (a number or an array)."""
     if var.reduce is None:
         try:
             return np.asarray(raw, dtype=np.float64)
         except (TypeError, ValueError):
             raise LogError(where, f"field {var.field!r} is not a number; use reduce") from None
+    lo, hi = var.index if var.index is not None else (None, None)
+    lengths = {len(v) for v in raw}
+    if len(lengths) == 1 and (names is None or all(n == names[0] for n in names)):
+        # every message alike (the usual case): one vectorised step
+        arr = np.asarray(raw, dtype=np.float64).reshape(len(raw), -1)
+        if var.reduce == "select":
+            assert names is not None and var.select is not None
+            labels = list(names[0]) if names else []
+            if var.select[1] not in labels or labels.index(var.select[1]) >= arr.shape[1]:
+                return np.full(len(raw), np.nan)
+            return arr[:, labels.index(var.select[1])]
+        part = arr[:, lo:hi]
+        if part.shape[1] == 0:
+            return np.full(len(raw), np.nan)
+        return part.mean(axis=1) if var.reduce == "mean" else part[:, 0]
+    out = np.full(len(raw), np.nan)
     for i, value in enumerate(raw):
         arr = np.asarray(value, dtype=np.float64).ravel()
         if var.reduce == "select":
             assert names is not None and var.select is not None
             labels = list(names[i])
-            if var.select[1] in labels:
-                k = labels.index(var.select[1])
-                if k < len(arr):
-                    out[i] = arr[k]
+            if var.select[1] in labels and labels.index(var.select[1]) < len(arr):
+                out[i] = arr[labels.index(var.select[1])]
             continue
-        lo, hi = var.index if var.index is not None else (None, None)
         part = arr[lo:hi]
-        if var.reduce == "mean" and len(part):
-            out[i] = part.mean()
-        elif var.reduce == "index" and len(part):
-            out[i] = part[0]
+        if len(part):
+            out[i] = part.mean() if var.reduce == "mean" else part[0]
     return out
 
 
