@@ -198,3 +198,52 @@ def test_ingest_command_writes_the_contract_files(tmp_path) -> None:
     )
     assert (out / "batches" / "batch_2.parquet").exists()
     assert json.loads(result.stdout)["failures"] == []
+
+
+def test_every_container_gives_the_same_residuals(tmp_path) -> None:
+    """The same flight written in all six formats ingests to identical tables."""
+    from reachaudit.pipeline.logwriters import FORMATS, log_path, write_log
+    from reachaudit.replay.campaign import EPOCH_NS
+    from reachaudit.replay.sensors import quadrotor_default
+    from reachaudit.replay.simulator import simulate_flight
+
+    system = load_system("quadrotor")
+    truth = simulate_flight(system, {"ground_effect": 0.4}, duration=10.0, seed=2)
+    messages = quadrotor_default(system, truth, np.random.default_rng(2), EPOCH_NS)
+    tables = {}
+    for fmt in FORMATS:
+        path = write_log(messages, log_path(tmp_path / fmt, "flight", fmt), fmt)
+        result = ingest_logs([path], system, load_profile("quadrotor"), tmp_path / f"ing-{fmt}")
+        assert not result.failures, (fmt, result.failures)
+        tables[fmt] = pl.read_parquet(result.flights[0].folder / "residuals.parquet")
+    reference = tables.pop("mcap")
+    for fmt, table in tables.items():
+        assert table.equals(reference), fmt
+
+
+def test_several_connections_on_one_topic_are_merged(tmp_path) -> None:
+    from mcap.writer import Writer
+
+    from reachaudit.pipeline.messages import Message as Msg
+    from reachaudit.pipeline.messages import msgdef, serialize
+
+    path = tmp_path / "two_channels.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start(profile="ros2")
+        sid = writer.register_schema(
+            "std_msgs/msg/Float64", "ros2msg", msgdef("std_msgs/msg/Float64", 2).encode()
+        )
+        a = writer.register_channel("/quad/cmd", "cdr", sid, {"callerid": "/a"})
+        b = writer.register_channel("/quad/cmd", "cdr", sid, {"callerid": "/b"})
+        for i in range(100):
+            m = Msg("/quad/cmd", "std_msgs/msg/Float64", 10**18 + i * 10**7, None, {"data": i})
+            writer.add_message(
+                a if i % 2 else b, log_time=m.log_ns, data=serialize(m, 2), publish_time=m.log_ns
+            )
+        writer.finish()
+    from reachaudit.pipeline.containers import read_log
+
+    contents = read_log(path, {"/quad/cmd": ["data"]})
+    cmd = contents.topics["/quad/cmd"]
+    assert cmd.connections == 2 and sorted(cmd.fields["data"]) == list(range(100))
