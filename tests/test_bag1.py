@@ -42,6 +42,7 @@ def test_every_chunk_compression(tmp_path, compression: str) -> None:
     assert got == [m for m in expected if m[0] == "/a"] and len(got) == 2000
 
 
+@pytest.mark.skipif(not REAL.is_dir(), reason=f"no real logs at {REAL}")
 def test_connection_records_carry_types_and_definitions() -> None:
     index = bag1.read_index(REAL / "jsk_quadcopter_2014-10-10-bad1.bag")
     pose = next(c for c in index.connections.values() if c.topic == "/ground_truth/pose")
