@@ -1,0 +1,84 @@
+"""Uniform grids of 2 to 5 dimensions, with periodic dimensions (CLI.md convention).
+
+Node ``i`` of a dimension is ``lo + i (hi - lo) / (n - 1)``, or ``lo + i (hi - lo) / n``
+for a periodic one (whose last node is one step before ``hi`` = ``lo`` again).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..systems import System
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A uniform grid: ``lo``, ``hi`` (n,), ``shape``, ``periodic`` (n,) bools, names."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    shape: tuple[int, ...]
+    periodic: np.ndarray
+    names: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if not (len(self.lo) == len(self.hi) == len(self.shape) == len(self.periodic)):
+            raise ValueError("grid: lo, hi, shape and periodic need one entry per dimension")
+        if min(self.shape) < 5:
+            raise ValueError(f"grid: at least 5 nodes per dimension, not {self.shape}")
+        if np.any(self.hi <= self.lo):
+            raise ValueError("grid: every dimension needs lo < hi")
+
+    @classmethod
+    def for_system(cls, system: System, shape: tuple[int, ...] | None = None) -> Grid:
+        """The system file's default grid, optionally at another resolution."""
+        shape = tuple(shape) if shape is not None else system.grid_shape
+        if len(shape) != system.nx:
+            raise ValueError(f"grid: {system.name} has {system.nx} states, not {len(shape)}")
+        return cls(
+            system.grid_min.copy(), system.grid_max.copy(), shape, system.periodic.copy(),
+            system.state_names,
+        )  # fmt: skip
+
+    @property
+    def ndim(self) -> int:
+        """Number of dimensions."""
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        """Number of nodes."""
+        return int(np.prod(self.shape))
+
+    @property
+    def dx(self) -> np.ndarray:
+        """Spacing per dimension (n,)."""
+        n = np.asarray(self.shape, dtype=np.float64)
+        return (self.hi - self.lo) / np.where(self.periodic, n, n - 1)
+
+    def axis(self, i: int) -> np.ndarray:
+        """The node coordinates of dimension ``i``."""
+        return self.lo[i] + np.arange(self.shape[i]) * self.dx[i]
+
+    def points(self) -> np.ndarray:
+        """All nodes, shape (size, ndim), in C order."""
+        mesh = np.meshgrid(*(self.axis(i) for i in range(self.ndim)), indexing="ij")
+        return np.stack([m.ravel() for m in mesh], axis=1)
+
+    def interior(self, margin: int) -> np.ndarray:
+        """Mask (shape) of nodes at least ``margin`` cells from a non-periodic face.
+
+        The margin shrinks on coarse axes (at most an eighth of the nodes per face), so
+        that the mask never hides the middle three quarters of a dimension.
+        """
+        mask = np.ones(self.shape, dtype=bool)
+        for i, n in enumerate(self.shape):
+            cut = min(margin, n // 8)
+            if self.periodic[i] or cut <= 0:
+                continue
+            index = [slice(None)] * self.ndim
+            index[i] = np.r_[0:cut, n - cut : n]
+            mask[tuple(index)] = False
+        return mask

@@ -1,0 +1,157 @@
+"""Safe sets: V, its gradient and the safe control on the grid; the safe-set file (CLI.md).
+
+The file is an ``.npz`` without pickles: ``V`` (grid shape), ``grid_min``, ``grid_max``,
+``periodic``, ``dim_names``, ``converged``, ``iterations``, ``meta`` (JSON), and
+``dV`` (n, *grid) and ``u_star`` (m, *grid). It is written to a temporary name and
+renamed when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..systems import System
+from .grid import Grid
+from .hamiltonian import optimal_control
+from .interpolate import interpolate, interpolate_many
+from .solver import Solution
+from .stencils import gradients
+
+
+@dataclass
+class SafeSet:
+    """A discriminating kernel ``{V >= 0}`` with gradient ``dV`` and safe control ``u_star``."""
+
+    grid: Grid
+    V: np.ndarray
+    dV: np.ndarray
+    u_star: np.ndarray
+    converged: bool
+    iterations: int
+    meta: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        fields = np.concatenate(
+            [self.V.reshape(1, -1), self.dV.reshape(self.grid.ndim, -1),
+             self.u_star.reshape(self.u_star.shape[0], -1)]
+        )  # fmt: skip
+        self._fields = np.ascontiguousarray(fields, dtype=np.float64)
+        self._args = (
+            np.asarray(self.grid.lo, dtype=np.float64),
+            np.asarray(self.grid.dx, dtype=np.float64),
+            np.asarray(self.grid.shape, dtype=np.int64),
+            np.asarray(self.grid.periodic, dtype=np.bool_),
+        )
+
+    @classmethod
+    def from_solution(
+        cls, system: System, solution: Solution, scheme: str | None = None
+    ) -> SafeSet:
+        """Gradient (mean of the upwind derivatives) and maximising control of a solution."""
+        grid = solution.grid
+        V = solution.V.astype(np.float64)
+        left, right = gradients(V, grid.dx, grid.periodic, scheme or solution.settings.scheme)
+        dV = np.stack([0.5 * (a + b) for a, b in zip(left, right, strict=True)])
+        _, g, _ = system.dynamics_batch(grid.points())
+        um = 0.5 * (system.u_min + system.u_max)
+        uh = 0.5 * (system.u_max - system.u_min)
+        u = optimal_control(dV.reshape(grid.ndim, -1), g, um, uh)
+        meta = {
+            "system": system.name,
+            "variant": system.variant,
+            "system_digest": system.digest,
+            "disturbance": solution.disturbance,
+            "scheme": solution.settings.scheme,
+            "integrator": solution.settings.integrator,
+            "cfl": solution.settings.cfl,
+            "tolerance": solution.settings.tol,
+            "window": solution.settings.window,
+            "band": solution.settings.band,
+            "dtype": solution.settings.dtype,
+            "dt": solution.dt,
+            "tau": solution.tau,
+            "residual": solution.residual,
+            "seconds": round(solution.seconds, 3),
+            "control_names": list(system.control_names),
+            "reachaudit": __version__,
+        }
+        return cls(
+            grid, V, dV, u.T.reshape((system.nu, *grid.shape)), solution.converged,
+            solution.iterations, meta,
+        )  # fmt: skip
+
+    @property
+    def volume_fraction(self) -> float:
+        """Fraction of grid nodes inside the kernel."""
+        return float(np.mean(self.V >= 0))
+
+    def at(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """``V``, ``dV/dx`` (n,) and ``u*`` (m,) at a state ``x`` (n,), interpolated."""
+        out = interpolate(self._fields, *self._args, np.asarray(x, dtype=np.float64))
+        n = self.grid.ndim
+        return float(out[0]), out[1 : 1 + n], out[1 + n :]
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """``V`` at states ``X`` (M, n)."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        return interpolate_many(self._fields[:1], *self._args, X)[:, 0]
+
+    def slice2d(
+        self, dims: tuple[int, int], fixed: dict[int, float], resolution: int = 200
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A 2-D section of V: axes (resolution,) of ``dims`` and V (resolution, resolution),
+        the other states held at ``fixed`` (default: mid-grid)."""
+        a, b = dims
+        xa = np.linspace(self.grid.lo[a], self.grid.hi[a], resolution)
+        xb = np.linspace(self.grid.lo[b], self.grid.hi[b], resolution)
+        base = 0.5 * (self.grid.lo + self.grid.hi)
+        for i, v in fixed.items():
+            base[i] = v
+        A, B = np.meshgrid(xa, xb, indexing="ij")
+        X = np.tile(base, (A.size, 1))
+        X[:, a], X[:, b] = A.ravel(), B.ravel()
+        return xa, xb, self.values(X).reshape(A.shape)
+
+    def save(self, path: Path) -> Path:
+        """Write the safe-set file atomically."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+        np.savez_compressed(
+            tmp,
+            V=self.V,
+            grid_min=self.grid.lo,
+            grid_max=self.grid.hi,
+            shape=np.asarray(self.grid.shape),
+            periodic=self.grid.periodic,
+            dim_names=np.asarray(self.grid.names),
+            converged=np.asarray(self.converged),
+            iterations=np.asarray(self.iterations),
+            meta=np.asarray(json.dumps(self.meta)),
+            dV=self.dV,
+            u_star=self.u_star,
+        )
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: Path) -> SafeSet:
+        """Read a safe-set file (without ``u_star``/``dV`` they are zeros)."""
+        with np.load(path, allow_pickle=False) as f:
+            V = f["V"]
+            grid = Grid(
+                f["grid_min"], f["grid_max"], V.shape, f["periodic"].astype(bool),
+                tuple(str(s) for s in f["dim_names"]),
+            )  # fmt: skip
+            dV = f["dV"] if "dV" in f else np.zeros((grid.ndim, *V.shape))
+            u = f["u_star"] if "u_star" in f else np.zeros((1, *V.shape))
+            return cls(
+                grid, V, dV, u, bool(f["converged"]), int(f["iterations"]),
+                json.loads(str(f["meta"])),
+            )  # fmt: skip

@@ -1,0 +1,212 @@
+"""The discriminating kernel: the converged solution of the HJI variational inequality.
+
+    dV/dtau = min(0, max_u min_{d in D(x)} dV/dx . f(x, u, d)),   V(x, 0) = l(x)
+
+(paper eq. 2 in reversed time tau = T - t), on a uniform grid, with Lax-Friedrichs
+dissipation from the tight per-node bounds, upwind ENO2 or WENO5 derivatives and TVD
+Runge-Kutta steps at a fixed CFL number. The kernel is ``{V >= 0}``; the iteration
+stops when ``max |V(tau) - V(tau - window)|`` over the nodes away from the outer faces
+(and, optionally, near the zero level) falls below ``tol``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..systems import System
+from .grid import Grid
+from .hamiltonian import dissipation, lax_friedrichs
+from .stencils import SCHEMES, gradients
+
+INTEGRATORS = ("rk1", "rk2", "rk3")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """How the kernel is computed.
+
+    ``scheme``: eno2 or weno5; ``integrator``: rk1, rk2 or rk3 (TVD); ``cfl``: fraction of
+    the stable step; ``tol`` [units of V] and ``window`` [s of tau]: the convergence test;
+    ``margin``: outer cells per face left out of it; ``band``: if set, only nodes with
+    ``|V| <= band`` count; ``t_max`` [s]: give up (not converged) after this much tau;
+    ``dtype``: float64 or float32.
+    """
+
+    scheme: str = "weno5"
+    integrator: str = "rk3"
+    cfl: float = 0.75
+    tol: float = 1e-4
+    window: float = 0.1
+    margin: int = 4
+    band: float | None = 0.1
+    t_max: float = 30.0
+    dtype: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme {self.scheme!r}: use one of {', '.join(SCHEMES)}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator {self.integrator!r}: use one of {INTEGRATORS}")
+        if not 0 < self.cfl <= 1:
+            raise ValueError("cfl must be in (0, 1]")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError("dtype must be float64 or float32")
+
+    @classmethod
+    def with_accuracy(cls, accuracy: str, **changes: object) -> SolverSettings:
+        """``fast`` (ENO2, RK2) or ``accurate`` (WENO5, RK3), with further changes."""
+        presets = {
+            "fast": cls(scheme="eno2", integrator="rk2"),
+            "accurate": cls(scheme="weno5", integrator="rk3"),
+        }
+        if accuracy not in presets:
+            raise ValueError(f"accuracy {accuracy!r}: use fast or accurate")
+        return replace(presets[accuracy], **changes)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class DisturbanceBox:
+    """``D(x)`` per channel: ``lo``, ``hi`` of shape (N, k) on the grid's nodes, or (1, k)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    source: str
+
+    @classmethod
+    def prior(cls, system: System, scale: float = 1.0) -> DisturbanceBox:
+        """The system's constant prior D0, its width scaled about its centre."""
+        mid = 0.5 * (system.d_prior_lo + system.d_prior_hi)
+        half = 0.5 * (system.d_prior_hi - system.d_prior_lo) * scale
+        return cls((mid - half)[None, :], (mid + half)[None, :], f"prior x {scale:g}")
+
+
+@dataclass
+class Solution:
+    """A computed kernel: ``V`` on the grid and how the iteration went."""
+
+    grid: Grid
+    V: np.ndarray
+    converged: bool
+    iterations: int
+    tau: float
+    residual: float
+    seconds: float
+    settings: SolverSettings
+    disturbance: str
+    dt: float
+
+    @property
+    def volume_fraction(self) -> float:
+        """The fraction of grid nodes in the kernel ``{V >= 0}``."""
+        return float(np.mean(self.V >= 0))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What one time step needs, laid out flat: dynamics, boxes and LF bounds per node."""
+
+    grid: Grid
+    h: np.ndarray
+    g: np.ndarray
+    gd: np.ndarray
+    um: np.ndarray
+    uh: np.ndarray
+    dm: np.ndarray
+    dh: np.ndarray
+    alpha: np.ndarray
+    l: np.ndarray
+
+    @classmethod
+    def build(
+        cls, system: System, grid: Grid, disturbance: DisturbanceBox, dtype: str = "float64"
+    ) -> Problem:
+        """Evaluate the system's dynamics and constraint at every node of the grid."""
+        if disturbance.lo.shape[0] not in (1, grid.size) or disturbance.lo.shape[1] != system.nd:
+            raise ValueError(f"disturbance box of shape {disturbance.lo.shape}: need (1 or N, k)")
+        if np.any(disturbance.hi < disturbance.lo):
+            raise ValueError("disturbance box with hi < lo")
+        X = grid.points()
+        h, g, gd = system.dynamics_batch(X)
+        um = 0.5 * (system.u_min + system.u_max)
+        uh = 0.5 * (system.u_max - system.u_min)
+        dm = 0.5 * (disturbance.lo + disturbance.hi)
+        dh = 0.5 * (disturbance.hi - disturbance.lo)
+        alpha = dissipation(h, g, gd, um, uh, dm, dh)
+        t = np.dtype(dtype)
+        cast = [a.astype(t) for a in (h, g, gd, um, uh, dm, dh, alpha)]
+        return cls(grid, *cast, system.l_batch(X).reshape(grid.shape).astype(t))
+
+    def stable_dt(self, cfl: float) -> float:
+        """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""
+        rate = float(np.max(self.alpha.astype(np.float64) @ (1.0 / self.grid.dx)))
+        return cfl / rate if rate > 0 else np.inf
+
+    def rate(self, V: np.ndarray, scheme: str) -> np.ndarray:
+        """``dV/dtau`` on the grid."""
+        left, right = gradients(V, self.grid.dx, self.grid.periodic, scheme)
+        N = self.grid.size
+        Dm = np.stack([d.reshape(N) for d in left])
+        Dp = np.stack([d.reshape(N) for d in right])
+        out = lax_friedrichs(
+            Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh, self.alpha
+        )
+        return out.reshape(self.grid.shape)
+
+
+def _step(problem: Problem, V: np.ndarray, dt: float, settings: SolverSettings) -> np.ndarray:
+    rate = problem.rate
+    s = settings.scheme
+    V1 = V + dt * rate(V, s)
+    if settings.integrator == "rk1":
+        return V1
+    if settings.integrator == "rk2":
+        return 0.5 * V + 0.5 * (V1 + dt * rate(V1, s))
+    V2 = 0.75 * V + 0.25 * (V1 + dt * rate(V1, s))
+    return V / 3.0 + 2.0 / 3.0 * (V2 + dt * rate(V2, s))
+
+
+def solve(
+    system: System,
+    grid: Grid,
+    disturbance: DisturbanceBox | None = None,
+    settings: SolverSettings | None = None,
+    progress: Callable[[float, float, int], None] | None = None,
+) -> Solution:
+    """Compute the discriminating kernel of ``system``'s K under ``disturbance``.
+
+    ``progress(tau, residual, iterations)`` is called after every convergence check.
+    """
+    settings = settings or SolverSettings()
+    disturbance = disturbance or DisturbanceBox.prior(system)
+    start = time.perf_counter()
+    problem = Problem.build(system, grid, disturbance, settings.dtype)
+    dt = problem.stable_dt(settings.cfl)
+    per_window = max(1, int(np.ceil(settings.window / dt)))
+    dt = settings.window / per_window
+    interior = grid.interior(settings.margin)
+    V = problem.l.copy()
+    tau, iterations, residual, converged = 0.0, 0, np.inf, False
+    while tau < settings.t_max - 1e-12:
+        before = V
+        for _ in range(per_window):
+            V = _step(problem, V, dt, settings)
+        iterations += per_window
+        tau += settings.window
+        mask = interior
+        if settings.band is not None:
+            mask = interior & ((np.abs(V) <= settings.band) | (np.abs(before) <= settings.band))
+        change = np.abs(V - before)[mask]
+        residual = float(change.max()) if change.size else 0.0
+        if progress is not None:
+            progress(tau, residual, iterations)
+        if residual < settings.tol:
+            converged = True
+            break
+    return Solution(
+        grid, V, converged, iterations, tau, residual, time.perf_counter() - start,
+        settings, disturbance.source, dt,
+    )  # fmt: skip

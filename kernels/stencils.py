@@ -1,0 +1,112 @@
+"""Upwind one-sided derivatives along one axis: ENO2 and WENO5 (Osher & Fedkiw ch. 3).
+
+An axis of a C-ordered N-D array is viewed as (outer, n, inner); the kernels return the
+left (``D-``) and right (``D+``) derivatives at every node. Beyond the ends a periodic
+axis wraps and any other axis is extrapolated linearly, so the stencil sees a smooth
+continuation rather than a wall.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@njit(inline="always", **JIT)
+def _at(V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool) -> float:
+    """V[a, j, b] with j possibly outside [0, n): wrapped or extrapolated linearly."""
+    if 0 <= j < n:
+        return V[a, j, b]
+    if periodic:
+        return V[a, j % n, b]
+    if j < 0:
+        return V[a, 0, b] + j * (V[a, 1, b] - V[a, 0, b])
+    return V[a, n - 1, b] + (j - n + 1) * (V[a, n - 1, b] - V[a, n - 2, b])
+
+
+@njit(parallel=True, **JIT)
+def eno2(V: np.ndarray, dx: float, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Second-order ENO left and right derivatives of V (outer, n, inner)."""
+    A, n, B = V.shape
+    Dm = np.empty_like(V)
+    Dp = np.empty_like(V)
+    inv = 1.0 / dx
+    for j in prange(n):
+        for a in range(A):
+            for b in range(B):
+                vm2 = _at(V, a, j - 2, b, n, periodic)
+                vm1 = _at(V, a, j - 1, b, n, periodic)
+                v0 = V[a, j, b]
+                vp1 = _at(V, a, j + 1, b, n, periodic)
+                vp2 = _at(V, a, j + 2, b, n, periodic)
+                d2m = vm2 - 2.0 * vm1 + v0  # second differences (times dx^2)
+                d20 = vm1 - 2.0 * v0 + vp1
+                d2p = v0 - 2.0 * vp1 + vp2
+                cm = d2m if abs(d2m) <= abs(d20) else d20
+                cp = d20 if abs(d20) <= abs(d2p) else d2p
+                Dm[a, j, b] = (v0 - vm1 + 0.5 * cm) * inv
+                Dp[a, j, b] = (vp1 - v0 - 0.5 * cp) * inv
+    return Dm, Dp
+
+
+@njit(inline="always", **JIT)
+def _weno(v1: float, v2: float, v3: float, v4: float, v5: float) -> float:
+    """Jiang-Peng WENO5 combination of five one-sided first differences."""
+    p1 = v1 / 3.0 - 7.0 * v2 / 6.0 + 11.0 * v3 / 6.0
+    p2 = -v2 / 6.0 + 5.0 * v3 / 6.0 + v4 / 3.0
+    p3 = v3 / 3.0 + 5.0 * v4 / 6.0 - v5 / 6.0
+    s1 = 13.0 / 12.0 * (v1 - 2.0 * v2 + v3) ** 2 + 0.25 * (v1 - 4.0 * v2 + 3.0 * v3) ** 2
+    s2 = 13.0 / 12.0 * (v2 - 2.0 * v3 + v4) ** 2 + 0.25 * (v2 - v4) ** 2
+    s3 = 13.0 / 12.0 * (v3 - 2.0 * v4 + v5) ** 2 + 0.25 * (3.0 * v3 - 4.0 * v4 + v5) ** 2
+    # epsilon scaled to the data (Osher & Fedkiw eq. 3.38), so flat regions stay 5th order
+    eps = 1e-6 * max(v1 * v1, v2 * v2, v3 * v3, v4 * v4, v5 * v5) + 1e-99
+    a1 = 0.1 / (s1 + eps) ** 2
+    a2 = 0.6 / (s2 + eps) ** 2
+    a3 = 0.3 / (s3 + eps) ** 2
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+
+
+@njit(parallel=True, **JIT)
+def weno5(V: np.ndarray, dx: float, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Fifth-order WENO left and right derivatives of V (outer, n, inner)."""
+    A, n, B = V.shape
+    Dm = np.empty_like(V)
+    Dp = np.empty_like(V)
+    inv = 1.0 / dx
+    for j in prange(n):
+        for a in range(A):
+            for b in range(B):
+                w0 = _at(V, a, j - 3, b, n, periodic)
+                w1 = _at(V, a, j - 2, b, n, periodic)
+                w2 = _at(V, a, j - 1, b, n, periodic)
+                w3 = V[a, j, b]
+                w4 = _at(V, a, j + 1, b, n, periodic)
+                w5 = _at(V, a, j + 2, b, n, periodic)
+                w6 = _at(V, a, j + 3, b, n, periodic)
+                # first differences d_k at j - 5/2 + k
+                d0, d1, d2 = (w1 - w0) * inv, (w2 - w1) * inv, (w3 - w2) * inv
+                d3, d4, d5 = (w4 - w3) * inv, (w5 - w4) * inv, (w6 - w5) * inv
+                Dm[a, j, b] = _weno(d0, d1, d2, d3, d4)
+                Dp[a, j, b] = _weno(d5, d4, d3, d2, d1)
+    return Dm, Dp
+
+
+SCHEMES = {"eno2": eno2, "weno5": weno5}
+
+
+def gradients(
+    V: np.ndarray, dx: np.ndarray, periodic: np.ndarray, scheme: str
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Left and right derivatives of V (grid shape) along every axis, each of V's shape."""
+    kernel = SCHEMES[scheme]
+    shape = V.shape
+    left, right = [], []
+    for i in range(V.ndim):
+        outer = int(np.prod(shape[:i]))
+        inner = int(np.prod(shape[i + 1 :]))
+        Dm, Dp = kernel(V.reshape(outer, shape[i], inner), float(dx[i]), bool(periodic[i]))
+        left.append(Dm.reshape(shape))
+        right.append(Dp.reshape(shape))
+    return left, right

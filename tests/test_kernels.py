@@ -1,0 +1,174 @@
+"""HJI discriminating kernels against analytic solutions and monotonicity in D(x)."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reachaudit.kernels.grid import Grid
+from reachaudit.kernels.solver import DisturbanceBox, SolverSettings, solve
+from reachaudit.kernels.stencils import gradients
+from reachaudit.systems import load_system
+
+SYSTEMS = Path(__file__).parent / "systems"
+DI = load_system(str(SYSTEMS / "double_integrator.toml"))
+
+
+def _di_grid(n: int) -> Grid:
+    return Grid(
+        np.array([-1.2, -2.0]), np.array([1.2, 2.0]), (n, n), np.array([False, False]), ("x", "v")
+    )
+
+
+def _upper_boundary(V: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """For each x column, the largest v with V >= 0 (zero crossing interpolated)."""
+    x, v = grid.axis(0), grid.axis(1)
+    out = np.full(len(x), np.nan)
+    for i in range(len(x)):
+        inside = np.flatnonzero(V[i] >= 0)
+        if len(inside) and inside[-1] + 1 < len(v):
+            j = inside[-1]
+            out[i] = v[j] + (v[j + 1] - v[j]) * V[i, j] / (V[i, j] - V[i, j + 1])
+    return x, out
+
+
+def _boundary_error(V: np.ndarray, grid: Grid, dmax: float) -> tuple[float, float]:
+    x, vb = _upper_boundary(V, grid)
+    keep = np.abs(x) <= 0.9  # the exact boundary is vertical at the wall
+    exact = np.sqrt(2 * (1 - dmax) * (1 - x[keep]))
+    err = np.abs(vb[keep] - exact)
+    return float(err.max()), float(err.mean())
+
+
+def test_stencils_reach_their_order() -> None:
+    orders = {}
+    for scheme in ("eno2", "weno5"):
+        errs = []
+        for n in (40, 80):
+            x = np.arange(n) * 2 * np.pi / n
+            y = np.linspace(-1, 1, n)
+            X, Y = np.meshgrid(x, y, indexing="ij")
+            V = np.sin(X) * np.exp(Y)
+            left, right = gradients(
+                V, np.array([2 * np.pi / n, 2 / (n - 1)]), np.array([True, False]), scheme
+            )
+            want = np.cos(X) * np.exp(Y)
+            errs.append(max(np.abs(left[0] - want).max(), np.abs(right[0] - want).max()))
+        orders[scheme] = np.log2(errs[0] / errs[1])
+    assert orders["eno2"] == pytest.approx(2.0, abs=0.1)
+    assert orders["weno5"] == pytest.approx(5.0, abs=0.2)
+
+
+# Measured (tol 1e-5): max / mean boundary error [m/s], cell 0.04 at 101^2, 0.02 at 201^2
+#   ENO2 + RK2 : 101^2 0.0092 / 0.0069, 201^2 0.0037 / 0.0028   (mean order ~1.3)
+#   WENO5 + RK3: 101^2 0.0034 / 0.0018, 201^2 0.0011 / 0.0006   (mean order ~1.6)
+@pytest.mark.parametrize(("scheme", "integrator"), [("eno2", "rk2"), ("weno5", "rk3")])
+def test_double_integrator_matches_the_analytic_kernel(scheme: str, integrator: str) -> None:
+    settings = SolverSettings(scheme=scheme, integrator=integrator, tol=1e-5)
+    errors = {}
+    for n in (101, 201):
+        grid = _di_grid(n)
+        sol = solve(DI, grid, settings=settings)
+        assert sol.converged
+        worst, mean = _boundary_error(sol.V, grid, 0.5)
+        assert worst < grid.dx[1], (n, worst)  # within one cell
+        errors[n] = mean
+    assert errors[201] < 0.6 * errors[101]  # and it falls as the grid is refined
+
+
+def test_product_system_kernel_is_the_product_of_kernels() -> None:
+    """A decoupled 3-D system: its kernel is the 2-D double integrator's kernel (solved
+    alone on the same resolution) times the analytic interval of the 1-D factor."""
+    system = load_system(str(SYSTEMS / "product3d.toml"))
+    grid = Grid.for_system(system, (41, 41, 41))
+    fast = SolverSettings.with_accuracy("fast")
+    sol = solve(system, grid, settings=fast)
+    assert sol.converged
+    di = solve(
+        DI, Grid(grid.lo[:2], grid.hi[:2], (41, 41), grid.periodic[:2], ("x", "v")), settings=fast
+    )
+    y = grid.axis(2)
+    expected = (di.V >= 0)[:, :, None] & ((y >= -0.6) & (y <= 0.2))[None, None, :]
+    got = sol.V >= 0
+    # Away from the 1-D factor's edges the slices agree with the 2-D kernel up to
+    # boundary nodes (the 3-D run's smaller step and its smoothing across the kink of
+    # min(l1, l2)): measured IoU 0.96 there at 41^3; the whole kernel has IoU 0.90 with
+    # the analytic product (ENO2), 0.94 (WENO5).
+    edge = (np.abs(y + 0.6) < grid.dx[2]) | (np.abs(y - 0.2) < grid.dx[2])
+    a, b = got[:, :, ~edge], expected[:, :, ~edge]
+    assert (a & b).sum() / (a | b).sum() > 0.95
+    iy = np.flatnonzero(sol.V[20, 20] >= 0)  # the slice x = v = 0
+    assert y[iy[0]] == pytest.approx(-0.6, abs=grid.dx[2])
+    assert y[iy[-1]] == pytest.approx(0.2, abs=grid.dx[2])
+
+
+def _assert_v_nested(wide: np.ndarray, narrow: np.ndarray, grid: Grid) -> None:
+    """V under the wider box is no larger, up to the schemes' O(dx) dissipation: a wider
+    box has a larger Lax-Friedrichs coefficient, which smooths V by a few percent of a
+    cell (measured: at most 1.3e-3 on the double integrator at 101^2, cell 0.024). Only
+    ``max(V, 0)`` is compared: outside the kernel V falls for as long as one iterates."""
+    excess = np.maximum(wide, 0) - np.maximum(narrow, 0)
+    assert excess.max() < 0.1 * grid.dx.min()
+
+
+def test_a_wider_disturbance_never_gives_a_larger_kernel() -> None:
+    q = load_system("quadrotor")
+    grid = Grid.for_system(q, (31, 31, 21))
+    fast = SolverSettings.with_accuracy("fast")
+    kernels = [solve(q, grid, DisturbanceBox.prior(q, s), fast) for s in (0.25, 1.0, 1.5)]
+    for narrow, wide in itertools.pairwise(kernels):
+        assert narrow.converged and wide.converged
+        assert np.all((wide.V >= 0) <= (narrow.V >= 0))  # the kernel: strictly nested
+        _assert_v_nested(wide.V, narrow.V, grid)
+        assert wide.volume_fraction < narrow.volume_fraction
+
+
+def test_state_dependent_disturbance_shrinks_the_kernel_where_it_widens() -> None:
+    grid = _di_grid(101)
+    X = grid.points()
+    lo = np.full((grid.size, 1), -0.5)
+    hi = np.full((grid.size, 1), 0.5)
+    wide = X[:, 0] > 0.3  # more disturbance only near the right wall
+    lo[wide], hi[wide] = -0.8, 0.8
+    settings = SolverSettings.with_accuracy("fast", tol=1e-5)
+    base = solve(DI, grid, settings=settings)
+    local = solve(DI, grid, DisturbanceBox(lo, hi, "wider for x > 0.3"), settings)
+    assert np.all((local.V >= 0) <= (base.V >= 0))
+    _assert_v_nested(local.V, base.V, grid)
+    shrunk = (base.V >= 0) & ~(local.V >= 0)
+    P = X.reshape(*grid.shape, 2)
+    # it shrinks where trajectories brake inside the wide region: moving right, x > 0
+    assert shrunk[(P[..., 0] > 0.3) & (P[..., 1] > 0)].sum() > 20
+    # and not where they brake against the left wall, far from it
+    left = (P[..., 0] < -0.2) & (P[..., 1] < 0)
+    assert not shrunk[left].any()
+    # near the right wall the boundary is the analytic one for dmax = 0.8
+    x, vb = _upper_boundary(local.V, grid)
+    near = (x > 0.5) & (x < 0.9)
+    exact = np.sqrt(2 * (1 - 0.8) * (1 - x[near]))
+    assert np.abs(vb[near] - exact).max() < grid.dx[1]
+
+
+def test_quadrotor_and_cartpole_kernels_converge_at_the_prior() -> None:
+    q = load_system("quadrotor")
+    sol = solve(q, Grid.for_system(q, (31, 31, 21)), settings=SolverSettings.with_accuracy("fast"))
+    assert sol.converged and 0.1 < sol.volume_fraction < 0.5
+    c = load_system("cartpole")
+    sol = solve(
+        c, Grid.for_system(c, (15, 15, 15, 15)), settings=SolverSettings.with_accuracy("fast")
+    )
+    assert sol.converged and 0.1 < sol.volume_fraction < 0.7
+    # the pole is periodic: V at theta = -pi and theta just below +pi are neighbours
+    assert np.abs(sol.V[:, :, 0] - sol.V[:, :, -1]).max() < np.abs(sol.V).max()
+
+
+def test_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="scheme"):
+        SolverSettings(scheme="weno7")
+    with pytest.raises(ValueError, match="accuracy"):
+        SolverSettings.with_accuracy("perfect")
+    with pytest.raises(ValueError, match="hi < lo"):
+        solve(DI, _di_grid(21), DisturbanceBox(np.array([[1.0]]), np.array([[0.0]]), "bad"))
