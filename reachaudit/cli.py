@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import typer
 from rich.console import Console
 
@@ -270,6 +271,85 @@ def ingest(
     raise typer.Exit(_run(body))
 
 
+@app.command()
+def kernel(
+    out: Annotated[Path, typer.Option("--out", "-o", help="The safe-set file (.npz).")],
+    system: SystemOpt = "quadrotor",
+    disturbance: Annotated[
+        Path | None, typer.Option(help="A disturbance table (disturbance.npz): D = mu +/- m sigma.")
+    ] = None,
+    prior_scale: Annotated[
+        float, typer.Option(min=0.0, help="Scale the width of the prior D0 about its centre.")
+    ] = 1.0,
+    grid: Annotated[
+        str | None, typer.Option(help="Nodes per dimension, e.g. 61,61,41 (default: system file).")
+    ] = None,
+    accuracy: Annotated[
+        str, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")
+    ] = "accurate",
+    tol: Annotated[float, typer.Option(help="Convergence: max |dV| per 0.1 s of tau.")] = 1e-4,
+    dtype: Annotated[str, typer.Option(help="float64 or float32.")] = "float64",
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Compute a discriminating kernel (HJI safe set) and write the safe-set file.
+
+    Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .kernels.grid import Grid
+    from .kernels.safeset import SafeSet
+    from .kernels.solver import DisturbanceBox, SolverSettings, solve
+    from .systems import load_system
+
+    def body() -> None:
+        sys_model = load_system(system)
+        try:
+            shape = tuple(int(v) for v in grid.split(",")) if grid else None
+        except ValueError:
+            raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
+        g = Grid.for_system(sys_model, shape)
+        settings = SolverSettings.with_accuracy(accuracy, tol=tol, dtype=dtype)
+        if disturbance is not None:
+            box = DisturbanceBox.from_table(disturbance, sys_model, g, prior_scale)
+        else:
+            box = DisturbanceBox.prior(sys_model, prior_scale)
+        columns = (
+            TextColumn("[progress.description]{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(),
+        )
+        with Progress(*columns, console=err) as bar:
+            task = bar.add_task(f"kernel {'x'.join(map(str, g.shape))}", total=1.0, status="")
+            scale = np.log10(max(tol, 1e-300))
+
+            def progress(tau: float, residual: float, iterations: int) -> None:
+                # the bar fills as log10(residual) falls from 1 towards log10(tol)
+                done = (1 - np.log10(max(residual, tol))) / (1 - scale) if residual > 0 else 1
+                status = f"tau {tau:5.2f} s  residual {residual:.2e}  steps {iterations}"
+                bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
+
+            solution = solve(sys_model, g, box, settings, progress)
+        safe = SafeSet.from_solution(sys_model, solution)
+        safe.save(out)
+        state = "converged" if solution.converged else "[yellow]NOT converged[/]"
+        err.print(
+            f"{state} after {solution.iterations} steps (tau {solution.tau:.2f} s, residual "
+            f"{solution.residual:.2e}) in {solution.seconds:.1f} s; kernel volume "
+            f"{safe.volume_fraction:.3f} of the grid; wrote {out}"
+        )
+        if as_json:
+            typer.echo(json.dumps({
+                "safe_set": str(out), "converged": solution.converged,
+                "iterations": solution.iterations, "residual": solution.residual,
+                "volume_fraction": safe.volume_fraction, "seconds": solution.seconds,
+                "disturbance": box.source,
+            }, indent=2))  # fmt: skip
+
+    _run(body)
+
+
 def _pending(command: str, issue: int) -> None:
     err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
     raise typer.Exit(2)
@@ -277,7 +357,6 @@ def _pending(command: str, issue: int) -> None:
 
 _PENDING = {
     "learn": (5, "Fit GP disturbance models batch after batch."),
-    "kernel": (4, "Compute a discriminating kernel (HJI safe set)."),
     "replay": (6, "Replay flights counterfactually under the safety supervisors."),
     "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
     "gap": (8, "Diagnose the sim-to-real gap."),

@@ -172,3 +172,52 @@ def test_settings_are_checked() -> None:
         SolverSettings.with_accuracy("perfect")
     with pytest.raises(ValueError, match="hi < lo"):
         solve(DI, _di_grid(21), DisturbanceBox(np.array([[1.0]]), np.array([[0.0]]), "bad"))
+
+
+def _table(path: Path, mu: np.ndarray, sigma: np.ndarray, m: float = 2.0) -> Path:
+    np.savez(
+        path, mu_d=mu, sigma_d=sigma, grid_min=np.array([-1.2]), grid_max=np.array([1.2]),
+        shape=np.array(mu.shape), dim_names=np.array(["x"]), m=np.array(m),
+        meta=np.array("{}"),
+    )  # fmt: skip
+    return path
+
+
+def test_disturbance_table_is_interpolated_and_broadcast(tmp_path) -> None:
+    grid = _di_grid(61)
+    flat = _table(tmp_path / "flat.npz", np.zeros(13), np.full(13, 0.25))  # = the prior +/-0.5
+    box = DisturbanceBox.from_table(flat, DI, grid)
+    np.testing.assert_allclose(box.lo, -0.5)
+    np.testing.assert_allclose(box.hi, 0.5)
+    xs = np.linspace(-1.2, 1.2, 13)
+    ramp = _table(tmp_path / "ramp.npz", 0.1 * xs, np.full(13, 0.1), m=1.0)
+    box = DisturbanceBox.from_table(ramp, DI, grid)
+    X = grid.points()
+    np.testing.assert_allclose(0.5 * (box.lo + box.hi)[:, 0], 0.1 * X[:, 0], atol=1e-12)
+    settings = SolverSettings.with_accuracy("fast")
+    assert (
+        solve(DI, grid, box, settings).volume_fraction
+        > solve(DI, grid, settings=settings).volume_fraction
+    )
+
+
+def test_kernel_command_writes_the_safe_set_file(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from reachaudit.cli import app
+
+    out = tmp_path / "omega.npz"
+    table = _table(tmp_path / "d.npz", np.zeros(13), np.full(13, 0.1))
+    args = ["kernel", "--system", str(SYSTEMS / "double_integrator.toml"), "--grid", "41,41"]
+    result = CliRunner().invoke(
+        app, [*args, "--disturbance", str(table), "--out", str(out), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    import json
+
+    summary = json.loads(result.stdout)
+    assert summary["converged"] and "table d.npz" in summary["disturbance"]
+    with np.load(out) as f:
+        assert f["V"].shape == (41, 41) and bool(f["converged"])
+    bad = CliRunner().invoke(app, [*args[:3], "--grid", "41,x", "--out", str(out)])
+    assert bad.exit_code == 2 and "--grid" in bad.output
