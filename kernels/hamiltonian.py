@@ -50,35 +50,52 @@ def lax_friedrichs(
     uh: np.ndarray,
     dm: np.ndarray,
     dh: np.ndarray,
-    alpha: np.ndarray,
+    V: np.ndarray,
+    V0: np.ndarray,
+    a: float,
+    b: float,
+    dt: float,
 ) -> np.ndarray:
-    """``min(0, H_LF)`` at every node: the right-hand side of ``dV/dtau``.
+    """The Runge-Kutta stage ``a V0 + b (V + dt min(0, H_LF))`` at every node (N,).
 
-    Dm, Dp (n, N): left and right derivatives; alpha (N, n). A disturbance box table with
-    one row is the same at every node.
+    Dm, Dp (n, N): left and right derivatives of V; h (N, n). ``g``, ``gd`` and the
+    disturbance box ``dm``, ``dh`` hold one row per node, or a single row shared by all
+    (the memory traffic is what this kernel costs). The dissipation coefficient is the
+    tight bound of :func:`dissipation`, computed here from the same numbers.
+    (``a = 0, b = 1, dt = 1, V = 0`` gives the rate ``min(0, H_LF)`` itself.)
     """
     n, N = Dm.shape
     m = um.shape[0]
     k = dm.shape[1]
-    stride = 0 if dm.shape[0] == 1 else 1  # one row shared by every node, or one per node
+    sg = 0 if g.shape[0] == 1 else 1  # row strides: 0 where one row serves every node
+    sgd = 0 if gd.shape[0] == 1 else 1
+    sd = 0 if dm.shape[0] == 1 else 1
     out = np.empty(N, dtype=Dm.dtype)
     for i in prange(N):
-        row = i * stride
+        ig, igd, idd = i * sg, i * sgd, i * sd
         value = 0.0
-        for a in range(n):
-            p = 0.5 * (Dm[a, i] + Dp[a, i])
-            value += p * h[i, a] + 0.5 * alpha[i, a] * (Dp[a, i] - Dm[a, i])
+        for d in range(n):
+            centre = h[i, d]
+            spread = 0.0
+            for j in range(m):
+                centre += g[ig, d, j] * um[j]
+                spread += abs(g[ig, d, j]) * uh[j]
+            for q in range(k):
+                centre += gd[igd, d, q] * dm[idd, q]
+                spread += abs(gd[igd, d, q]) * dh[idd, q]
+            alpha = abs(centre) + spread
+            value += 0.5 * (Dm[d, i] + Dp[d, i]) * h[i, d] + 0.5 * alpha * (Dp[d, i] - Dm[d, i])
         for j in range(m):
             c = 0.0
-            for a in range(n):
-                c += 0.5 * (Dm[a, i] + Dp[a, i]) * g[i, a, j]
+            for d in range(n):
+                c += 0.5 * (Dm[d, i] + Dp[d, i]) * g[ig, d, j]
             value += c * um[j] + abs(c) * uh[j]
         for q in range(k):
             e = 0.0
-            for a in range(n):
-                e += 0.5 * (Dm[a, i] + Dp[a, i]) * gd[i, a, q]
-            value += e * dm[row, q] - abs(e) * dh[row, q]
-        out[i] = min(0.0, value)
+            for d in range(n):
+                e += 0.5 * (Dm[d, i] + Dp[d, i]) * gd[igd, d, q]
+            value += e * dm[idd, q] - abs(e) * dh[idd, q]
+        out[i] = a * V0[i] + b * (V[i] + dt * min(0.0, value))
     return out
 
 

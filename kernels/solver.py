@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from ..systems import System
 from .grid import Grid
 from .hamiltonian import dissipation, lax_friedrichs
 from .interpolate import interpolate_many
-from .stencils import SCHEMES, gradients
+from .stencils import SCHEMES, gradients_into
 
 INTEGRATORS = ("rk1", "rk2", "rk3")
 
@@ -148,9 +148,15 @@ class Solution:
         return float(np.mean(self.V >= 0))
 
 
+def _shared(table: np.ndarray) -> np.ndarray:
+    """A per-node table (N, ...) as one row when every node has the same values."""
+    return table[:1] if np.all(table == table[:1]) else table
+
+
 @dataclass(frozen=True)
 class Problem:
-    """What one time step needs, laid out flat: dynamics, boxes and LF bounds per node."""
+    """What one time step needs, laid out flat: dynamics and boxes per node (a table that
+    is the same everywhere is kept as one row), and the LF bounds for the time step."""
 
     grid: Grid
     h: np.ndarray
@@ -162,6 +168,7 @@ class Problem:
     dh: np.ndarray
     alpha: np.ndarray
     l: np.ndarray
+    _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def build(
@@ -179,6 +186,7 @@ class Problem:
         dm = 0.5 * (disturbance.lo + disturbance.hi)
         dh = 0.5 * (disturbance.hi - disturbance.lo)
         alpha = dissipation(h, g, gd, um, uh, dm, dh)
+        g, gd = _shared(g), _shared(gd)
         t = np.dtype(dtype)
         cast = [a.astype(t) for a in (h, g, gd, um, uh, dm, dh, alpha)]
         return cls(grid, *cast, system.l_batch(X).reshape(grid.shape).astype(t))
@@ -190,26 +198,48 @@ class Problem:
 
     def rate(self, V: np.ndarray, scheme: str) -> np.ndarray:
         """``dV/dtau`` on the grid."""
-        left, right = gradients(V, self.grid.dx, self.grid.periodic, scheme)
+        zero = np.zeros(self.grid.size, dtype=V.dtype)
+        return self.stage(V, zero, 0.0, 1.0, 1.0, scheme, zero).reshape(self.grid.shape)
+
+    def stage(
+        self,
+        V: np.ndarray,
+        V0: np.ndarray,
+        a: float,
+        b: float,
+        dt: float,
+        scheme: str,
+        base: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """One Runge-Kutta stage ``a V0 + b (base + dt dV/dtau(V))``, flat (N,); ``base``
+        defaults to V."""
         N = self.grid.size
-        Dm = np.stack([d.reshape(N) for d in left])
-        Dp = np.stack([d.reshape(N) for d in right])
-        out = lax_friedrichs(
-            Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh, self.alpha
-        )
-        return out.reshape(self.grid.shape)
+        if self._buffers is None or self._buffers[0].dtype != V.dtype:
+            object.__setattr__(
+                self, "_buffers", tuple(np.empty((self.grid.ndim, N), V.dtype) for _ in range(2))
+            )
+        Dm, Dp = self._buffers  # type: ignore[misc]
+        gradients_into(V.reshape(self.grid.shape), self.grid.dx, self.grid.periodic, scheme, Dm, Dp)
+        return lax_friedrichs(
+            Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh,
+            (V if base is None else base).ravel(), V0.ravel(), a, b, dt,
+        )  # fmt: skip
+
+
+#: (a, b) of each TVD Runge-Kutta stage: V_s = a V_n + b (V_{s-1} + dt L(V_{s-1})).
+_STAGES = {
+    "rk1": ((0.0, 1.0),),
+    "rk2": ((0.0, 1.0), (0.5, 0.5)),
+    "rk3": ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0)),
+}
 
 
 def _step(problem: Problem, V: np.ndarray, dt: float, settings: SolverSettings) -> np.ndarray:
-    rate = problem.rate
-    s = settings.scheme
-    V1 = V + dt * rate(V, s)
-    if settings.integrator == "rk1":
-        return V1
-    if settings.integrator == "rk2":
-        return 0.5 * V + 0.5 * (V1 + dt * rate(V1, s))
-    V2 = 0.75 * V + 0.25 * (V1 + dt * rate(V1, s))
-    return V / 3.0 + 2.0 / 3.0 * (V2 + dt * rate(V2, s))
+    """One TVD Runge-Kutta step on the flat value array."""
+    W = V
+    for a, b in _STAGES[settings.integrator]:
+        W = problem.stage(W, V, a, b, dt, settings.scheme)
+    return W
 
 
 def solve(
@@ -230,8 +260,8 @@ def solve(
     dt = problem.stable_dt(settings.cfl)
     per_window = max(1, int(np.ceil(settings.window / dt)))
     dt = settings.window / per_window
-    interior = grid.interior(settings.margin)
-    V = problem.l.copy()
+    interior = grid.interior(settings.margin).ravel()
+    V = problem.l.ravel().copy()
     tau, iterations, residual, converged = 0.0, 0, np.inf, False
     while tau < settings.t_max - 1e-12:
         before = V
@@ -250,6 +280,7 @@ def solve(
             converged = True
             break
     return Solution(
-        grid, V, converged, iterations, tau, residual, time.perf_counter() - start,
+        grid, V.reshape(grid.shape), converged, iterations, tau, residual,
+        time.perf_counter() - start,
         settings, disturbance.source, dt,
     )  # fmt: skip

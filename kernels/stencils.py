@@ -26,29 +26,32 @@ def _at(V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool) -> float:
     return V[a, n - 1, b] + (j - n + 1) * (V[a, n - 1, b] - V[a, n - 2, b])
 
 
+@njit(inline="always", **JIT)
+def _eno2_at(
+    V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool, inv: float
+) -> tuple[float, float]:
+    vm2 = _at(V, a, j - 2, b, n, periodic)
+    vm1 = _at(V, a, j - 1, b, n, periodic)
+    v0 = V[a, j, b]
+    vp1 = _at(V, a, j + 1, b, n, periodic)
+    vp2 = _at(V, a, j + 2, b, n, periodic)
+    d2m = vm2 - 2.0 * vm1 + v0  # second differences (times dx^2)
+    d20 = vm1 - 2.0 * v0 + vp1
+    d2p = v0 - 2.0 * vp1 + vp2
+    cm = d2m if abs(d2m) <= abs(d20) else d20
+    cp = d20 if abs(d20) <= abs(d2p) else d2p
+    return (v0 - vm1 + 0.5 * cm) * inv, (vp1 - v0 - 0.5 * cp) * inv
+
+
 @njit(parallel=True, **JIT)
-def eno2(V: np.ndarray, dx: float, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Second-order ENO left and right derivatives of V (outer, n, inner)."""
+def eno2(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
+    """Second-order ENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
     A, n, B = V.shape
-    Dm = np.empty_like(V)
-    Dp = np.empty_like(V)
     inv = 1.0 / dx
     for j in prange(n):
         for a in range(A):
             for b in range(B):
-                vm2 = _at(V, a, j - 2, b, n, periodic)
-                vm1 = _at(V, a, j - 1, b, n, periodic)
-                v0 = V[a, j, b]
-                vp1 = _at(V, a, j + 1, b, n, periodic)
-                vp2 = _at(V, a, j + 2, b, n, periodic)
-                d2m = vm2 - 2.0 * vm1 + v0  # second differences (times dx^2)
-                d20 = vm1 - 2.0 * v0 + vp1
-                d2p = v0 - 2.0 * vp1 + vp2
-                cm = d2m if abs(d2m) <= abs(d20) else d20
-                cp = d20 if abs(d20) <= abs(d2p) else d2p
-                Dm[a, j, b] = (v0 - vm1 + 0.5 * cm) * inv
-                Dp[a, j, b] = (vp1 - v0 - 0.5 * cp) * inv
-    return Dm, Dp
+                Dm[a, j, b], Dp[a, j, b] = _eno2_at(V, a, j, b, n, periodic, inv)
 
 
 @njit(inline="always", **JIT)
@@ -68,45 +71,68 @@ def _weno(v1: float, v2: float, v3: float, v4: float, v5: float) -> float:
     return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
 
 
+@njit(inline="always", **JIT)
+def _weno5_at(
+    V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool, inv: float
+) -> tuple[float, float]:
+    w0 = _at(V, a, j - 3, b, n, periodic)
+    w1 = _at(V, a, j - 2, b, n, periodic)
+    w2 = _at(V, a, j - 1, b, n, periodic)
+    w3 = V[a, j, b]
+    w4 = _at(V, a, j + 1, b, n, periodic)
+    w5 = _at(V, a, j + 2, b, n, periodic)
+    w6 = _at(V, a, j + 3, b, n, periodic)
+    # first differences d_k at j - 5/2 + k
+    d0, d1, d2 = (w1 - w0) * inv, (w2 - w1) * inv, (w3 - w2) * inv
+    d3, d4, d5 = (w4 - w3) * inv, (w5 - w4) * inv, (w6 - w5) * inv
+    return _weno(d0, d1, d2, d3, d4), _weno(d5, d4, d3, d2, d1)
+
+
 @njit(parallel=True, **JIT)
-def weno5(V: np.ndarray, dx: float, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Fifth-order WENO left and right derivatives of V (outer, n, inner)."""
+def weno5(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
+    """Fifth-order WENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
     A, n, B = V.shape
-    Dm = np.empty_like(V)
-    Dp = np.empty_like(V)
     inv = 1.0 / dx
     for j in prange(n):
         for a in range(A):
             for b in range(B):
-                w0 = _at(V, a, j - 3, b, n, periodic)
-                w1 = _at(V, a, j - 2, b, n, periodic)
-                w2 = _at(V, a, j - 1, b, n, periodic)
-                w3 = V[a, j, b]
-                w4 = _at(V, a, j + 1, b, n, periodic)
-                w5 = _at(V, a, j + 2, b, n, periodic)
-                w6 = _at(V, a, j + 3, b, n, periodic)
-                # first differences d_k at j - 5/2 + k
-                d0, d1, d2 = (w1 - w0) * inv, (w2 - w1) * inv, (w3 - w2) * inv
-                d3, d4, d5 = (w4 - w3) * inv, (w5 - w4) * inv, (w6 - w5) * inv
-                Dm[a, j, b] = _weno(d0, d1, d2, d3, d4)
-                Dp[a, j, b] = _weno(d5, d4, d3, d2, d1)
-    return Dm, Dp
+                Dm[a, j, b], Dp[a, j, b] = _weno5_at(V, a, j, b, n, periodic, inv)
 
 
 SCHEMES = {"eno2": eno2, "weno5": weno5}
+
+
+def gradients_into(
+    V: np.ndarray, dx: np.ndarray, periodic: np.ndarray, scheme: str, Dm: np.ndarray, Dp: np.ndarray
+) -> None:
+    """Left and right derivatives of V (grid shape) along every axis into Dm, Dp (n, N).
+
+    The kernels vectorise over the contiguous inner index; the last axis has none, so it
+    is differentiated on a transposed copy (two transposes cost less than a strided pass).
+    """
+    kernel = SCHEMES[scheme]
+    shape = V.shape
+    for i in range(V.ndim):
+        outer, n, inner = int(np.prod(shape[:i])), shape[i], int(np.prod(shape[i + 1 :]))
+        if inner == 1 and outer > 1:
+            Vt = np.ascontiguousarray(V.reshape(outer, n).T).reshape(1, n, outer)
+            Lt, Rt = np.empty_like(Vt), np.empty_like(Vt)
+            kernel(Vt, float(dx[i]), bool(periodic[i]), Lt, Rt)
+            Dm[i].reshape(outer, n)[:] = Lt.reshape(n, outer).T
+            Dp[i].reshape(outer, n)[:] = Rt.reshape(n, outer).T
+            continue
+        view = (outer, n, inner)
+        kernel(
+            V.reshape(view), float(dx[i]), bool(periodic[i]),
+            Dm[i].reshape(view), Dp[i].reshape(view),
+        )  # fmt: skip
 
 
 def gradients(
     V: np.ndarray, dx: np.ndarray, periodic: np.ndarray, scheme: str
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Left and right derivatives of V (grid shape) along every axis, each of V's shape."""
-    kernel = SCHEMES[scheme]
-    shape = V.shape
-    left, right = [], []
-    for i in range(V.ndim):
-        outer = int(np.prod(shape[:i]))
-        inner = int(np.prod(shape[i + 1 :]))
-        Dm, Dp = kernel(V.reshape(outer, shape[i], inner), float(dx[i]), bool(periodic[i]))
-        left.append(Dm.reshape(shape))
-        right.append(Dp.reshape(shape))
-    return left, right
+    Dm = np.empty((V.ndim, V.size), dtype=V.dtype)
+    Dp = np.empty_like(Dm)
+    gradients_into(np.ascontiguousarray(V), dx, periodic, scheme, Dm, Dp)
+    return [d.reshape(V.shape) for d in Dm], [d.reshape(V.shape) for d in Dp]

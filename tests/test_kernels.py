@@ -221,3 +221,33 @@ def test_kernel_command_writes_the_safe_set_file(tmp_path) -> None:
         assert f["V"].shape == (41, 41) and bool(f["converged"])
     bad = CliRunner().invoke(app, [*args[:3], "--grid", "41,x", "--out", str(out)])
     assert bad.exit_code == 2 and "--grid" in bad.output
+
+
+@pytest.mark.parametrize("scheme", ["eno2", "weno5"])
+def test_stage_matches_an_independent_numpy_hamiltonian(scheme: str) -> None:
+    """The Numba stage against the formula written out in numpy: H at the mean gradient,
+    plus alpha (p+ - p-)/2 with alpha the box bound of |f_i|, on a 4-D grid with a
+    periodic axis and a random state-dependent disturbance box."""
+    from reachaudit.kernels.solver import Problem
+
+    c = load_system("cartpole")
+    grid = Grid.for_system(c, (9, 11, 12, 10))
+    rng = np.random.default_rng(4)
+    lo = -rng.uniform(1, 5, (grid.size, 2))
+    hi = rng.uniform(0, 5, (grid.size, 2))
+    problem = Problem.build(c, grid, DisturbanceBox(lo, hi, "random"))
+    V = problem.l + 0.1 * rng.standard_normal(grid.shape)
+    left, right = gradients(V, grid.dx, grid.periodic, scheme)
+    Dm = np.stack([x.ravel() for x in left], axis=1)
+    Dp = np.stack([x.ravel() for x in right], axis=1)
+    p = 0.5 * (Dm + Dp)
+    h, g, gd = c.dynamics_batch(grid.points())
+    um, uh = 0.5 * (c.u_min + c.u_max), 0.5 * (c.u_max - c.u_min)
+    dmid, dhalf = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    cu = np.einsum("ni,nij->nj", p, g)
+    cd = np.einsum("ni,nij->nj", p, gd)
+    H = np.sum(p * h, 1) + cu @ um + np.abs(cu) @ uh + np.sum(cd * dmid - np.abs(cd) * dhalf, 1)
+    centre = h + g @ um + np.einsum("nij,nj->ni", gd, dmid)
+    alpha = np.abs(centre) + np.abs(g) @ uh + np.einsum("nij,nj->ni", np.abs(gd), dhalf)
+    want = np.minimum(0.0, H + 0.5 * np.sum(alpha * (Dp - Dm), 1))
+    np.testing.assert_allclose(problem.rate(V, scheme).ravel(), want, rtol=1e-10, atol=1e-10)
