@@ -19,18 +19,8 @@ from reachaudit.pipeline.derivatives import filt
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
 from reachaudit.replay.campaign import simulate_campaign
-from reachaudit.replay.simulator import with_simulator_settings
+from reachaudit.replay.sensors import perfect_sensors
 from reachaudit.systems import System, load_system
-
-PERFECT = {
-    "noise": {
-        "pose": 0.0, "rotor_speed": 0.0, "rotor_spread": 0.0, "battery": 0.0,
-        "position": 0.0, "angle": 0.0, "velocity": 0.0, "angular_velocity": 0.0,
-    },
-    "latency": {"transport": 0.0, "transport_jitter": 0.0, "stamp_jitter": 0.0},
-    "drops": {"probability": 0.0, "burst_probability": 0.0},
-    "quantisation": {"position": 0.0, "angle": 0.0},
-}  # fmt: skip
 
 CASES = [
     ("quadrotor", {"ground_effect": 0.4, "linear_drag": 0.3}, True, 60.0, "accel"),
@@ -40,11 +30,6 @@ CASES = [
     ("cartpole", {"coulomb_friction": 1.5}, False, 20.0, "force"),
     ("cartpole", {"viscous_friction": 2.0}, True, 20.0, "force"),
 ]
-
-
-def perfect_sensors(system: System) -> System:
-    """No sensor noise, jitter, latency, dropouts or quantisation; no estimate noise."""
-    return with_simulator_settings(system, PERFECT | {"estimate_noise": [0.0] * system.nx})
 
 
 def measure(

@@ -16,7 +16,23 @@ import numpy as np
 
 from ..pipeline.messages import Message
 from ..systems import System
-from .simulator import Truth
+from .simulator import Truth, with_simulator_settings
+
+#: Sensor settings of an ideal recorder: no noise, jitter, latency, dropouts, quantisation.
+PERFECT = {
+    "noise": {
+        "pose": 0.0, "rotor_speed": 0.0, "rotor_spread": 0.0, "battery": 0.0,
+        "position": 0.0, "angle": 0.0, "velocity": 0.0, "angular_velocity": 0.0,
+    },
+    "latency": {"pose": 0.0, "transport": 0.0, "transport_jitter": 0.0, "stamp_jitter": 0.0},
+    "drops": {"probability": 0.0, "burst_probability": 0.0},
+    "quantisation": {"position": 0.0, "angle": 0.0},
+}  # fmt: skip
+
+
+def perfect_sensors(system: System) -> System:
+    """``system`` with ideal sensors and an exact state estimate for its controller."""
+    return with_simulator_settings(system, PERFECT | {"estimate_noise": [0.0] * system.nx})
 
 
 class _Clock:

@@ -17,23 +17,9 @@ from reachaudit.pipeline.derivatives import filt
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
 from reachaudit.replay.campaign import simulate_campaign
+from reachaudit.replay.sensors import perfect_sensors
 from reachaudit.replay.simulator import with_simulator_settings
 from reachaudit.systems import System, load_system
-
-QUIET = {
-    "noise": {
-        "pose": 0.0, "rotor_speed": 0.0, "rotor_spread": 0.0, "battery": 0.0,
-        "position": 0.0, "angle": 0.0, "velocity": 0.0, "angular_velocity": 0.0,
-    },
-    "latency": {"transport": 0.0, "transport_jitter": 0.0, "stamp_jitter": 0.0},
-    "drops": {"probability": 0.0, "burst_probability": 0.0},
-    "quantisation": {"position": 0.0, "angle": 0.0},
-}  # fmt: skip
-
-
-def quiet(system: System) -> System:
-    """Perfect sensors: no noise, jitter, latency, dropouts or quantisation."""
-    return with_simulator_settings(system, QUIET | {"estimate_noise": [0.0] * system.nx})
 
 
 def _run(tmp_path: Path, system: System, effects: dict, duration: float, noise: bool):
@@ -71,7 +57,7 @@ def _compare(rec, flight, channel: int, name: str) -> tuple[float, float, float]
 def test_quadrotor_residual_matches_true_disturbance(tmp_path) -> None:
     system = load_system("quadrotor")
     effects = {"ground_effect": 0.4, "linear_drag": 0.3}
-    rec, flight = _run(tmp_path / "quiet", quiet(system), effects, 40.0, noise=False)
+    rec, flight = _run(tmp_path / "quiet", perfect_sensors(system), effects, 40.0, noise=False)
     err, _, scale = _compare(rec, flight, 0, "accel")
     assert err < 0.02 * scale
     err_rotor, _, _ = _compare(rec, flight, 1, "rotor")
@@ -96,7 +82,7 @@ def test_quadrotor_residual_matches_true_disturbance(tmp_path) -> None:
 def test_noise_free_residuals_within_two_percent_of_filtered_truth(
     tmp_path, system_name: str, effects: dict, channel: int, name: str
 ) -> None:
-    system = quiet(load_system(system_name))
+    system = perfect_sensors(load_system(system_name))
     rec, flight = _run(tmp_path, system, effects, 20.0, noise=False)
     err, err_f, scale = _compare(rec, flight, channel, name)
     assert err_f < 0.035 * scale, (err, err_f, scale)
