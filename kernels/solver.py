@@ -153,7 +153,7 @@ def _shared(table: np.ndarray) -> np.ndarray:
     return table[:1] if np.all(table == table[:1]) else table
 
 
-@dataclass(frozen=True)
+@dataclass
 class Problem:
     """What one time step needs, laid out flat: dynamics and boxes per node (a table that
     is the same everywhere is kept as one row), and the LF bounds for the time step."""
@@ -168,7 +168,7 @@ class Problem:
     dh: np.ndarray
     alpha: np.ndarray
     l: np.ndarray
-    _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @classmethod
     def build(
@@ -215,10 +215,11 @@ class Problem:
         defaults to V."""
         N = self.grid.size
         if self._buffers is None or self._buffers[0].dtype != V.dtype:
-            object.__setattr__(
-                self, "_buffers", tuple(np.empty((self.grid.ndim, N), V.dtype) for _ in range(2))
+            self._buffers = (
+                np.empty((self.grid.ndim, N), V.dtype),
+                np.empty((self.grid.ndim, N), V.dtype),
             )
-        Dm, Dp = self._buffers  # type: ignore[misc]
+        Dm, Dp = self._buffers
         gradients_into(V.reshape(self.grid.shape), self.grid.dx, self.grid.periodic, scheme, Dm, Dp)
         return lax_friedrichs(
             Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh,
