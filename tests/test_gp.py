@@ -1,0 +1,80 @@
+"""The GP disturbance model against independent computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from reachaudit.pipeline.gp import DisturbanceGP, GPError
+
+RNG = np.random.default_rng(3)
+
+
+def _data(n: int, noise: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    X = RNG.uniform([0.2, -3.0], [3.0, 3.0], (n, 2))
+    f = 0.5 * np.exp(-X[:, 0]) * 4 - 0.2 * X[:, 1]
+    return X, f + RNG.normal(0, noise, n), f
+
+
+def test_exact_posterior_equals_scikit_learn_with_the_same_hyperparameters() -> None:
+    X, y, _ = _data(300)
+    gp = DisturbanceGP((False, False), restarts=0).fit(X, y)
+    Z = (X - gp.x_mean_) / gp.x_scale_
+    t = (y - gp.y_mean_) / gp.y_scale_
+    kernel = ConstantKernel(gp.signal_var_) * RBF(gp.length_scales_) + WhiteKernel(gp.noise_var_)
+    ref = GaussianProcessRegressor(kernel, optimizer=None, alpha=1e-10).fit(Z, t)
+    Xq = RNG.uniform([0.2, -3.0], [3.0, 3.0], (50, 2))
+    mu_ref, sd_ref = ref.predict((Xq - gp.x_mean_) / gp.x_scale_, return_std=True)
+    mu, sd = gp.predict(Xq)
+    np.testing.assert_allclose(mu, gp.y_mean_ + gp.y_scale_ * mu_ref, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(sd, gp.y_scale_ * sd_ref, rtol=1e-5, atol=1e-8)
+
+
+def test_sparse_posterior_with_every_point_inducing_is_the_exact_one() -> None:
+    X, y, _ = _data(250)
+    exact = DisturbanceGP((False, False), restarts=0, seed=1).fit(X, y)
+    sparse = DisturbanceGP((False, False), restarts=0, seed=1, max_exact=10, inducing=250)
+    sparse.fit(X, y)
+    assert sparse.method_ == "sparse-dtc" and exact.method_ == "exact"
+    Xq = RNG.uniform([0.2, -3.0], [3.0, 3.0], (40, 2))
+    (m1, s1), (m2, s2) = exact.predict(Xq, latent=True), sparse.predict(Xq, latent=True)
+    # k-means with k = N puts a centre on every point, and DTC then equals the exact GP
+    # in exact arithmetic; K_uu and Sigma are then nearly singular, and the jitter their
+    # Cholesky factors need leaves differences of about 0.1% (measured 1.2e-3 at most)
+    np.testing.assert_allclose(m2, m1, rtol=3e-3, atol=3e-3)
+    np.testing.assert_allclose(s2, s1, rtol=3e-3, atol=3e-3)
+
+
+def test_recovers_a_smooth_function_and_covers_fresh_samples() -> None:
+    X, y, _ = _data(800, noise=0.1)
+    gp = DisturbanceGP((False, False)).fit(X, y)
+    Xq, yq, fq = _data(2000, noise=0.1)
+    mu, sd = gp.predict(Xq)
+    assert np.sqrt(np.mean((mu - fq) ** 2)) < 0.03  # against a noise of 0.1
+    coverage = np.mean(np.abs(yq - mu) <= 2 * sd)
+    assert 0.92 < coverage < 0.98
+    assert gp.hyperparameters()["sigma_n2"] == pytest.approx(0.01, rel=0.3)
+
+
+def test_periodic_inputs_join_at_plus_minus_pi() -> None:
+    th = RNG.uniform(-np.pi, np.pi, 400)
+    y = np.cos(th) + RNG.normal(0, 0.05, 400)
+    gp = DisturbanceGP((True,)).fit(th[:, None], y)
+    a, _ = gp.predict(np.array([[np.pi - 1e-3]]))
+    b, _ = gp.predict(np.array([[-np.pi + 1e-3]]))
+    assert a[0] == pytest.approx(b[0], abs=1e-3) and a[0] == pytest.approx(-1.0, abs=0.05)
+
+
+def test_bad_batches_are_clear_errors() -> None:
+    X, y, _ = _data(10)
+    with pytest.raises(GPError, match="only 10 valid samples"):
+        DisturbanceGP((False, False)).fit(X, y)
+    X, _, _ = _data(100)
+    with pytest.raises(GPError, match="do not vary"):
+        DisturbanceGP((False, False)).fit(X, np.full(100, 0.3))
+    y = RNG.normal(size=100)
+    y[:85] = np.nan  # NaN residuals are dropped before counting
+    with pytest.raises(GPError, match="only 15 valid"):
+        DisturbanceGP((False, False)).fit(X, y)
