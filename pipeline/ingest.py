@@ -157,9 +157,17 @@ def ingest_logs(
         result.flights.append(IngestedFlight(fid, path, folder, start, report, tables.residuals))
     result.flights.sort(key=lambda f: (f.start_ns, f.flight_id))
     with_residuals = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
+    learned = [
+        c
+        for c, lo, hi in zip(
+            system.channel_names, system.d_prior_lo, system.d_prior_hi, strict=True
+        )
+        if hi > lo
+    ]
     batches = make_batches(
-        with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed
-    )
+        with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed,
+        channels=learned, rate=profile.rate,
+    )  # fmt: skip
     batch_dir = out / "batches"
     shutil.rmtree(batch_dir, ignore_errors=True)
     batch_dir.mkdir()
@@ -182,6 +190,7 @@ def ingest_logs(
                 "window": batch_window if batch_mode == "sliding" else None,
                 "max_samples": max_samples,
                 "inputs": list(system.gp_inputs),
+                "channels": learned,
                 "seed": seed,
                 "list": [
                     {
@@ -190,6 +199,7 @@ def ingest_logs(
                         "flights": list(b.flights),
                         "samples": b.table.height,
                         "samples_before_thinning": b.samples_before_thinning,
+                        "time_thinning_lags": list(b.lags),
                     }
                     for b in batches
                 ],

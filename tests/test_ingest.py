@@ -233,3 +233,57 @@ def test_several_connections_on_one_topic_are_merged(tmp_path) -> None:
     contents = read_log(path, {"/quad/cmd": ["data"]})
     cmd = contents.topics["/quad/cmd"]
     assert cmd.connections == 2 and sorted(cmd.fields["data"]) == list(range(100))
+
+
+def _detrended_ar1_lag(phi: float, width: int, threshold: float = 0.2) -> int:
+    """First lag with autocorrelation below ``threshold`` of AR(1) noise less its centred
+    moving average, from theory: gamma_r(k) = sum_ij h_i h_j gamma_e(k + i - j) with
+    h = delta - box / width and gamma_e(k) = phi^|k|."""
+    half = width // 2
+    h = -np.ones(width) / width
+    h[half] += 1.0
+    i = np.arange(width)
+    lags = (i[:, None] - i[None, :]).ravel()
+    weights = (h[:, None] * h[None, :]).ravel()
+    gamma = [float(weights @ phi ** np.abs(k + lags)) for k in range(40)]
+    return next(k for k in range(1, 40) if gamma[k] / gamma[0] < threshold)
+
+
+def test_correlation_lag_of_a_known_process() -> None:
+    """AR(1), phi = 0.8: the raw autocorrelation 0.8^k falls below 0.2 at k = 8; less
+    its 1 s moving average (what the estimator sees) it does at the lag theory gives."""
+    from reachaudit.pipeline.batches import correlation_lag, thin_in_time
+
+    rng = np.random.default_rng(5)
+    rows = []
+    for seg in range(3):
+        e = np.zeros(4000)
+        for i in range(1, 4000):
+            e[i] = 0.8 * e[i - 1] + rng.normal()
+        slow = np.sin(np.arange(4000) / 300.0)  # a slow deterministic part, detrended away
+        rows.append(pl.DataFrame({"segment": seg, "d_accel": slow + e, "valid": True}))
+    table = pl.concat(rows)
+    expected = _detrended_ar1_lag(0.8, 101)
+    assert expected == 6  # the moving average takes part of the slow AR variance
+    assert correlation_lag(table, ["d_accel"], 100.0) == expected
+    thinned = thin_in_time(table, 8)
+    assert thinned.height == 3 * 500
+    assert correlation_lag(table, [], 100.0) == 1
+
+
+def test_ingested_batches_are_thinned_to_the_correlation_lag(tmp_path) -> None:
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample" / "quadrotor"
+    result = ingest_logs(
+        sorted(sample.glob("*.mcap"))[:2],
+        load_system("quadrotor"),
+        load_profile("quadrotor"),
+        tmp_path,
+    )
+    doc = json.loads((tmp_path / "ingest.json").read_text())
+    lags = doc["batches"]["list"][-1]["time_thinning_lags"]
+    # the residual's correlation here: the filter (sigma ~ 50 ms) and 50 ms turbulence
+    assert all(5 <= lag <= 20 for lag in lags), lags
+    assert doc["batches"]["channels"] == ["accel"]
+    batch = pl.read_parquet(tmp_path / "batches" / "batch_1.parquet")
+    valid = result.flights[0].residuals.filter(pl.col("valid")).height
+    assert batch.height < valid / 4
