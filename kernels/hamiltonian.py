@@ -55,14 +55,17 @@ def lax_friedrichs(
     a: float,
     b: float,
     dt: float,
+    floor: float,
 ) -> np.ndarray:
-    """The Runge-Kutta stage ``a V0 + b (V + dt min(0, H_LF))`` at every node (N,).
+    """The Runge-Kutta stage ``max(floor, a V0 + b (V + dt min(0, H_LF)))`` at every node.
 
     Dm, Dp (n, N): left and right derivatives of V; h (N, n). ``g``, ``gd`` and the
     disturbance box ``dm``, ``dh`` hold one row per node, or a single row shared by all
     (the memory traffic is what this kernel costs). The dissipation coefficient is the
     tight bound of :func:`dissipation`, computed here from the same numbers.
-    (``a = 0, b = 1, dt = 1, V = 0`` gives the rate ``min(0, H_LF)`` itself.)
+    (``a = 0, b = 1, dt = 1, V = 0, floor = -inf`` gives the rate ``min(0, H_LF)``.)
+    ``floor`` < 0 bounds V from below: that solves the same game for ``max(l, floor)``,
+    whose kernel ``{V >= 0}`` is the same (see :mod:`reachaudit.kernels.solver`).
     """
     n, N = Dm.shape
     m = um.shape[0]
@@ -95,7 +98,7 @@ def lax_friedrichs(
             for d in range(n):
                 e += 0.5 * (Dm[d, i] + Dp[d, i]) * gd[igd, d, q]
             value += e * dm[idd, q] - abs(e) * dh[idd, q]
-        out[i] = a * V0[i] + b * (V[i] + dt * min(0.0, value))
+        out[i] = max(floor, a * V0[i] + b * (V[i] + dt * min(0.0, value)))
     return out
 
 

@@ -7,6 +7,13 @@ dissipation from the tight per-node bounds, upwind ENO2 or WENO5 derivatives and
 Runge-Kutta steps at a fixed CFL number. The kernel is ``{V >= 0}``; the iteration
 stops when ``max |V(tau) - V(tau - window)|`` over the nodes away from the outer faces
 (and, optionally, near the zero level) falls below ``tol``.
+
+Outside the kernel V falls for as long as one iterates (trajectories leave K for good),
+so the jump across K's boundary grows and the scheme's dissipation erodes the kernel from
+outside, the more the wider D(x) is there. V is therefore bounded below by
+``c = min l < 0`` over the grid: that is the exact solution for the constraint
+``max(l, c)``, and as ``max(., c)`` commutes with the minimum of ``l`` along trajectories,
+``max(V, c)`` has the same kernel ``{V >= 0}`` and the same values where ``V >= c``.
 """
 
 from __future__ import annotations
@@ -199,7 +206,7 @@ class Problem:
     def rate(self, V: np.ndarray, scheme: str) -> np.ndarray:
         """``dV/dtau`` on the grid."""
         zero = np.zeros(self.grid.size, dtype=V.dtype)
-        return self.stage(V, zero, 0.0, 1.0, 1.0, scheme, zero).reshape(self.grid.shape)
+        return self.stage(V, zero, 0.0, 1.0, 1.0, scheme, zero, -np.inf).reshape(self.grid.shape)
 
     def stage(
         self,
@@ -210,9 +217,10 @@ class Problem:
         dt: float,
         scheme: str,
         base: np.ndarray | None = None,
+        floor: float | None = None,
     ) -> np.ndarray:
-        """One Runge-Kutta stage ``a V0 + b (base + dt dV/dtau(V))``, flat (N,); ``base``
-        defaults to V."""
+        """One Runge-Kutta stage ``max(floor, a V0 + b (base + dt dV/dtau(V)))``, flat (N,);
+        ``base`` defaults to V, ``floor`` to ``min(l)`` (or -inf where ``l >= 0``)."""
         N = self.grid.size
         if self._buffers is None or self._buffers[0].dtype != V.dtype:
             self._buffers = (
@@ -224,7 +232,14 @@ class Problem:
         return lax_friedrichs(
             Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh,
             (V if base is None else base).ravel(), V0.ravel(), a, b, dt,
+            self.floor if floor is None else floor,
         )  # fmt: skip
+
+    @property
+    def floor(self) -> float:
+        """The lower bound of V: ``min l`` where it is negative (see the module doc)."""
+        low = float(self.l.min())
+        return low if low < 0 else -np.inf
 
 
 #: (a, b) of each TVD Runge-Kutta stage: V_s = a V_n + b (V_{s-1} + dt L(V_{s-1})).

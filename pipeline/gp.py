@@ -205,6 +205,35 @@ class DisturbanceGP:
             std[s : s + chunk] = self.y_scale_ * np.sqrt(var)
         return mean, std
 
+    _STATE = (
+        "x_mean_", "x_scale_", "length_scales_", "basis_", "alpha_", "chol_",
+    )  # fmt: skip
+
+    def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        """The fitted model as named arrays (for ``np.savez``; no pickles)."""
+        out = {f"{prefix}{k.rstrip('_')}": np.asarray(getattr(self, k)) for k in self._STATE}
+        if self.method_ != "exact":
+            out[f"{prefix}chol_uu"] = self.chol_uu_
+        scalars = [self.y_mean_, self.y_scale_, self.signal_var_, self.noise_var_]
+        out[f"{prefix}scalars"] = np.asarray(scalars)
+        out[f"{prefix}periodic"] = np.asarray(self.features.periodic)
+        out[f"{prefix}method"] = np.asarray(self.method_)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str) -> DisturbanceGP:
+        """A fitted model back from :meth:`to_arrays`."""
+        gp = cls(tuple(bool(v) for v in arrays[f"{prefix}periodic"]))
+        for k in cls._STATE:
+            setattr(gp, k, np.asarray(arrays[f"{prefix}{k.rstrip('_')}"]))
+        gp.method_ = str(arrays[f"{prefix}method"])
+        if gp.method_ != "exact":
+            gp.chol_uu_ = np.asarray(arrays[f"{prefix}chol_uu"])
+        gp.y_mean_, gp.y_scale_, gp.signal_var_, gp.noise_var_ = (
+            float(v) for v in arrays[f"{prefix}scalars"]
+        )
+        return gp
+
     def hyperparameters(self) -> dict[str, float | list[float]]:
         """``sigma_f^2``, ``sigma_n^2`` (residual units squared), ARD lengthscales."""
         return {

@@ -157,13 +157,7 @@ def ingest_logs(
         result.flights.append(IngestedFlight(fid, path, folder, start, report, tables.residuals))
     result.flights.sort(key=lambda f: (f.start_ns, f.flight_id))
     with_residuals = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
-    learned = [
-        c
-        for c, lo, hi in zip(
-            system.channel_names, system.d_prior_lo, system.d_prior_hi, strict=True
-        )
-        if hi > lo
-    ]
+    learned = list(system.learned_channels)
     batches = make_batches(
         with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed,
         channels=learned, rate=profile.rate,

@@ -272,6 +272,74 @@ def ingest(
 
 
 @app.command()
+def learn(
+    logs: Annotated[
+        list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    system: SystemOpt = "quadrotor",
+    profile: Annotated[
+        str | None, typer.Option(help="Profile file (default: the system's).")
+    ] = None,
+    m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
+    batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
+    batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
+    max_samples: Annotated[int, typer.Option(min=10, help="Samples per GP batch.")] = 4000,
+    restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
+    seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Fit GP disturbance models batch after batch and tabulate D(x) on the grid.
+
+    Example: reachaudit learn data/sample/quadrotor/*.mcap --system quadrotor --out learned/
+
+    Writes OUT/ingest/ (as reachaudit ingest), OUT/batch_<k>/gp.npz,
+    OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts and
+    the calibration of batch k on flight k + 1).
+    """
+    from .pipeline.ingest import ingest_logs
+    from .pipeline.learn import learn_batches
+    from .pipeline.profiles import ProfileError, load_profile
+    from .systems import load_system
+
+    def body() -> int:
+        sys_model = load_system(system)
+        try:
+            prof = load_profile(profile or sys_model.name)
+        except ProfileError as exc:
+            raise UsageError(str(exc)) from None
+        with err.status("ingesting") as status:
+            result = ingest_logs(
+                logs, sys_model, prof, out / "ingest",
+                progress=lambda p: status.update(f"ingesting {p}"),
+                batch_mode=batch_mode, batch_window=batch_window,
+                max_samples=max_samples, seed=seed,
+            )  # fmt: skip
+        for fail in result.failures:
+            err.print(f"[red]failed[/] {fail['error']}")
+        doc = json.loads((out / "ingest" / "ingest.json").read_text())
+        flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
+        with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
+            models = learn_batches(
+                sys_model, doc["batches"]["list"], out / "ingest", out, flights,
+                m=m, seed=seed, restarts=restarts,
+            )  # fmt: skip
+        for b in models:
+            cal = b.report.get("calibration")
+            text = ", ".join(
+                f"{c}: {v['inside_m_sigma']:.0%} of {cal['flight']} inside mu +/- {m:g} sigma"
+                for c, v in (cal or {}).get("channels", {}).items()
+            )
+            err.print(f"batch {b.index} ({len(b.report['flights'])} flights) {text}")
+        err.print(f"report: {out / 'learn.json'}")
+        if as_json:
+            typer.echo(json.dumps({"learn": str(out / "learn.json"), "failures": result.failures}))
+        return 2 if result.failures else 0
+
+    raise typer.Exit(_run(body))
+
+
+@app.command()
 def kernel(
     out: Annotated[Path, typer.Option("--out", "-o", help="The safe-set file (.npz).")],
     system: SystemOpt = "quadrotor",
@@ -356,7 +424,6 @@ def _pending(command: str, issue: int) -> None:
 
 
 _PENDING = {
-    "learn": (5, "Fit GP disturbance models batch after batch."),
     "replay": (6, "Replay flights counterfactually under the safety supervisors."),
     "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
     "gap": (8, "Diagnose the sim-to-real gap."),

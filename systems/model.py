@@ -130,6 +130,13 @@ class System:
         """Number of disturbance channels k."""
         return len(self.channel_names)
 
+    @property
+    def learned_channels(self) -> tuple[str, ...]:
+        """Channels whose prior box has width: the ones a GP learns (a zero-width prior is
+        a channel the model says is exactly known)."""
+        width = self.d_prior_hi - self.d_prior_lo
+        return tuple(c for c, w in zip(self.channel_names, width, strict=True) if w > 0)
+
     def state_index(self, name: str) -> int:
         """Index of a state by name, with a clear error."""
         try:

@@ -1,0 +1,183 @@
+"""``reachaudit learn``: a GP disturbance model and a D(x) table per training batch.
+
+Batch k (flights 1..k, see :mod:`reachaudit.pipeline.batches`) gives, per learned
+channel (those whose prior box has width), a :class:`~reachaudit.pipeline.gp.DisturbanceGP`
+on the system's GP inputs. Its mean and standard deviation are tabulated on the system's
+grid over those inputs: ``D(x) = mu(x) +/- m sigma(x)`` (paper eq. 9). The calibration of
+batch k is measured on flight k + 1, which it has not seen.
+
+Writes ``OUT/batch_<k>/gp.npz`` (the fitted models as arrays), ``OUT/batch_<k>/
+disturbance.npz`` (CLI.md) and ``OUT/learn.json``; everything atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from .. import __version__
+from ..systems import System
+from .gp import DisturbanceGP, GPError
+from .ingest import write_json
+
+CHUNK = 50_000
+
+
+@dataclass(frozen=True)
+class BatchModel:
+    """The GPs of one batch, by channel, and their report."""
+
+    index: int
+    models: dict[str, DisturbanceGP]
+    report: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TableGrid:
+    """The grid of a disturbance table: the system's grid over the GP's input states
+    (node i at ``lo + i (hi - lo) / (n - 1)``, or ``/ n`` on a periodic axis, as CLI.md)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    shape: tuple[int, ...]
+    periodic: np.ndarray
+    names: tuple[str, ...]
+
+    @classmethod
+    def for_system(cls, system: System) -> TableGrid:
+        """The system grid restricted to ``system.gp_inputs``."""
+        dims = [system.state_index(n) for n in system.gp_inputs]
+        return cls(
+            system.grid_min[dims], system.grid_max[dims],
+            tuple(system.grid_shape[i] for i in dims), system.periodic[dims], system.gp_inputs,
+        )  # fmt: skip
+
+    def points(self) -> np.ndarray:
+        """All nodes (N, len(names)) in C order."""
+        axes = [
+            lo + np.arange(n) * (hi - lo) / (n if per else n - 1)
+            for lo, hi, n, per in zip(self.lo, self.hi, self.shape, self.periodic, strict=True)
+        ]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        return np.stack([g.ravel() for g in mesh], axis=1)
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def calibration(
+    models: dict[str, DisturbanceGP], inputs: tuple[str, ...], table: pl.DataFrame, m: float
+) -> dict[str, dict[str, float]]:
+    """Per channel, on a flight's valid residuals: the fraction inside mu +/- m sigma and
+    the RMS of residual minus mu."""
+    valid = table.filter(pl.col("valid"))
+    X = valid.select(list(inputs)).to_numpy()
+    out = {}
+    for channel, gp in models.items():
+        y = valid[f"d_{channel}"].to_numpy()
+        mu, sd = gp.predict(X)
+        out[channel] = {
+            "samples": len(y),
+            "inside_m_sigma": float(np.mean(np.abs(y - mu) <= m * sd)),
+            "rms_residual_minus_mu": float(np.sqrt(np.mean((y - mu) ** 2))),
+        }
+    return out
+
+
+def learn_batches(
+    system: System,
+    batches: list[dict[str, Any]],
+    ingest_dir: Path,
+    out: Path,
+    flights: list[tuple[str, pl.DataFrame]],
+    m: float = 2.0,
+    seed: int = 0,
+    restarts: int = 2,
+) -> list[BatchModel]:
+    """Fit every batch listed in ``ingest.json`` and write its files into ``out``.
+
+    ``flights`` are the (id, residual table) of all flights in order, for calibration.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    channels = system.learned_channels
+    inputs = system.gp_inputs
+    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
+    grid = TableGrid.for_system(system)
+    points = grid.points()
+    order = [fid for fid, _ in flights]
+    results = []
+    for entry in batches:
+        k = entry["batch"]
+        table = pl.read_parquet(ingest_dir / entry["file"])
+        X = table.select(list(inputs)).to_numpy()
+        models: dict[str, DisturbanceGP] = {}
+        arrays: dict[str, np.ndarray] = {}
+        report: dict[str, Any] = {"batch": k, "flights": entry["flights"], "channels": {}}
+        for channel in channels:
+            start = time.perf_counter()
+            try:
+                gp = DisturbanceGP(periodic, restarts=restarts, seed=seed + k).fit(
+                    X, table[f"d_{channel}"].to_numpy()
+                )
+            except GPError as exc:
+                report["channels"][channel] = {"error": str(exc)}
+                continue
+            models[channel] = gp
+            arrays |= gp.to_arrays(f"{channel}__")
+            mu = np.empty(len(points))
+            sd = np.empty(len(points))
+            for s in range(0, len(points), CHUNK):
+                mu[s : s + CHUNK], sd[s : s + CHUNK] = gp.predict(points[s : s + CHUNK])
+            arrays[f"{channel}__table_mu"] = mu.reshape(grid.shape)
+            arrays[f"{channel}__table_sigma"] = sd.reshape(grid.shape)
+            report["channels"][channel] = {
+                "samples": gp.n_samples_,
+                "method": gp.method_,
+                "hyperparameters": gp.hyperparameters(),
+                "hyperparameter_samples": gp.hyper_samples_,
+                "seconds": round(time.perf_counter() - start, 3),
+            }
+        last = order.index(entry["flights"][-1])
+        if last + 1 < len(flights) and models:
+            held_out, held_table = flights[last + 1]
+            report["calibration"] = {
+                "flight": held_out,
+                "m": m,
+                "channels": calibration(models, inputs, held_table, m),
+            }
+        folder = out / f"batch_{k}"
+        folder.mkdir(exist_ok=True)
+        _save_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
+        table_arrays: dict[str, np.ndarray] = {
+            "grid_min": grid.lo, "grid_max": grid.hi, "shape": np.asarray(grid.shape),
+            "dim_names": np.asarray(grid.names), "m": np.asarray(m),
+        }  # fmt: skip
+        for channel in models:
+            table_arrays[f"mu_{channel}"] = arrays[f"{channel}__table_mu"]
+            table_arrays[f"sigma_{channel}"] = arrays[f"{channel}__table_sigma"]
+        meta = report | {"system": system.name, "reachaudit": __version__}
+        _save_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
+        results.append(BatchModel(k, models, report))
+    write_json(
+        out / "learn.json",
+        {
+            "reachaudit": __version__,
+            "system": system.name,
+            "system_digest": system.digest,
+            "m": m,
+            "inputs": list(inputs),
+            "seed": seed,
+            "batches": [r.report for r in results],
+        },
+    )
+    return results

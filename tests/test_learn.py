@@ -1,0 +1,69 @@
+"""reachaudit learn: batches of GP models, D(x) tables, calibration, and Fig. 4."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit.cli import app
+from reachaudit.kernels.grid import Grid
+from reachaudit.kernels.solver import DisturbanceBox, SolverSettings, solve
+from reachaudit.pipeline.gp import DisturbanceGP
+from reachaudit.systems import load_system
+
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "quadrotor"
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("learned")
+    logs = [str(p) for p in sorted(SAMPLE.glob("*.mcap"))[:2]]
+    result = CliRunner().invoke(app, ["learn", *logs, "--out", str(out), "--restarts", "1"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_learn_writes_gp_tables_and_calibration(learned: Path) -> None:
+    doc = json.loads((learned / "learn.json").read_text())
+    first, second = doc["batches"]
+    assert first["flights"] == ["quadrotor_s7_f001"] and len(second["flights"]) == 2
+    cal = first["calibration"]
+    assert cal["flight"] == "quadrotor_s7_f002"
+    # the held-out flight's residuals inside mu +/- 2 sigma: the issue asks for 90-98%
+    assert 0.90 <= cal["channels"]["accel"]["inside_m_sigma"] <= 0.98
+    assert "calibration" not in second  # no later flight to hold out
+    with np.load(learned / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
+        assert list(f["dim_names"]) == ["z", "vz"] and f["mu_accel"].shape == (41, 41)
+        assert float(f["m"]) == 2.0 and np.all(f["sigma_accel"] > 0)
+        assert "rotor" not in {k.split("_", 1)[1] for k in f.files if k.startswith("mu_")}
+
+
+def test_saved_gp_predicts_what_the_fitted_one_did(learned: Path) -> None:
+    with np.load(learned / "batch_1" / "gp.npz", allow_pickle=False) as f:
+        arrays = dict(f)
+    gp = DisturbanceGP.from_arrays(arrays, "accel__")
+    with np.load(learned / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
+        mu_table, sd_table = f["mu_accel"], f["sigma_accel"]
+        lo, hi = f["grid_min"], f["grid_max"]
+    z = np.linspace(lo[0], hi[0], 41)[7]
+    vz = np.linspace(lo[1], hi[1], 41)[22]
+    mu, sd = gp.predict(np.array([[z, vz]]))
+    assert mu[0] == pytest.approx(mu_table[7, 22]) and sd[0] == pytest.approx(sd_table[7, 22])
+
+
+def test_learned_disturbance_grows_the_kernel_as_in_fig4(learned: Path) -> None:
+    """The data show a disturbance far smaller than the conservative prior +/-2 m/s^2,
+    so the kernel under D = mu +/- 2 sigma is larger than the prior's (paper Fig. 4)."""
+    q = load_system("quadrotor")
+    grid = Grid.for_system(q, (31, 31, 21))
+    fast = SolverSettings.with_accuracy("fast")
+    prior = solve(q, grid, settings=fast)
+    box = DisturbanceBox.from_table(learned / "batch_2" / "disturbance.npz", q, grid)
+    omega = solve(q, grid, box, fast)
+    assert prior.converged and omega.converged
+    assert omega.volume_fraction > 1.2 * prior.volume_fraction
+    assert np.all((prior.V >= 0) <= (omega.V >= 0))  # it contains the prior's kernel
