@@ -103,10 +103,15 @@ def learn_batches(
     m: float = 2.0,
     seed: int = 0,
     restarts: int = 2,
+    fallback: float | None = None,
 ) -> list[BatchModel]:
     """Fit every batch listed in ``ingest.json`` and write its files into ``out``.
 
     ``flights`` are the (id, residual table) of all flights in order, for calibration.
+    ``fallback``: where the GP's latent standard deviation exceeds this fraction of
+    ``sigma_f`` (it knows nothing there), the table holds the prior D0 instead (as
+    ``mu`` = its centre, ``sigma`` = its half-width / m); None keeps the paper's plain
+    ``mu +/- m sigma`` everywhere.
     """
     out.mkdir(parents=True, exist_ok=True)
     channels = system.learned_channels
@@ -136,8 +141,17 @@ def learn_batches(
             arrays |= gp.to_arrays(f"{channel}__")
             mu = np.empty(len(points))
             sd = np.empty(len(points))
+            latent = np.empty(len(points))
             for s in range(0, len(points), CHUNK):
                 mu[s : s + CHUNK], sd[s : s + CHUNK] = gp.predict(points[s : s + CHUNK])
+                latent[s : s + CHUNK] = gp.predict(points[s : s + CHUNK], latent=True)[1]
+            unknown = np.zeros(len(points), dtype=bool)
+            if fallback is not None:
+                sigma_f = np.sqrt(gp.hyperparameters()["sigma_f2"])
+                unknown = latent >= fallback * sigma_f
+                c = system.channel_index(channel)
+                lo, hi = system.d_prior_lo[c], system.d_prior_hi[c]
+                mu[unknown], sd[unknown] = 0.5 * (lo + hi), 0.5 * (hi - lo) / m
             arrays[f"{channel}__table_mu"] = mu.reshape(grid.shape)
             arrays[f"{channel}__table_sigma"] = sd.reshape(grid.shape)
             report["channels"][channel] = {
@@ -145,6 +159,7 @@ def learn_batches(
                 "method": gp.method_,
                 "hyperparameters": gp.hyperparameters(),
                 "hyperparameter_samples": gp.hyper_samples_,
+                "prior_fallback_fraction": float(unknown.mean()),
                 "seconds": round(time.perf_counter() - start, 3),
             }
         last = order.index(entry["flights"][-1])
@@ -175,6 +190,7 @@ def learn_batches(
             "system": system.name,
             "system_digest": system.digest,
             "m": m,
+            "fallback": fallback,
             "inputs": list(inputs),
             "seed": seed,
             "batches": [r.report for r in results],

@@ -287,6 +287,13 @@ def learn(
     max_samples: Annotated[int, typer.Option(min=10, help="Samples per GP batch.")] = 4000,
     restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
+    fallback: Annotated[
+        float | None,
+        typer.Option(
+            help="Use the prior D0 where the GP's latent sigma exceeds this fraction of "
+            "sigma_f (it knows nothing there), e.g. 0.9; default: the paper's plain rule."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
     """Fit GP disturbance models batch after batch and tabulate D(x) on the grid.
@@ -322,7 +329,7 @@ def learn(
         with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
             models = learn_batches(
                 sys_model, doc["batches"]["list"], out / "ingest", out, flights,
-                m=m, seed=seed, restarts=restarts,
+                m=m, seed=seed, restarts=restarts, fallback=fallback,
             )  # fmt: skip
         for b in models:
             cal = b.report.get("calibration")

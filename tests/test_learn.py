@@ -67,3 +67,28 @@ def test_learned_disturbance_grows_the_kernel_as_in_fig4(learned: Path) -> None:
     assert prior.converged and omega.converged
     assert omega.volume_fraction > 1.2 * prior.volume_fraction
     assert np.all((prior.V >= 0) <= (omega.V >= 0))  # it contains the prior's kernel
+
+
+def test_prior_fallback_where_the_gp_knows_nothing(tmp_path) -> None:
+    """With --fallback 0.5 the table holds D0 exactly where the saved GP's latent sigma
+    is at least half of sigma_f. (On this flight the GP's latent sigma reaches at most
+    0.67 sigma_f over the table, so the usual 0.9 would leave it untouched.)"""
+    logs = [str(sorted(SAMPLE.glob("*.mcap"))[0])]
+    out = tmp_path / "fb"
+    args = ["learn", *logs, "--out", str(out), "--restarts", "0", "--fallback", "0.5"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "learn.json").read_text())
+    share = doc["batches"][0]["channels"]["accel"]["prior_fallback_fraction"]
+    assert 0.0 < share < 0.2
+    with np.load(out / "batch_1" / "gp.npz", allow_pickle=False) as f:
+        gp = DisturbanceGP.from_arrays(dict(f), "accel__")
+    with np.load(out / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
+        mu, sigma, m = f["mu_accel"], f["sigma_accel"], float(f["m"])
+        lo, hi, shape = f["grid_min"], f["grid_max"], tuple(f["shape"])
+    Z, VZ = np.meshgrid(
+        *(np.linspace(a, b, n) for a, b, n in zip(lo, hi, shape, strict=True)), indexing="ij"
+    )
+    _, latent = gp.predict(np.c_[Z.ravel(), VZ.ravel()], latent=True)
+    unknown = (latent >= 0.5 * np.sqrt(gp.signal_var_) * gp.y_scale_).reshape(shape)
+    assert np.array_equal(np.isclose(mu, 0.0) & np.isclose(sigma, 2.0 / m), unknown)
