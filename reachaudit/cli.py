@@ -210,6 +210,30 @@ def simulate(
     _run(body)
 
 
+def _ingest(
+    logs: list[Path], system: str, profile: str | None, out: Path, **batching: Any
+) -> tuple[Any, Any]:
+    """Load the system and its profile and ingest ``logs`` into ``out`` with a status line;
+    failures are printed. Returns the system and the ingest result."""
+    from .pipeline.ingest import ingest_logs
+    from .pipeline.profiles import ProfileError, load_profile
+    from .systems import load_system
+
+    sys_model = load_system(system)
+    try:
+        prof = load_profile(profile or sys_model.name)
+    except ProfileError as exc:
+        raise UsageError(str(exc)) from None
+    with err.status("ingesting") as status:
+        result = ingest_logs(
+            logs, sys_model, prof, out, progress=lambda p: status.update(f"ingesting {p}"),
+            **batching,
+        )  # fmt: skip
+    for fail in result.failures:
+        err.print(f"[red]failed[/] {fail['error']}")
+    return sys_model, result
+
+
 @app.command()
 def ingest(
     logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
@@ -235,29 +259,16 @@ def ingest(
     OUT/batches/batch_<k>.parquet and OUT/ingest.json. A log that cannot be read is
     listed with the reason and the others go on; the exit code is then 2.
     """
-    from .pipeline.ingest import ingest_logs
-    from .pipeline.profiles import ProfileError, load_profile
-    from .systems import load_system
 
     def body() -> int:
-        sys_model = load_system(system)
-        try:
-            prof = load_profile(profile or sys_model.name)
-        except ProfileError as exc:
-            raise UsageError(str(exc)) from None
-        with err.status("ingesting") as status:
-            result = ingest_logs(
-                logs, sys_model, prof, out,
-                progress=lambda p: status.update(f"ingesting {p}"),
-                batch_mode=batch_mode, batch_window=batch_window,
-                max_samples=max_samples, seed=seed,
-            )  # fmt: skip
+        _, result = _ingest(
+            logs, system, profile, out, batch_mode=batch_mode, batch_window=batch_window,
+            max_samples=max_samples, seed=seed,
+        )  # fmt: skip
         for f in result.flights:
             rows = f.report["rows"]
             nwarn = len(f.report["warnings"])
             err.print(f"[green]ok[/] {f.log} -> {f.folder} ({rows} rows, {nwarn} warnings)")
-        for fail in result.failures:
-            err.print(f"[red]failed[/] {fail['error']}")
         err.print(f"report: {out / 'ingest.json'}")
         if as_json:
             summary = {
@@ -304,26 +315,13 @@ def learn(
     OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts and
     the calibration of batch k on flight k + 1).
     """
-    from .pipeline.ingest import ingest_logs
     from .pipeline.learn import learn_batches
-    from .pipeline.profiles import ProfileError, load_profile
-    from .systems import load_system
 
     def body() -> int:
-        sys_model = load_system(system)
-        try:
-            prof = load_profile(profile or sys_model.name)
-        except ProfileError as exc:
-            raise UsageError(str(exc)) from None
-        with err.status("ingesting") as status:
-            result = ingest_logs(
-                logs, sys_model, prof, out / "ingest",
-                progress=lambda p: status.update(f"ingesting {p}"),
-                batch_mode=batch_mode, batch_window=batch_window,
-                max_samples=max_samples, seed=seed,
-            )  # fmt: skip
-        for fail in result.failures:
-            err.print(f"[red]failed[/] {fail['error']}")
+        sys_model, result = _ingest(
+            logs, system, profile, out / "ingest", batch_mode=batch_mode,
+            batch_window=batch_window, max_samples=max_samples, seed=seed,
+        )  # fmt: skip
         doc = json.loads((out / "ingest" / "ingest.json").read_text())
         flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
         with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
