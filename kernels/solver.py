@@ -173,8 +173,8 @@ class Problem:
     uh: np.ndarray
     dm: np.ndarray
     dh: np.ndarray
-    alpha: np.ndarray
     l: np.ndarray
+    max_rate: float  # max over nodes of sum_i alpha_i(x) / dx_i, for the CFL step
     _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @classmethod
@@ -192,16 +192,16 @@ class Problem:
         uh = 0.5 * (system.u_max - system.u_min)
         dm = 0.5 * (disturbance.lo + disturbance.hi)
         dh = 0.5 * (disturbance.hi - disturbance.lo)
-        alpha = dissipation(h, g, gd, um, uh, dm, dh)
+        # the kernel recomputes alpha per node; only its CFL bound is kept here
+        max_rate = float(np.max(dissipation(h, g, gd, um, uh, dm, dh) @ (1.0 / grid.dx)))
         g, gd = _shared(g), _shared(gd)
         t = np.dtype(dtype)
-        cast = [a.astype(t) for a in (h, g, gd, um, uh, dm, dh, alpha)]
-        return cls(grid, *cast, system.l_batch(X).reshape(grid.shape).astype(t))
+        cast = [a.astype(t) for a in (h, g, gd, um, uh, dm, dh)]
+        return cls(grid, *cast, system.l_batch(X).reshape(grid.shape).astype(t), max_rate)
 
     def stable_dt(self, cfl: float) -> float:
         """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""
-        rate = float(np.max(self.alpha.astype(np.float64) @ (1.0 / self.grid.dx)))
-        return cfl / rate if rate > 0 else np.inf
+        return cfl / self.max_rate if self.max_rate > 0 else np.inf
 
     def rate(self, V: np.ndarray, scheme: str) -> np.ndarray:
         """``dV/dtau`` on the grid."""
