@@ -39,6 +39,21 @@ def dissipation(
     return np.abs(centre) + spread
 
 
+BLOCK = 1024  # nodes per task: the temporaries of one block stay in L1/L2
+
+
+@njit(inline="always", **JIT)
+def _column(table: np.ndarray, r: int, c: int, lo: int, hi: int, out: np.ndarray) -> None:
+    """``table[r, c, lo:hi]`` into ``out``, or its single column broadcast."""
+    if table.shape[2] == 1:
+        v = table[r, c, 0]
+        for t in range(hi - lo):
+            out[t] = v
+    else:
+        for t in range(hi - lo):
+            out[t] = table[r, c, lo + t]
+
+
 @njit(parallel=True, **JIT)
 def lax_friedrichs(
     Dm: np.ndarray,
@@ -59,46 +74,61 @@ def lax_friedrichs(
 ) -> np.ndarray:
     """The Runge-Kutta stage ``max(floor, a V0 + b (V + dt min(0, H_LF)))`` at every node.
 
-    Dm, Dp (n, N): left and right derivatives of V; h (N, n). ``g``, ``gd`` and the
-    disturbance box ``dm``, ``dh`` hold one row per node, or a single row shared by all
-    (the memory traffic is what this kernel costs). The dissipation coefficient is the
-    tight bound of :func:`dissipation`, computed here from the same numbers.
+    Node-last layout: Dm, Dp (n, N) left and right derivatives of V; h (n, N); g (n, m,
+    N or 1); gd (n, k, N or 1); disturbance box mid/half dm, dh (1, k, N or 1), where a
+    last axis of 1 is shared by every node. The dissipation coefficient is the tight
+    bound of :func:`dissipation`, computed here from the same numbers. Blocks of nodes
+    are processed with the node index innermost, so every loop vectorises.
     (``a = 0, b = 1, dt = 1, V = 0, floor = -inf`` gives the rate ``min(0, H_LF)``.)
     ``floor`` < 0 bounds V from below: that solves the same game for ``max(l, floor)``,
     whose kernel ``{V >= 0}`` is the same (see :mod:`reachaudit.kernels.solver`).
     """
     n, N = Dm.shape
-    m = um.shape[0]
-    k = dm.shape[1]
-    sg = 0 if g.shape[0] == 1 else 1  # row strides: 0 where one row serves every node
-    sgd = 0 if gd.shape[0] == 1 else 1
-    sd = 0 if dm.shape[0] == 1 else 1
+    m, k = um.shape[0], dm.shape[1]
     out = np.empty(N, dtype=Dm.dtype)
-    for i in prange(N):
-        ig, igd, idd = i * sg, i * sgd, i * sd
-        value = 0.0
-        for d in range(n):
-            centre = h[i, d]
-            spread = 0.0
-            for j in range(m):
-                centre += g[ig, d, j] * um[j]
-                spread += abs(g[ig, d, j]) * uh[j]
-            for q in range(k):
-                centre += gd[igd, d, q] * dm[idd, q]
-                spread += abs(gd[igd, d, q]) * dh[idd, q]
-            alpha = abs(centre) + spread
-            value += 0.5 * (Dm[d, i] + Dp[d, i]) * h[i, d] + 0.5 * alpha * (Dp[d, i] - Dm[d, i])
-        for j in range(m):
-            c = 0.0
-            for d in range(n):
-                c += 0.5 * (Dm[d, i] + Dp[d, i]) * g[ig, d, j]
-            value += c * um[j] + abs(c) * uh[j]
+    for block in prange((N + BLOCK - 1) // BLOCK):
+        lo = block * BLOCK
+        hi = min(N, lo + BLOCK)
+        L = hi - lo
+        scratch = np.empty((5, L))
+        value, p, w, centre, spread = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+        value[:] = 0.0
+        col = np.empty(L)
+        c = np.zeros((m, L))
+        e = np.zeros((k, L))
+        dmid, dhalf = np.empty((k, L)), np.empty((k, L))
         for q in range(k):
-            e = 0.0
-            for d in range(n):
-                e += 0.5 * (Dm[d, i] + Dp[d, i]) * gd[igd, d, q]
-            value += e * dm[idd, q] - abs(e) * dh[idd, q]
-        out[i] = max(floor, a * V0[i] + b * (V[i] + dt * min(0.0, value)))
+            _column(dm, 0, q, lo, hi, dmid[q])
+            _column(dh, 0, q, lo, hi, dhalf[q])
+        for d in range(n):
+            for t in range(L):
+                p[t] = 0.5 * (Dm[d, lo + t] + Dp[d, lo + t])
+                w[t] = 0.5 * (Dp[d, lo + t] - Dm[d, lo + t])
+                centre[t] = h[d, lo + t]
+                spread[t] = 0.0
+            for j in range(m):
+                _column(g, d, j, lo, hi, col)
+                for t in range(L):
+                    centre[t] += col[t] * um[j]
+                    spread[t] += abs(col[t]) * uh[j]
+                    c[j, t] += p[t] * col[t]
+            for q in range(k):
+                _column(gd, d, q, lo, hi, col)
+                for t in range(L):
+                    centre[t] += col[t] * dmid[q, t]
+                    spread[t] += abs(col[t]) * dhalf[q, t]
+                    e[q, t] += p[t] * col[t]
+            for t in range(L):
+                value[t] += p[t] * h[d, lo + t] + (abs(centre[t]) + spread[t]) * w[t]
+        for j in range(m):
+            for t in range(L):
+                value[t] += c[j, t] * um[j] + abs(c[j, t]) * uh[j]
+        for q in range(k):
+            for t in range(L):
+                value[t] += e[q, t] * dmid[q, t] - abs(e[q, t]) * dhalf[q, t]
+        for t in range(L):
+            i = lo + t
+            out[i] = max(floor, a * V0[i] + b * (V[i] + dt * min(0.0, value[t])))
     return out
 
 

@@ -155,15 +155,19 @@ class Solution:
         return float(np.mean(self.V >= 0))
 
 
-def _shared(table: np.ndarray) -> np.ndarray:
-    """A per-node table (N, ...) as one row when every node has the same values."""
-    return table[:1] if np.all(table == table[:1]) else table
+def _node_last(table: np.ndarray) -> np.ndarray:
+    """A per-node table (N, ...) as (..., N), or (..., 1) when every node has the same
+    values: the layout :func:`lax_friedrichs` reads."""
+    if np.all(table == table[:1]):
+        table = table[:1]
+    return np.ascontiguousarray(np.moveaxis(table, 0, -1))
 
 
 @dataclass
 class Problem:
-    """What one time step needs, laid out flat: dynamics and boxes per node (a table that
-    is the same everywhere is kept as one row), and the LF bounds for the time step."""
+    """What one time step needs, node index last: h (n, N), g (n, m, N), gd (n, k, N),
+    disturbance box dm, dh (1, k, N), where a table that is the same at every node keeps
+    a last axis of 1; the control box um, uh (m,); and the LF bound for the time step."""
 
     grid: Grid
     h: np.ndarray
@@ -194,10 +198,11 @@ class Problem:
         dh = 0.5 * (disturbance.hi - disturbance.lo)
         # the kernel recomputes alpha per node; only its CFL bound is kept here
         max_rate = float(np.max(dissipation(h, g, gd, um, uh, dm, dh) @ (1.0 / grid.dx)))
-        g, gd = _shared(g), _shared(gd)
         t = np.dtype(dtype)
-        cast = [a.astype(t) for a in (h, g, gd, um, uh, dm, dh)]
-        return cls(grid, *cast, system.l_batch(X).reshape(grid.shape).astype(t), max_rate)
+        g, gd, dm, dh = (_node_last(a).astype(t) for a in (g, gd, dm[:, None], dh[:, None]))
+        h = np.ascontiguousarray(h.T, dtype=t)
+        l = system.l_batch(X).reshape(grid.shape).astype(t)
+        return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l, max_rate)
 
     def stable_dt(self, cfl: float) -> float:
         """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""

@@ -3,7 +3,9 @@
 An axis of a C-ordered N-D array is viewed as (outer, n, inner); the kernels return the
 left (``D-``) and right (``D+``) derivatives at every node. Beyond the ends a periodic
 axis wraps and any other axis is extrapolated linearly, so the stencil sees a smooth
-continuation rather than a wall.
+continuation rather than a wall. Nodes whose stencil lies inside the axis take a
+branch-free path that vectorises: over the inner index, or along the axis itself when
+the axis is the last one (inner = 1).
 """
 
 from __future__ import annotations
@@ -27,31 +29,14 @@ def _at(V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool) -> float:
 
 
 @njit(inline="always", **JIT)
-def _eno2_at(
-    V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool, inv: float
-) -> tuple[float, float]:
-    vm2 = _at(V, a, j - 2, b, n, periodic)
-    vm1 = _at(V, a, j - 1, b, n, periodic)
-    v0 = V[a, j, b]
-    vp1 = _at(V, a, j + 1, b, n, periodic)
-    vp2 = _at(V, a, j + 2, b, n, periodic)
+def _eno2(vm2: float, vm1: float, v0: float, vp1: float, vp2: float, inv: float):
+    """ENO2 left and right derivatives at the centre of five samples."""
     d2m = vm2 - 2.0 * vm1 + v0  # second differences (times dx^2)
     d20 = vm1 - 2.0 * v0 + vp1
     d2p = v0 - 2.0 * vp1 + vp2
     cm = d2m if abs(d2m) <= abs(d20) else d20
     cp = d20 if abs(d20) <= abs(d2p) else d2p
     return (v0 - vm1 + 0.5 * cm) * inv, (vp1 - v0 - 0.5 * cp) * inv
-
-
-@njit(parallel=True, **JIT)
-def eno2(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
-    """Second-order ENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
-    A, n, B = V.shape
-    inv = 1.0 / dx
-    for j in prange(n):
-        for a in range(A):
-            for b in range(B):
-                Dm[a, j, b], Dp[a, j, b] = _eno2_at(V, a, j, b, n, periodic, inv)
 
 
 @njit(inline="always", **JIT)
@@ -72,20 +57,43 @@ def _weno(v1: float, v2: float, v3: float, v4: float, v5: float) -> float:
 
 
 @njit(inline="always", **JIT)
-def _weno5_at(
-    V: np.ndarray, a: int, j: int, b: int, n: int, periodic: bool, inv: float
-) -> tuple[float, float]:
-    w0 = _at(V, a, j - 3, b, n, periodic)
-    w1 = _at(V, a, j - 2, b, n, periodic)
-    w2 = _at(V, a, j - 1, b, n, periodic)
-    w3 = V[a, j, b]
-    w4 = _at(V, a, j + 1, b, n, periodic)
-    w5 = _at(V, a, j + 2, b, n, periodic)
-    w6 = _at(V, a, j + 3, b, n, periodic)
-    # first differences d_k at j - 5/2 + k
+def _weno5(w0: float, w1: float, w2: float, w3: float, w4: float, w5: float, w6: float, inv: float):
+    """WENO5 left and right derivatives at the centre of seven samples."""
     d0, d1, d2 = (w1 - w0) * inv, (w2 - w1) * inv, (w3 - w2) * inv
     d3, d4, d5 = (w4 - w3) * inv, (w5 - w4) * inv, (w6 - w5) * inv
     return _weno(d0, d1, d2, d3, d4), _weno(d5, d4, d3, d2, d1)
+
+
+@njit(parallel=True, **JIT)
+def eno2(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
+    """Second-order ENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
+    A, n, B = V.shape
+    inv = 1.0 / dx
+    if B == 1:  # along the contiguous axis: one row per task
+        for a in prange(A):
+            for j in range(2, n - 2):
+                Dm[a, j, 0], Dp[a, j, 0] = _eno2(
+                    V[a, j - 2, 0], V[a, j - 1, 0], V[a, j, 0], V[a, j + 1, 0], V[a, j + 2, 0], inv
+                )
+            for j in (0, 1, n - 2, n - 1):
+                Dm[a, j, 0], Dp[a, j, 0] = _eno2(
+                    _at(V, a, j - 2, 0, n, periodic), _at(V, a, j - 1, 0, n, periodic), V[a, j, 0],
+                    _at(V, a, j + 1, 0, n, periodic), _at(V, a, j + 2, 0, n, periodic), inv,
+                )  # fmt: skip
+        return
+    for t in prange(A * n):
+        a, j = t // n, t % n
+        if 2 <= j < n - 2:
+            for b in range(B):
+                Dm[a, j, b], Dp[a, j, b] = _eno2(
+                    V[a, j - 2, b], V[a, j - 1, b], V[a, j, b], V[a, j + 1, b], V[a, j + 2, b], inv
+                )
+        else:
+            for b in range(B):
+                Dm[a, j, b], Dp[a, j, b] = _eno2(
+                    _at(V, a, j - 2, b, n, periodic), _at(V, a, j - 1, b, n, periodic), V[a, j, b],
+                    _at(V, a, j + 1, b, n, periodic), _at(V, a, j + 2, b, n, periodic), inv,
+                )  # fmt: skip
 
 
 @njit(parallel=True, **JIT)
@@ -93,10 +101,35 @@ def weno5(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarr
     """Fifth-order WENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
     A, n, B = V.shape
     inv = 1.0 / dx
-    for j in prange(n):
-        for a in range(A):
+    if B == 1:
+        for a in prange(A):
+            for j in range(3, n - 3):
+                Dm[a, j, 0], Dp[a, j, 0] = _weno5(
+                    V[a, j - 3, 0], V[a, j - 2, 0], V[a, j - 1, 0], V[a, j, 0],
+                    V[a, j + 1, 0], V[a, j + 2, 0], V[a, j + 3, 0], inv,
+                )  # fmt: skip
+            for j in (0, 1, 2, n - 3, n - 2, n - 1):
+                Dm[a, j, 0], Dp[a, j, 0] = _weno5(
+                    _at(V, a, j - 3, 0, n, periodic), _at(V, a, j - 2, 0, n, periodic),
+                    _at(V, a, j - 1, 0, n, periodic), V[a, j, 0], _at(V, a, j + 1, 0, n, periodic),
+                    _at(V, a, j + 2, 0, n, periodic), _at(V, a, j + 3, 0, n, periodic), inv,
+                )  # fmt: skip
+        return
+    for t in prange(A * n):
+        a, j = t // n, t % n
+        if 3 <= j < n - 3:
             for b in range(B):
-                Dm[a, j, b], Dp[a, j, b] = _weno5_at(V, a, j, b, n, periodic, inv)
+                Dm[a, j, b], Dp[a, j, b] = _weno5(
+                    V[a, j - 3, b], V[a, j - 2, b], V[a, j - 1, b], V[a, j, b],
+                    V[a, j + 1, b], V[a, j + 2, b], V[a, j + 3, b], inv,
+                )  # fmt: skip
+        else:
+            for b in range(B):
+                Dm[a, j, b], Dp[a, j, b] = _weno5(
+                    _at(V, a, j - 3, b, n, periodic), _at(V, a, j - 2, b, n, periodic),
+                    _at(V, a, j - 1, b, n, periodic), V[a, j, b], _at(V, a, j + 1, b, n, periodic),
+                    _at(V, a, j + 2, b, n, periodic), _at(V, a, j + 3, b, n, periodic), inv,
+                )  # fmt: skip
 
 
 SCHEMES = {"eno2": eno2, "weno5": weno5}
@@ -105,23 +138,11 @@ SCHEMES = {"eno2": eno2, "weno5": weno5}
 def gradients_into(
     V: np.ndarray, dx: np.ndarray, periodic: np.ndarray, scheme: str, Dm: np.ndarray, Dp: np.ndarray
 ) -> None:
-    """Left and right derivatives of V (grid shape) along every axis into Dm, Dp (n, N).
-
-    The kernels vectorise over the contiguous inner index; the last axis has none, so it
-    is differentiated on a transposed copy (two transposes cost less than a strided pass).
-    """
+    """Left and right derivatives of V (grid shape) along every axis into Dm, Dp (n, N)."""
     kernel = SCHEMES[scheme]
     shape = V.shape
     for i in range(V.ndim):
-        outer, n, inner = int(np.prod(shape[:i])), shape[i], int(np.prod(shape[i + 1 :]))
-        if inner == 1 and outer > 1:
-            Vt = np.ascontiguousarray(V.reshape(outer, n).T).reshape(1, n, outer)
-            Lt, Rt = np.empty_like(Vt), np.empty_like(Vt)
-            kernel(Vt, float(dx[i]), bool(periodic[i]), Lt, Rt)
-            Dm[i].reshape(outer, n)[:] = Lt.reshape(n, outer).T
-            Dp[i].reshape(outer, n)[:] = Rt.reshape(n, outer).T
-            continue
-        view = (outer, n, inner)
+        view = (int(np.prod(shape[:i])), shape[i], int(np.prod(shape[i + 1 :])))
         kernel(
             V.reshape(view), float(dx[i]), bool(periodic[i]),
             Dm[i].reshape(view), Dp[i].reshape(view),
