@@ -18,9 +18,9 @@ import numpy as np
 
 from .. import __version__
 from ..systems import System
+from ..systems.tables import interpolate, interpolate_many
 from .grid import Grid
 from .hamiltonian import optimal_control
-from .interpolate import interpolate, interpolate_many
 from .solver import Solution
 from .stencils import gradients
 

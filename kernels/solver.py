@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from ..systems import System
+from ..systems.tables import DisturbanceTable
 from .grid import Grid
 from .hamiltonian import dissipation, lax_friedrichs
-from .interpolate import interpolate_many
 from .stencils import SCHEMES, gradients_into
 
 INTEGRATORS = ("rk1", "rk2", "rk3")
@@ -98,32 +98,11 @@ class DisturbanceBox:
         base = cls.prior(system, prior_scale)
         lo = np.repeat(base.lo, grid.size, axis=0)
         hi = np.repeat(base.hi, grid.size, axis=0)
-        with np.load(path, allow_pickle=False) as f:
-            names = [str(n) for n in f["dim_names"]]
-            unknown = set(names) - set(grid.names)
-            if unknown:
-                raise ValueError(f"{path}: table dimensions {sorted(unknown)} are not states")
-            dims = [grid.names.index(n) for n in names]
-            table = Grid(
-                np.asarray(f["grid_min"], dtype=np.float64),
-                np.asarray(f["grid_max"], dtype=np.float64),
-                tuple(int(v) for v in f["shape"]),
-                grid.periodic[dims],
-                tuple(names),
-            )
-            m = float(f["m"])
-            X = np.ascontiguousarray(grid.points()[:, dims])
-            args = (table.lo, table.dx, np.asarray(table.shape, dtype=np.int64), table.periodic)
-            used = []
-            for k, channel in enumerate(system.channel_names):
-                if f"mu_{channel}" not in f.files:
-                    continue
-                fields = np.stack([f[f"mu_{channel}"].ravel(), f[f"sigma_{channel}"].ravel()])
-                mu, sigma = interpolate_many(fields.astype(np.float64), *args, X).T
-                if np.any(sigma < 0):
-                    raise ValueError(f"{path}: negative sigma_{channel}")
-                lo[:, k], hi[:, k] = mu - m * sigma, mu + m * sigma
-                used.append(channel)
+        table = DisturbanceTable.load(path, system)
+        mu, sigma = table.at_many(grid.points())
+        k = table.channel_indices(system)
+        lo[:, k], hi[:, k] = mu - table.m * sigma, mu + table.m * sigma
+        m, used = table.m, table.channels
         return cls(lo, hi, f"table {Path(path).name} ({', '.join(used)}; m = {m:g})")
 
     @classmethod

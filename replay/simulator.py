@@ -9,7 +9,7 @@ step ``dt`` (default 1 ms for the quadrotor, 0.5 ms for the cart-pole, well belo
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,7 +18,14 @@ import scipy.signal
 
 from ..systems import System
 from ..systems.expr import evaluate
+from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
+
+#: ``supervise(t, x_est, u_desired, d_last) -> u``: what a supervisor in the loop does with
+#: the task controller's command, given the plant's disturbance at the end of the last tick.
+Supervise = Callable[[float, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+#: ``extra(t_steps) -> (steps, k)``: an additive disturbance along time (a recorded residual).
+Extra = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -112,11 +119,16 @@ def simulate_flight(
     noise: bool = True,
     controller: Controller | None = None,
     initial: np.ndarray | None = None,
+    supervise: Supervise | None = None,
+    extra: Extra | None = None,
+    table: DisturbanceTable | None = None,
 ) -> Truth:
     """Fly the true plant of ``system`` with its task controller.
 
     ``noise=False`` switches off turbulence and the controller's estimation noise (an
-    exact run of the deterministic plant). The seed fixes everything random.
+    exact run of the deterministic plant). The seed fixes everything random. The plant
+    may carry more disturbance than its effects: ``extra`` along time, ``table``'s mean
+    ``mu(x)`` along the state. ``supervise`` sits between controller and plant.
     """
     cfg = system.simulator
     if not cfg:
@@ -174,10 +186,25 @@ def simulate_flight(
         ]
     )
     ulag = np.empty((per_tick, len(system.effects), system.nu))
+    no_extra = np.zeros((0, system.nd))
+    if table is not None:
+        k_tab = len(table.channels)
+        tab = (
+            np.ascontiguousarray(table.fields[:k_tab]), table.lo, table.dx, table.shape,
+            table.periodic, table.dims, table.channel_indices(system),
+        )  # fmt: skip
+    else:
+        tab = (
+            np.zeros((0, 1)), np.zeros(1), np.ones(1), np.ones(1, np.int64),
+            np.zeros(1, np.bool_), np.zeros(1, np.int64), np.zeros(0, np.int64),
+        )  # fmt: skip
+    d_last = np.zeros(system.nd)
     for k in range(ticks):
         t = k * period
         x_est = x + (rng.normal(0.0, est_std) if noise and est_std.any() else 0.0)
         u = np.clip(controller.command(t, x_est), system.u_min, system.u_max)
+        if supervise is not None:
+            u = np.clip(supervise(t, x_est, u, d_last), system.u_min, system.u_max)
         cmd_u[k] = u
         for name, value in controller.reference(t).items():
             refs.setdefault(name, []).append(value)
@@ -190,8 +217,11 @@ def simulate_flight(
         ulag[:] = cmd_u[np.clip(idx, 0, k)]
         sl = slice(k * per_tick, (k + 1) * per_tick)
         x, X[sl], D[sl], C[sl] = system.module.plant_segment(
-            x, u, ulag, sig[k], P, active, ou[sl], ou_channel, dt, lower, upper, ci, vi
-        )
+            x, u, ulag, sig[k], P, active, ou[sl], ou_channel,
+            no_extra if extra is None else np.ascontiguousarray(extra(t_steps), dtype=float),
+            *tab, dt, lower, upper, ci, vi,
+        )  # fmt: skip
+        d_last = D[sl][-1]
     return Truth(
         system=system.name,
         t=np.arange(steps) * dt,

@@ -25,6 +25,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from reachaudit.systems.tables import interpolate
+
 JIT = dict(cache=True, error_model="numpy", nogil=True)
 
 
@@ -225,15 +227,21 @@ def plant_rhs(x, u, ulag, sig, P, active, dn):
 
 
 @njit(**JIT)
-def plant_segment(x0, u, ulag, sig, P, active, ou, ou_channel, dt, lower, upper, ci, vi):
+def plant_segment(
+    x0, u, ulag, sig, P, active, ou, ou_channel, extra, table, tab_lo, tab_dx, tab_shape,
+    tab_periodic, tab_dims, tab_channels, dt, lower, upper, ci, vi,
+):
     """Integrate the true plant with RK4 over len(ou) steps of dt, control u held.
 
     ulag (steps, E, m): delayed controls per step; ou (steps,): unit turbulence, scaled
-    by turbulence_std(x) on channel ou_channel (-1: none). State ci is kept in
-    [lower, upper] (ci = -1: no contact); on contact the velocity state vi loses its
-    component into the wall after the impact map. Returns the final state, the states
-    at the start of each step (steps, n), the disturbance there (steps, k) and a
-    contact flag per step.
+    by turbulence_std(x) on channel ou_channel (-1: none). Further additive disturbance:
+    extra (steps, k) per step (zero rows: none), and a state-dependent table whose first
+    len(tab_channels) fields (F, M) hold the disturbance on the system channels
+    tab_channels, over the grid (tab_lo, tab_dx, tab_shape, tab_periodic) of the states
+    tab_dims, looked up at the start of each step. State ci is kept in [lower, upper]
+    (ci = -1: no contact); on contact the velocity state vi loses its component into the
+    wall after the impact map. Returns the final state, the states at the start of each
+    step (steps, n), the disturbance there (steps, k) and a contact flag per step.
     """
     steps = ou.shape[0]
     X = np.empty((steps, NX))
@@ -241,9 +249,17 @@ def plant_segment(x0, u, ulag, sig, P, active, ou, ou_channel, dt, lower, upper,
     contact = np.zeros(steps, np.bool_)
     x = x0.copy()
     dn = np.zeros(ND)
+    nt = tab_channels.shape[0]
     for i in range(steps):
+        dn[:] = 0.0
         if ou_channel >= 0:
             dn[ou_channel] = turbulence_std(x) * ou[i]
+        if extra.shape[0] > 0:
+            dn += extra[i]
+        if nt > 0:
+            v = interpolate(table, tab_lo, tab_dx, tab_shape, tab_periodic, x[tab_dims])
+            for c in range(nt):
+                dn[tab_channels[c]] += v[c]
         k1, d = plant_rhs(x, u, ulag[i], sig, P, active, dn)
         k2, _ = plant_rhs(x + 0.5 * dt * k1, u, ulag[i], sig, P, active, dn)
         k3, _ = plant_rhs(x + 0.5 * dt * k2, u, ulag[i], sig, P, active, dn)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from reachaudit.kernels.grid import Grid
-from reachaudit.kernels.interpolate import interpolate
 from reachaudit.kernels.safeset import SafeSet
 from reachaudit.kernels.solver import SolverSettings, solve
 from reachaudit.systems import load_system
+from reachaudit.systems.tables import interpolate
 
 DI = load_system(str(Path(__file__).parent / "systems" / "double_integrator.toml"))
 

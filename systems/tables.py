@@ -1,0 +1,146 @@
+"""Fields on uniform grids: multilinear lookup (Numba) and the disturbance table D(x).
+
+Every stage reads gridded fields at off-grid states: the replay engine asks for ``V``,
+``dV/dx`` and ``u*`` every step, the kernel solver and the supervisors for the GP's
+``mu +/- m sigma``, the counterfactual plant for the GP mean. :func:`interpolate`
+evaluates all stacked fields at once from the ``2^n`` surrounding nodes. Periodic
+dimensions wrap; beyond a non-periodic face the state is clamped to it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import njit, prange
+
+if TYPE_CHECKING:
+    from .model import System
+
+JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@njit(**JIT)
+def interpolate(
+    fields: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    x: np.ndarray,
+) -> np.ndarray:
+    """Values (F,) of ``fields`` (F, N), N = prod(shape) in C order, at the state ``x``."""
+    n = x.shape[0]
+    base = np.empty(n, dtype=np.int64)
+    frac = np.empty(n)
+    for i in range(n):
+        s = (x[i] - lo[i]) / dx[i]
+        if periodic[i]:
+            s = s % shape[i]
+            k = int(np.floor(s))
+            base[i] = k
+            frac[i] = s - k
+        else:
+            s = min(max(s, 0.0), shape[i] - 1.0)
+            k = min(int(np.floor(s)), shape[i] - 2)
+            base[i] = k
+            frac[i] = s - k
+    out = np.zeros(fields.shape[0])
+    for corner in range(1 << n):
+        weight = 1.0
+        flat = 0
+        for i in range(n):
+            bit = (corner >> i) & 1
+            k = base[i] + bit
+            if periodic[i]:
+                k = k % shape[i]
+            weight *= frac[i] if bit else 1.0 - frac[i]
+            flat = flat * shape[i] + k
+        if weight != 0.0:
+            for f in range(fields.shape[0]):
+                out[f] += weight * fields[f, flat]
+    return out
+
+
+@njit(parallel=True, **JIT)
+def interpolate_many(
+    fields: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    X: np.ndarray,
+) -> np.ndarray:
+    """Values (M, F) at M states ``X`` (M, n)."""
+    out = np.empty((X.shape[0], fields.shape[0]))
+    for j in prange(X.shape[0]):
+        out[j] = interpolate(fields, lo, dx, shape, periodic, X[j])
+    return out
+
+
+@dataclass(frozen=True)
+class DisturbanceTable:
+    """A disturbance table (CLI.md ``disturbance.npz``) over some state dimensions.
+
+    ``fields`` (2 k, M): ``mu`` then ``sigma`` per channel of ``channels``, on the grid
+    ``lo``, ``dx``, ``shape``, ``periodic`` over the states ``dims`` (indices into the
+    system's state vector); ``m`` the bound's width in sigmas.
+    """
+
+    path: str
+    channels: tuple[str, ...]
+    dims: np.ndarray
+    lo: np.ndarray
+    dx: np.ndarray
+    shape: np.ndarray
+    periodic: np.ndarray
+    fields: np.ndarray
+    m: float
+    meta: dict
+
+    @classmethod
+    def load(cls, path: Path, system: System) -> DisturbanceTable:
+        """Read a table; its dimensions must be states of ``system`` (by name), and take
+        the system's periodicity."""
+        with np.load(path, allow_pickle=False) as f:
+            names = [str(n) for n in f["dim_names"]]
+            unknown = [n for n in names if n not in system.state_names]
+            if unknown:
+                raise ValueError(f"{path}: table dimensions {unknown} are not states")
+            dims = np.array([system.state_index(n) for n in names], dtype=np.int64)
+            shape = np.asarray(f["shape"], dtype=np.int64)
+            lo = np.asarray(f["grid_min"], dtype=np.float64)
+            hi = np.asarray(f["grid_max"], dtype=np.float64)
+            periodic = np.asarray(system.periodic, dtype=np.bool_)[dims]
+            dx = np.where(periodic, (hi - lo) / shape, (hi - lo) / np.maximum(shape - 1, 1))
+            channels = tuple(k[3:] for k in f.files if k.startswith("mu_"))
+            mus = [f[f"mu_{c}"].ravel() for c in channels]
+            fields = np.stack(mus + [f[f"sigma_{c}"].ravel() for c in channels])
+            meta = json.loads(str(f["meta"])) if "meta" in f.files else {}
+            m = float(f["m"])
+        if np.any(fields[len(channels) :] < 0):
+            raise ValueError(f"{path}: negative sigma")
+        fields = fields.astype(np.float64)
+        return cls(str(path), channels, dims, lo, dx, shape, periodic, fields, m, meta)
+
+    def channel_indices(self, system: System) -> np.ndarray:
+        """Index of each table channel among the system's channels."""
+        return np.array([system.channel_index(c) for c in self.channels], dtype=np.int64)
+
+    def at_many(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``mu`` and ``sigma`` (M, k) at the states ``X`` (M, n)."""
+        v = interpolate_many(
+            self.fields, self.lo, self.dx, self.shape, self.periodic,
+            np.ascontiguousarray(X[:, self.dims]),
+        )  # fmt: skip
+        k = len(self.channels)
+        return v[:, :k], v[:, k:]
+
+    def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``mu`` and ``sigma`` (k,) per table channel at the state ``x`` (n,)."""
+        v = interpolate(self.fields, self.lo, self.dx, self.shape, self.periodic, x[self.dims])
+        k = len(self.channels)
+        return v[:k], v[k:]
