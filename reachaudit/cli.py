@@ -423,13 +423,114 @@ def kernel(
     _run(body)
 
 
+@app.command()
+def replay(
+    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
+    safe_set: Annotated[Path, typer.Option("--safe-set", help="A safe-set file (.npz).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    system: SystemOpt = "quadrotor",
+    supervisor: Annotated[str, typer.Option(help="standard, validated or both.")] = "both",
+    plant: Annotated[
+        str, typer.Option(help="What moves the counterfactual state: learned, recorded or truth.")
+    ] = "recorded",
+    plant_model: Annotated[
+        Path | None,
+        typer.Option(help="The learned plant's disturbance table (its GP mean); --plant learned."),
+    ] = None,
+    disturbance: Annotated[
+        Path | None,
+        typer.Option(help="D(x) of the safe set, for the validated supervisor (default: prior)."),
+    ] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option(
+            help="truth.json of simulated logs (default: beside each log); --plant truth."
+        ),
+    ] = None,
+    desired: Annotated[
+        str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
+    ] = "controller",
+    threshold: Annotated[
+        float, typer.Option(help="Apply u* once V <= threshold (0: the paper's rule).")
+    ] = 0.0,
+    profile: Annotated[
+        str | None, typer.Option(help="Profile file (default: the system's).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Replay flights counterfactually under the standard and online-validated supervisors.
+
+    Example: reachaudit replay data/sample/quadrotor/*.mcap --system quadrotor
+    --safe-set omega0.npz --plant truth --out replay/
+    """
+    from .kernels.safeset import SafeSet
+    from .replay.batch import replay_flights, unsafe
+    from .replay.counterfactual import PLANTS, Plant, RecordedFlight, learned_plant, truth_plant
+    from .replay.supervisors import SUPERVISORS, DisturbanceBound
+    from .systems.tables import DisturbanceTable
+
+    def body() -> int:
+        kinds = SUPERVISORS if supervisor == "both" else (supervisor,)
+        if any(k not in SUPERVISORS for k in kinds):
+            raise UsageError(f"--supervisor {supervisor!r}: use standard, validated or both")
+        if plant not in PLANTS:
+            raise UsageError(f"--plant {plant!r}: use one of {', '.join(PLANTS)}")
+        if plant == "learned" and plant_model is None:
+            raise UsageError("--plant learned needs --plant-model (a disturbance.npz)")
+        sys_model, result = _ingest(logs, system, profile, out / "ingest")
+        try:
+            safe = SafeSet.load(safe_set)
+            bound = DisturbanceBound(
+                sys_model,
+                None if disturbance is None else DisturbanceTable.load(disturbance, sys_model),
+            )
+            model = None if plant_model is None else DisturbanceTable.load(plant_model, sys_model)
+        except (OSError, ValueError, KeyError) as exc:
+            raise UsageError(f"cannot read an input: {exc}") from None
+        logs_of = {f.flight_id: f.log for f in result.flights}
+
+        def plant_for(flight: RecordedFlight) -> Plant:
+            if plant == "learned":
+                assert model is not None
+                return learned_plant(model)
+            if plant == "truth":
+                return truth_plant(truth or Path(logs_of[flight.flight_id]).parent / "truth.json",
+                                   flight.flight_id)  # fmt: skip
+            return Plant("recorded")
+
+        flights = [RecordedFlight.load(sys_model, f.folder, str(f.log)) for f in result.flights]
+        with err.status("replaying") as status:
+            doc = replay_flights(
+                sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, threshold,
+                progress=lambda fid: status.update(f"replaying {fid}"),
+            )  # fmt: skip
+        findings = unsafe(doc)
+        for fail in doc["failures"]:
+            err.print(f"[red]failed[/] {fail['flight']}: {fail['error']}")
+        for fid, per in doc["flights"].items():
+            line = "  ".join(
+                f"{k}: {m['violations']} violations, {m['collisions']} collisions"
+                for k, m in per.items()
+            )
+            err.print(f"{fid}  {line}")
+        err.print(f"wrote {out / 'replay.json'} (plant {plant})")
+        if as_json:
+            typer.echo(json.dumps({"replay": str(out / "replay.json"), "unsafe": findings,
+                                   "failures": doc["failures"] + result.failures}))  # fmt: skip
+        if findings:
+            return 1
+        return 2 if result.failures or doc["failures"] else 0
+
+    raise typer.Exit(_run(body))
+
+
 def _pending(command: str, issue: int) -> None:
     err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
     raise typer.Exit(2)
 
 
 _PENDING = {
-    "replay": (6, "Replay flights counterfactually under the safety supervisors."),
     "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
     "gap": (8, "Diagnose the sim-to-real gap."),
     "paper": (9, "Re-run the paper's experiments (fig1, fig3, fig4, fig5)."),

@@ -13,7 +13,10 @@ import numpy as np
 import scipy.linalg
 
 from ..systems import System
-from .references import MinJerkPath, altitude_reference
+from .references import MinJerkPath, SampledPath, altitude_reference
+
+#: A logged reference: sample times [s] and values.
+Reference = tuple[np.ndarray, np.ndarray]
 
 
 class Controller(Protocol):
@@ -31,15 +34,26 @@ class Controller(Protocol):
 class AltitudeTracking:
     """PD tracking of a reference altitude with hover feed-forward (quadrotor).
 
-    ``a = z_ref'' + kz (z_ref - z) + kv (z_ref' - vz)``, ``u = sqrt((a - g) / kT)``.
+    ``a = z_ref'' + kz (z_ref - z) + kv (z_ref' - vz)``, ``u = sqrt((a - g) / kT)``. The
+    reference is drawn from ``rng`` (a new flight) or given (a logged one, replayed).
     """
 
+    needs_reference = True
+
     def __init__(
-        self, system: System, gains: dict[str, float], rng: np.random.Generator, duration: float
+        self,
+        system: System,
+        gains: dict[str, float],
+        rng: np.random.Generator,
+        duration: float,
+        reference: Reference | None = None,
     ) -> None:
         self.kz, self.kv = float(gains["kz"]), float(gains["kv"])
         self.g, self.kT = system.constants["g"], system.constants["kT"]
-        self.path: MinJerkPath = altitude_reference(duration, rng)
+        drawn = altitude_reference(duration, rng)
+        self.path: MinJerkPath | SampledPath = (
+            drawn if reference is None else SampledPath(*reference)
+        )
 
     def command(self, t: float, x: np.ndarray) -> np.ndarray:
         """Commanded mean rotor speed [rad/s]."""
@@ -77,11 +91,19 @@ class SwingUpExploration:
     ``a = -sat(k (E_top - E)/(m g l)) sign(thetadot cos theta)`` plus a centering
     spring, turned into thrust by the nominal model. Near the top an LQR on the nominal
     linearisation balances the pole about a cart set-point that jumps to a new random
-    place on the track every few seconds; an Ornstein-Uhlenbeck force explores.
+    place on the track every few seconds; an Ornstein-Uhlenbeck force explores. A
+    logged reference, if given, replaces the drawn set-points (held between samples).
     """
 
+    needs_reference = False
+
     def __init__(
-        self, system: System, gains: dict[str, float], rng: np.random.Generator, duration: float
+        self,
+        system: System,
+        gains: dict[str, float],
+        rng: np.random.Generator,
+        duration: float,
+        reference: Reference | None = None,
     ) -> None:
         c = system.constants
         self.c = c
@@ -94,12 +116,16 @@ class SwingUpExploration:
         n_refs = int(duration / gains["ref_step_s"]) + 2
         self.refs = rng.uniform(-gains["ref_max"], gains["ref_max"], n_refs)
         self.refs[0] = 0.0
+        self.logged = reference
         self.explore = 0.0
         self.last_t = 0.0
         self.balancing = False
 
     def reference(self, t: float) -> dict[str, float]:
         """The cart set-point [m] used while balancing."""
+        if self.logged is not None:
+            ts, ys = self.logged
+            return {"ref": float(ys[max(int(np.searchsorted(ts, t, side="right")) - 1, 0)])}
         return {"ref": float(self.refs[int(t / self.gains["ref_step_s"])])}
 
     def command(self, t: float, x: np.ndarray) -> np.ndarray:

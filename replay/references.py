@@ -54,3 +54,27 @@ def altitude_reference(
         t[-1] = t[-2] + rng.uniform(0.5, 2.5)
         y += [target, target]
     return MinJerkPath(np.asarray(t), np.asarray(y))
+
+
+@dataclass(frozen=True)
+class SampledPath:
+    """A logged reference: samples ``(t, y)``, linear between them; rate and acceleration
+    from central differences of the samples (held at the ends)."""
+
+    t: np.ndarray
+    y: np.ndarray
+
+    def __post_init__(self) -> None:
+        if len(self.t) < 3 or np.any(np.diff(self.t) <= 0):
+            raise ValueError("a sampled reference needs 3 or more samples at increasing times")
+        rate = np.gradient(self.y, self.t)
+        object.__setattr__(self, "_rate", rate)
+        object.__setattr__(self, "_acc", np.gradient(rate, self.t))
+
+    def __call__(self, time: float) -> tuple[float, float, float]:
+        """Value, first and second derivative at ``time`` [s]."""
+        return (
+            float(np.interp(time, self.t, self.y)),
+            float(np.interp(time, self.t, self._rate)),  # type: ignore[attr-defined]
+            float(np.interp(time, self.t, self._acc)),  # type: ignore[attr-defined]
+        )

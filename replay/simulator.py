@@ -122,13 +122,16 @@ def simulate_flight(
     supervise: Supervise | None = None,
     extra: Extra | None = None,
     table: DisturbanceTable | None = None,
+    start: float = 0.0,
 ) -> Truth:
     """Fly the true plant of ``system`` with its task controller.
 
     ``noise=False`` switches off turbulence and the controller's estimation noise (an
-    exact run of the deterministic plant). The seed fixes everything random. The plant
+    exact run of the deterministic plant). The seed fixes everything random, whichever
+    ``controller`` flies (default: the system's task controller). The plant
     may carry more disturbance than its effects: ``extra`` along time, ``table``'s mean
-    ``mu(x)`` along the state. ``supervise`` sits between controller and plant.
+    ``mu(x)`` along the state. ``supervise`` sits between controller and plant. The
+    flight starts at time ``start`` [s] (a replay starts where its log does).
     """
     cfg = system.simulator
     if not cfg:
@@ -136,11 +139,13 @@ def simulate_flight(
     rng = np.random.default_rng(seed)
     duration = float(duration if duration is not None else cfg.get("duration", 60.0))
     active, P, resolved = effect_parameters(system, effects or {})
-    if controller is None:
-        name = cfg["controller"]
-        if name not in CONTROLLERS:
-            raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
-        controller = CONTROLLERS[name](system, cfg.get("gains", {}), rng, duration)
+    # The task controller is built (drawing its task from rng) even when another one
+    # flies, so that the seed gives the same turbulence and noise whatever flies.
+    name = cfg["controller"]
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+    task = CONTROLLERS[name](system, cfg.get("gains", {}), rng, duration)
+    controller = task if controller is None else controller
     rate = system.rates["cmd"]
     period = 1.0 / rate
     per_tick = max(1, round(period / float(cfg.get("dt", 0.001))))
@@ -175,7 +180,7 @@ def simulate_flight(
     X = np.empty((steps, system.nx))
     D = np.empty((steps, system.nd))
     C = np.zeros(steps, dtype=np.bool_)
-    cmd_t = np.arange(ticks) * period
+    cmd_t = start + np.arange(ticks) * period
     cmd_u = np.empty((ticks, system.nu))
     sig = np.zeros((ticks, len(system.signal_names)))
     refs: dict[str, list[float]] = {}
@@ -200,7 +205,7 @@ def simulate_flight(
         )  # fmt: skip
     d_last = np.zeros(system.nd)
     for k in range(ticks):
-        t = k * period
+        t = start + k * period
         x_est = x + (rng.normal(0.0, est_std) if noise and est_std.any() else 0.0)
         u = np.clip(controller.command(t, x_est), system.u_min, system.u_max)
         if supervise is not None:
@@ -213,7 +218,7 @@ def simulate_flight(
             sig[k] = [values[n] for n in system.signal_names]
         # The command in force at t_i - tau, for each fine step and each delayed effect.
         t_steps = t + np.arange(per_tick) * dt
-        idx = np.floor((t_steps[:, None] - delays[None, :]) / period + 1e-9).astype(int)
+        idx = np.floor((t_steps[:, None] - start - delays[None, :]) / period + 1e-9).astype(int)
         ulag[:] = cmd_u[np.clip(idx, 0, k)]
         sl = slice(k * per_tick, (k + 1) * per_tick)
         x, X[sl], D[sl], C[sl] = system.module.plant_segment(
@@ -224,7 +229,7 @@ def simulate_flight(
         d_last = D[sl][-1]
     return Truth(
         system=system.name,
-        t=np.arange(steps) * dt,
+        t=start + np.arange(steps) * dt,
         x=X,
         d=D,
         contact=C,

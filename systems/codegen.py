@@ -204,6 +204,15 @@ def contact_batch(X):
     for i in prange(X.shape[0]):
         out[i] = contact(X[i])
     return out
+
+
+@njit(parallel=True, **JIT)
+def collision_batch(X):
+    """Whether each of N states is a physical collision, shape (N,)."""
+    out = np.empty(X.shape[0], np.bool_)
+    for i in prange(X.shape[0]):
+        out[i] = collision(X[i])
+    return out
 '''
 
 

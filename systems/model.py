@@ -59,6 +59,14 @@ class Effect:
         return np.array([p.default for p in self.params], dtype=np.float64)
 
 
+def _tracked(doc: dict[str, Any], states: tuple[str, ...], path: str) -> str | None:
+    """``[task] tracked``: a state name, checked."""
+    name = doc.get("task", {}).get("tracked")
+    if name is not None and name not in states:
+        raise SystemFileError(f"{path}: task.tracked = {name!r} is not a state")
+    return name
+
+
 @dataclass(frozen=True)
 class System:
     """A control-affine system with box control, box disturbance prior and constraint."""
@@ -83,6 +91,7 @@ class System:
     grid_shape: tuple[int, ...]
     gp_inputs: tuple[str, ...]
     lambda_L: float
+    tracked: str | None  # the state the task's reference ``ref`` is for (cost, plots)
     rates: dict[str, float]
     effects: dict[str, Effect]
     simulator: dict[str, Any]
@@ -169,6 +178,10 @@ class System:
     def contact_batch(self, X: np.ndarray) -> np.ndarray:
         """Whether each state of ``X`` (N, n) touches a wall (floor, ceiling, end stop)."""
         return self.module.contact_batch(np.ascontiguousarray(X, dtype=np.float64))
+
+    def collision_batch(self, X: np.ndarray) -> np.ndarray:
+        """Whether each state of ``X`` (N, n) is a physical collision, shape (N,)."""
+        return self.module.collision_batch(np.ascontiguousarray(X, dtype=np.float64))
 
     def collision(self, x: np.ndarray) -> bool:
         """Whether state ``x`` is a physical collision (floor contact, end stop)."""
@@ -390,6 +403,7 @@ def load_system(system: str | Path, variant: str | None = None) -> System:
         grid_shape=shape,
         gp_inputs=gp_inputs,
         lambda_L=float(doc.get("supervisor", {}).get("lambda_L", 0.1)),
+        tracked=_tracked(doc, src.states, where),
         rates={k2: float(v) for k2, v in doc.get("rates", {}).items()},
         effects=effects,
         simulator=dict(doc.get("simulator", {})),

@@ -111,7 +111,7 @@ def test_config_file_supplies_options(tmp_path) -> None:
     assert json.loads((out / "truth.json").read_text())["seed"] == 9
 
 
-@pytest.mark.parametrize("command", ["replay", "audit", "gap", "demo"])
+@pytest.mark.parametrize("command", ["audit", "gap", "demo"])
 def test_unbuilt_commands_say_so_and_exit_2(command: str) -> None:
     result = runner.invoke(app, [command, "some.mcap"])
     assert result.exit_code == 2

@@ -1,0 +1,127 @@
+"""Replay many flights under the supervisors and write what CLI.md promises.
+
+``<out>/<flight>/<supervisor>.parquet`` (per-tick traces) and ``<out>/replay.json``
+(metrics per flight and supervisor, ``recorded`` being the flight as logged), each
+written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from ..kernels.safeset import SafeSet
+from ..systems import System
+from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
+from .supervisors import DisturbanceBound, Supervisor
+
+
+def write_parquet(frame: pl.DataFrame, path: Path) -> None:
+    """Write a table atomically (a reader never sees half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    frame.write_parquet(tmp)
+    tmp.replace(path)
+
+
+def write_json(doc: Any, path: Path) -> None:
+    """Write a JSON document atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
+def replay_one(
+    system: System,
+    flight: RecordedFlight,
+    safe_set: SafeSet,
+    bound: DisturbanceBound,
+    plant: Plant,
+    supervisors: tuple[str, ...] = ("standard", "validated"),
+    desired: str = "controller",
+    seed: int = 0,
+    threshold: float = 0.0,
+) -> tuple[dict[str, Any], dict[str, Replay]]:
+    """Metrics of one flight as logged and under each supervisor, and the replays."""
+    metrics: dict[str, Any] = {"recorded": recorded_metrics(system, flight, safe_set)}
+    replays: dict[str, Replay] = {}
+    for kind in supervisors:
+        sup = Supervisor(kind, system, safe_set, bound, threshold)
+        r = replay_flight(system, flight, plant, sup, desired, seed)
+        metrics[kind] = r.metrics
+        replays[kind] = r
+    return metrics, replays
+
+
+def replay_flights(
+    system: System,
+    flights: list[RecordedFlight],
+    safe_set: SafeSet,
+    bound: DisturbanceBound,
+    plant_for: Callable[[RecordedFlight], Plant],
+    out: Path,
+    supervisors: tuple[str, ...] = ("standard", "validated"),
+    desired: str = "controller",
+    seed: int = 0,
+    threshold: float = 0.0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Replay every flight; a flight that cannot be replayed is listed, the others go on.
+
+    Returns (and writes as ``replay.json``) ``{"flights": {id: {supervisor: metrics}},
+    "failures": [...], "settings": {...}}``.
+    """
+    out = Path(out)
+    doc: dict[str, Any] = {
+        "system": system.name,
+        "safe_set": safe_set.meta.get("disturbance"),
+        "bound": bound.source,
+        "settings": {"desired": desired, "seed": seed, "threshold": threshold,
+                     "lambda_L": system.lambda_L, "supervisors": list(supervisors)},
+        "flights": {},
+        "failures": [],
+    }  # fmt: skip
+    for flight in flights:
+        if progress is not None:
+            progress(flight.flight_id)
+        try:
+            plant = plant_for(flight)
+            metrics, replays = replay_one(
+                system, flight, safe_set, bound, plant, supervisors, desired, seed, threshold
+            )
+        except (ValueError, KeyError, OSError) as exc:
+            doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
+            continue
+        for kind, r in replays.items():
+            write_parquet(r.trace, out / flight.flight_id / f"{kind}.parquet")
+        doc["flights"][flight.flight_id] = metrics
+        doc["plant"] = plant.name
+    write_json(_finite(doc), out / "replay.json")
+    return doc
+
+
+def _finite(value: Any) -> Any:
+    """NaN and infinities as null, so the JSON is strict."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
+def unsafe(doc: dict[str, Any]) -> list[str]:
+    """``flight/supervisor`` of every counterfactual replay with a violation or collision."""
+    return [
+        f"{fid}/{kind}"
+        for fid, per in doc["flights"].items()
+        for kind, m in per.items()
+        if kind != "recorded" and (m["violations"] > 0 or m["collisions"] > 0)
+    ]

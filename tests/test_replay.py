@@ -1,0 +1,195 @@
+"""Supervisors (paper eqs. 4, 10-11) and the counterfactual replay of recorded flights."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit.cli import app
+from reachaudit.kernels.grid import Grid
+from reachaudit.kernels.safeset import SafeSet
+from reachaudit.kernels.solver import SolverSettings, solve
+from reachaudit.pipeline.ingest import ingest_logs
+from reachaudit.pipeline.profiles import load_profile
+from reachaudit.replay.campaign import simulate_campaign
+from reachaudit.replay.counterfactual import Plant, RecordedFlight, replay_flight, truth_plant
+from reachaudit.replay.supervisors import (
+    DisturbanceBound,
+    Supervisor,
+    reliability_margin,
+    standard_rule,
+    validated_rule,
+)
+from reachaudit.systems import load_system
+
+QUAD = load_system("quadrotor")
+
+
+# ---- the reliability margin and the two rules, by hand ----
+
+
+@pytest.mark.parametrize(
+    ("d", "want"),
+    [
+        ([0.0], 1.0),  # the centre
+        ([2.0], 0.0),  # on the edge
+        ([-2.0], 0.0),
+        ([1.0], 0.5),  # halfway to the edge
+        ([3.0], -0.5),  # 1 outside, over the half-width 2
+        ([-4.0], -1.0),
+    ],
+)
+def test_margin_in_a_symmetric_box(d: list[float], want: float) -> None:
+    assert reliability_margin(np.array(d), np.array([-2.0]), np.array([2.0])) == pytest.approx(want)
+
+
+def test_margin_in_boxes_of_several_channels() -> None:
+    lo, hi = np.array([-1.0, 0.0]), np.array([3.0, 10.0])  # half-widths 2 and 5
+    # the nearest face decides, over the smallest half-width
+    assert reliability_margin(np.array([1.0, 5.0]), lo, hi) == pytest.approx(2.0 / 2.0)
+    assert reliability_margin(np.array([2.5, 5.0]), lo, hi) == pytest.approx(0.5 / 2.0)
+    # outside: the Euclidean distance to the box
+    assert reliability_margin(np.array([6.0, 14.0]), lo, hi) == pytest.approx(-5.0 / 2.0)
+    # a channel known exactly (zero width) is not validated
+    assert reliability_margin(
+        np.array([0.0, 7.0]), np.array([0.0, 0.0]), np.array([0.0, 10.0])
+    ) == (pytest.approx(3.0 / 5.0))
+    assert reliability_margin(np.array([5.0]), np.array([0.0]), np.array([0.0])) == np.inf
+
+
+def test_standard_rule() -> None:
+    assert not standard_rule(0.3) and standard_rule(0.0) and standard_rule(-0.1)
+    assert standard_rule(0.04, threshold=0.05)
+
+
+def test_validated_rule_raises_and_never_lowers_the_critical_level() -> None:
+    # a trusted model (margin above lambda_L) leaves V_L alone
+    assert validated_rule(0.5, 0.0, 0.8, 0.1) == (False, 0.0)
+    # at or below lambda_L, V_L jumps to V: the set contracts to the current level
+    assert validated_rule(0.5, 0.0, 0.1, 0.1) == (True, 0.5)
+    assert validated_rule(0.5, 0.0, -2.0, 0.1) == (True, 0.5)
+    # later, from a lower V, it stays where it was
+    assert validated_rule(0.3, 0.5, 0.05, 0.1) == (True, 0.5)
+    # and moving up again through the contracted set frees the task's control
+    assert validated_rule(0.7, 0.5, 0.9, 0.1) == (False, 0.5)
+
+
+# ---- a supervisor on a real safe set ----
+
+
+@pytest.fixture(scope="module")
+def quad_kernel(tmp_path_factory) -> SafeSet:
+    """The quadrotor's kernel at the prior D0 on a 41^3 grid (ENO2, a few seconds)."""
+    sol = solve(
+        QUAD, Grid.for_system(QUAD, (41, 41, 41)), settings=SolverSettings.with_accuracy("fast")
+    )
+    assert sol.converged
+    path = SafeSet.from_solution(QUAD, sol).save(tmp_path_factory.mktemp("kernel") / "omega0.npz")
+    return SafeSet.load(path)
+
+
+def test_supervisor_overrides_at_the_boundary_with_the_braking_control(
+    quad_kernel: SafeSet,
+) -> None:
+    sup = Supervisor("standard", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    desired = np.array([420.0])
+    inside = sup.decide(np.array([1.5, 0.0, 420.0]), desired, np.zeros(2))
+    assert not inside.safe and inside.u[0] == 420.0 and inside.V > 0
+    # falling fast towards the floor with little thrust: outside the kernel, full thrust
+    falling = sup.decide(np.array([0.9, -3.5, 300.0]), desired, np.zeros(2))
+    assert falling.safe and falling.V <= 0 and falling.u[0] == QUAD.u_max[0]
+    # climbing fast towards the ceiling: least thrust
+    climbing = sup.decide(np.array([2.4, 3.5, 540.0]), desired, np.zeros(2))
+    assert climbing.safe and climbing.u[0] == QUAD.u_min[0]
+
+
+def test_validated_supervisor_contracts_on_a_bad_measurement(quad_kernel: SafeSet) -> None:
+    sup = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    x, desired = np.array([1.5, 0.0, 420.0]), np.array([420.0])
+    ok = sup.decide(x, desired, np.array([0.0, 0.0]))
+    assert not ok.safe and ok.V_L == 0.0 and ok.margin == pytest.approx(1.0)
+    bad = sup.decide(x, desired, np.array([1.9, 0.0]))  # margin 0.05 <= lambda_L = 0.1
+    assert bad.raised and bad.safe
+    assert bad.V_L == bad.V
+    sup.reset()
+    assert sup.V_L == 0.0
+
+
+# ---- counterfactual replays of simulated flights ----
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory) -> tuple[Path, list[RecordedFlight]]:
+    """Three 20 s quadrotor flights with ground effect and drag (inside D0 = +/-2)."""
+    root = tmp_path_factory.mktemp("flights")
+    simulate_campaign(QUAD, root / "logs", flights=3, duration=20.0, seed=11,
+                      effects={"ground_effect": 0.4, "linear_drag": 0.3})  # fmt: skip
+    logs = sorted((root / "logs").glob("*.mcap"))
+    result = ingest_logs(logs, QUAD, load_profile("quadrotor"), root / "ingest")
+    return root, [RecordedFlight.load(QUAD, f.folder, str(f.log)) for f in result.flights]
+
+
+def test_truth_replay_without_supervisor_reproduces_the_flight(flights) -> None:
+    root, recorded = flights
+    for flight in recorded:
+        plant = truth_plant(root / "logs" / "truth.json", flight.flight_id)
+        r = replay_flight(QUAD, flight, plant, None)
+        z = np.interp(flight.t, r.trace["t"].to_numpy(), r.trace["z"].to_numpy())
+        rms = float(np.sqrt(np.mean((z - flight.x[:, 0]) ** 2)))
+        # the log's pose noise is 1 mm: the replay is the flight, up to the sensors
+        assert rms < 0.003, rms
+        assert np.ptp(flight.x[:, 0]) > 1.0  # against motion of metres
+
+
+def test_supervised_replay_stays_in_K_when_D0_covers_the_disturbance(flights, quad_kernel) -> None:
+    """The recorded flights dive below K on purpose; under either supervisor, with the
+    true plant's disturbance inside D0, the counterfactual flights never leave K."""
+    root, recorded = flights
+    for flight in recorded:
+        plant = truth_plant(root / "logs" / "truth.json", flight.flight_id)
+        for kind in ("standard", "validated"):
+            sup = Supervisor(kind, QUAD, quad_kernel, DisturbanceBound(QUAD))
+            r = replay_flight(QUAD, flight, plant, sup)
+            m = r.metrics
+            assert m["violations"] == 0 and m["collisions"] == 0, (flight.flight_id, kind, m)
+            assert 0 < m["safe_control_fraction"] < 0.2 and m["switches"] > 0
+        assert QUAD.l_batch(flight.x).min() < 0  # the recorded flight did leave K
+
+
+def test_recorded_plant_replays_the_logged_residual(flights) -> None:
+    """Commands replayed on nominal + recorded residual follow the log closely."""
+    _, recorded = flights
+    flight = recorded[0]
+    r = replay_flight(QUAD, flight, Plant("recorded"), None, desired="controller")
+    z = np.interp(flight.t, r.trace["t"].to_numpy(), r.trace["z"].to_numpy())
+    assert float(np.sqrt(np.mean((z - flight.x[:, 0]) ** 2))) < 0.05
+
+
+def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Path) -> None:
+    root, _ = flights
+    kernel = tmp_path / "omega0.npz"
+    quad_kernel.save(kernel)
+    logs = [str(p) for p in sorted((root / "logs").glob("*.mcap"))[:1]]
+    res = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--plant", "truth",
+                                   "--out", str(tmp_path / "r"), "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "r" / "replay.json").read_text())
+    (fid,) = doc["flights"]
+    per = doc["flights"][fid]
+    assert set(per) == {"recorded", "standard", "validated"}
+    assert per["recorded"]["violations"] > 0 and per["standard"]["plant"] == "truth"
+    keys = {"violations", "time_outside_K", "worst_depth", "collisions", "min_V",
+            "safe_control_fraction", "switches", "contractions", "final_V_L", "tracking_cost",
+            "plant"}  # fmt: skip
+    assert keys <= set(per["standard"])
+    trace = pl.read_parquet(tmp_path / "r" / fid / "validated.parquet")
+    assert {"t", "z", "vz", "w", "u", "safe", "V", "V_L", "margin"} <= set(trace.columns)
+    # the learned plant needs its model
+    bad = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--plant",
+                                   "learned", "--out", str(tmp_path / "x")])  # fmt: skip
+    assert bad.exit_code == 2 and "--plant-model" in bad.output
