@@ -6,12 +6,13 @@ Run: .venv/bin/pip install -e '.[bench]' && .venv/bin/python benchmarks/bench_ke
 Both solve the SYSTEMS.md quadrotor at the prior D0 on the same n^3 grid, with the
 same tight per-node Lax-Friedrichs bounds (hj_reachability's ``partial_max_magnitudes``
 is overridden: its default ``|f| + |G_u| max|u|`` makes steps about 3x smaller here),
-CFL 0.75 and the same convergence test (max |V(tau) - V(tau - 0.1 s)| < 1e-4 on nodes
-with |V| <= 0.1, 4 cells from the faces). hj_reachability runs WENO5 + TVD-RK3 in
-float32 (JAX's default); reachaudit runs ENO2 + RK2 and WENO5 + RK3 in float64. Each
-solve runs in a fresh subprocess so that peak memory is its own; one-time compilation
-is timed apart. Agreement: intersection-over-union of {V >= 0} and max |V difference|
-on the nodes near the zero level, both against hj_reachability's solution.
+CFL 0.75 (reachaudit fast: 0.9) and the same convergence test (max |V(tau) -
+V(tau - 0.1 s)| < 1e-4 on nodes with |V| <= 0.1, 4 cells from the faces).
+hj_reachability runs WENO5 + TVD-RK3 in float32 (JAX's default); reachaudit runs
+ENO2 + RK2 and WENO5 + RK3 in float64. Each solve runs in a fresh subprocess so that
+peak memory is its own; one-time compilation is timed apart. Agreement:
+intersection-over-union of {V >= 0} and max |V difference| on the nodes near the zero
+level, both against hj_reachability's solution.
 """
 
 from __future__ import annotations

@@ -67,9 +67,10 @@ class SolverSettings:
 
     @classmethod
     def with_accuracy(cls, accuracy: str, **changes: object) -> SolverSettings:
-        """``fast`` (ENO2, RK2) or ``accurate`` (WENO5, RK3), with further changes."""
+        """``fast`` (ENO2, TVD-RK2 at CFL 0.9: its SSP limit is 1) or ``accurate`` (WENO5,
+        TVD-RK3 at CFL 0.75), with further changes."""
         presets = {
-            "fast": cls(scheme="eno2", integrator="rk2"),
+            "fast": cls(scheme="eno2", integrator="rk2", cfl=0.9),
             "accurate": cls(scheme="weno5", integrator="rk3"),
         }
         if accuracy not in presets:

@@ -525,6 +525,45 @@ def replay(
     raise typer.Exit(_run(body))
 
 
+@app.command()
+def paper(
+    figure: Annotated[str, typer.Argument(help="fig3, fig4 (one experiment: both) or fig5.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    grid: Annotated[str, typer.Option(help="Kernel grid, N,N,N.")] = "41,41,41",
+    seed: Annotated[int | None, typer.Option(help="Seed of the flights.")] = None,
+    duration: Annotated[float, typer.Option(min=5.0, help="Flight length [s].")] = 60.0,
+) -> None:
+    """Re-run the paper's quadrotor experiments (section V-B), simulated end to end.
+
+    Example: reachaudit paper fig5 --out paper/
+    """
+    from .replay import paper as experiments
+    from .reports.paper import write_fig5, write_fig34
+
+    def body() -> int:
+        try:
+            shape = tuple(int(v) for v in grid.split(","))
+        except ValueError:
+            raise UsageError(f"--grid {grid!r}: write N,N,N") from None
+        start = time.perf_counter()
+        with err.status(f"paper {figure}: flights, GPs and kernels"):
+            if figure in ("fig3", "fig4"):
+                result = experiments.fig34(out, shape, 3 if seed is None else seed, duration)
+                files = write_fig34(result, out)
+            elif figure == "fig5":
+                result = experiments.fig5(out, shape, 5 if seed is None else seed, duration)
+                files = write_fig5(result, out)
+            elif figure == "fig1":
+                raise UsageError("paper fig1 (PGSD learning) is not implemented yet (issue 9)")
+            else:
+                raise UsageError(f"unknown figure {figure!r}: use fig3, fig4 or fig5")
+        err.print(f"paper {figure} in {time.perf_counter() - start:.0f} s: "
+                  + ", ".join(str(f) for f in files))  # fmt: skip
+        return 0
+
+    raise typer.Exit(_run(body))
+
+
 def _pending(command: str, issue: int) -> None:
     err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
     raise typer.Exit(2)
@@ -533,7 +572,6 @@ def _pending(command: str, issue: int) -> None:
 _PENDING = {
     "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
     "gap": (8, "Diagnose the sim-to-real gap."),
-    "paper": (9, "Re-run the paper's experiments (fig1, fig3, fig4, fig5)."),
     "demo": (7, "Audit and gap diagnosis of the bundled sample logs."),
 }
 

@@ -102,18 +102,18 @@ def replay_flights(
             write_parquet(r.trace, out / flight.flight_id / f"{kind}.parquet")
         doc["flights"][flight.flight_id] = metrics
         doc["plant"] = plant.name
-    write_json(_finite(doc), out / "replay.json")
+    write_json(finite(doc), out / "replay.json")
     return doc
 
 
-def _finite(value: Any) -> Any:
+def finite(value: Any) -> Any:
     """NaN and infinities as null, so the JSON is strict."""
     if isinstance(value, float):
         return value if value == value and abs(value) != float("inf") else None
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: finite(v) for k, v in value.items()}
     if isinstance(value, list):
-        return [_finite(v) for v in value]
+        return [finite(v) for v in value]
     return value
 
 

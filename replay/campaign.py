@@ -18,7 +18,7 @@ from .. import __version__
 from ..pipeline.logwriters import FORMATS, log_path, write_log
 from ..systems import System
 from .sensors import SENSORS
-from .simulator import Truth, simulate_flight
+from .simulator import Supervise, Truth, simulate_flight
 
 #: 2026-01-01T00:00:00Z: simulated flights start here (plus a day per seed), never at
 #: the wall clock, so that the same command gives byte-identical logs.
@@ -53,12 +53,14 @@ def simulate_campaign(
     noise: bool = True,
     progress: Callable[[int, str], None] | None = None,
     bag_compression: str = "lz4",
+    supervise: Callable[[int], Supervise | None] | None = None,
 ) -> list[FlightRecord]:
     """Simulate ``flights`` flights of ``system`` and write them to ``out`` in ``fmt``.
 
     Flight ``i`` is named ``<system>_s<seed>_f<i>``; each has its own seed from
     :func:`flight_seeds`. ``bag_compression`` (``none``, ``lz4``, ``bz2``) applies to
-    ROS 1 bags. Returns the records written to ``out/truth.json``.
+    ROS 1 bags. ``supervise(i)`` may put a supervisor in the loop of flight ``i`` (the
+    paper's online experiments). Returns the records written to ``out/truth.json``.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
@@ -70,7 +72,8 @@ def simulate_campaign(
     records: list[FlightRecord] = []
     for i, fseed in enumerate(flight_seeds(seed, flights), start=1):
         flight_id = f"{system.name}_s{seed}_f{i:03d}"
-        truth = simulate_flight(system, effects, duration, seed=fseed, noise=noise)
+        hook = None if supervise is None else supervise(i)
+        truth = simulate_flight(system, effects, duration, seed=fseed, noise=noise, supervise=hook)
         start_ns = EPOCH_NS + seed * 86_400_000_000_000 + i * 600_000_000_000
         rng = np.random.default_rng([fseed, 1])
         messages = sensors(system, truth, rng, start_ns)

@@ -230,7 +230,7 @@ def replay_flight(
     def supervise(t: float, x: np.ndarray, u: np.ndarray, d_last: np.ndarray) -> np.ndarray:
         assert supervisor is not None
         measured = d_last + rng.normal(0.0, 1.0, d_last.shape) * noise
-        decision = supervisor.decide(x, u, measured)
+        decision = supervisor.decide(x, u, measured, t)
         decisions.append(decision)
         return decision.u
 

@@ -22,7 +22,8 @@ from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
 
 #: ``supervise(t, x_est, u_desired, d_last) -> u``: what a supervisor in the loop does with
-#: the task controller's command, given the plant's disturbance at the end of the last tick.
+#: the task controller's command, given the plant's disturbance at the end of the last tick
+#: (NaN at the first tick: nothing measured yet).
 Supervise = Callable[[float, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 #: ``extra(t_steps) -> (steps, k)``: an additive disturbance along time (a recorded residual).
 Extra = Callable[[np.ndarray], np.ndarray]
@@ -203,7 +204,7 @@ def simulate_flight(
             np.zeros((0, 1)), np.zeros(1), np.ones(1), np.ones(1, np.int64),
             np.zeros(1, np.bool_), np.zeros(1, np.int64), np.zeros(0, np.int64),
         )  # fmt: skip
-    d_last = np.zeros(system.nd)
+    d_last = np.full(system.nd, np.nan)  # nothing measured before the first step
     for k in range(ticks):
         t = start + k * period
         x_est = x + (rng.normal(0.0, est_std) if noise and est_std.any() else 0.0)

@@ -10,6 +10,15 @@ the safe set and the disturbance bound for the replay loop.
   ``V_L := max(V_L, V(x))`` (the safe set contracts to ``{V >= V_L}``); ``u*(x)``
   whenever ``V(x) - V_L <= threshold``. ``V_L`` starts at 0 and is reset to 0 when a new
   disturbance model arrives.
+
+The validated supervisor judges the measured disturbance after a first-order low-pass
+of time constant ``filter_s`` on its innovation, the measurement minus the centre of
+``D(x)`` at the current state: ``D(x) = mu +/- m sigma`` bounds single residual
+samples, so sample noise alone would put a raw measurement within 10% of the box's
+edge about 7% of the time (at m = 2, lambda_L = 0.1), and every such sample raises
+``V_L``; the paper reacts to a *persistent* inconsistency, which survives the filter.
+Filtering the innovation rather than the measurement keeps a fast-moving state from
+looking inconsistent through the filter's lag alone.
 """
 
 from __future__ import annotations
@@ -103,13 +112,15 @@ class Decision:
 class Supervisor:
     """A supervisor in the loop: ``kind`` standard or validated, over ``safe_set`` with the
     bound ``bound``; ``threshold`` [units of V] switches to ``u*`` slightly before the
-    boundary (0: the paper's rule)."""
+    boundary (0: the paper's rule); ``filter_s`` [s] the low-pass on the measured
+    disturbance (0: none)."""
 
     kind: str
     system: System
     safe_set: SafeSet
     bound: DisturbanceBound
     threshold: float = 0.0
+    filter_s: float = 0.2
     V_L: float = 0.0
 
     def __post_init__(self) -> None:
@@ -117,23 +128,45 @@ class Supervisor:
             raise ValueError(f"supervisor {self.kind!r}: use one of {', '.join(SUPERVISORS)}")
         self._um = 0.5 * (self.system.u_min + self.system.u_max)
         self._uh = 0.5 * (self.system.u_max - self.system.u_min)
+        self.reset()
 
     def reset(self) -> None:
-        """A new disturbance model arrived: ``V_L`` back to 0."""
+        """A new disturbance model arrived (or a new flight): ``V_L`` back to 0."""
         self.V_L = 0.0
+        self._d: np.ndarray | None = None
+        self._t = 0.0
+
+    def _filtered(self, d: np.ndarray, centre: np.ndarray, t: float | None) -> np.ndarray:
+        """``centre`` plus the low-passed innovation ``d - centre``; the first measurement
+        (or ``t`` None) passes as it is."""
+        e = np.asarray(d, dtype=np.float64) - centre
+        if self._d is None or t is None or self.filter_s <= 0:
+            self._d = e
+        else:
+            a = 1.0 - np.exp(-max(t - self._t, 0.0) / self.filter_s)
+            self._d = self._d + a * (e - self._d)
+        self._t = self._t if t is None else t
+        return centre + self._d
 
     def safe_control(self, x: np.ndarray, dV: np.ndarray) -> np.ndarray:
         """``u*(x) = argmax_u dV/dx . g(x) u``: the box corner (mid-box where flat)."""
         c = dV @ self.system.g(x)
         return self._um + self._uh * np.sign(c)
 
-    def decide(self, x: np.ndarray, u_desired: np.ndarray, d_measured: np.ndarray) -> Decision:
-        """The control to apply at the state ``x`` given the measured disturbance."""
+    def decide(
+        self, x: np.ndarray, u_desired: np.ndarray, d_measured: np.ndarray, t: float | None = None
+    ) -> Decision:
+        """The control to apply at the state ``x`` at time ``t`` [s] given the measured
+        disturbance (``t`` None: no filtering)."""
         V, dV, _ = self.safe_set.at(x)
-        if self.kind == "standard":
-            margin, safe, raised = float("nan"), standard_rule(V, self.threshold), False
+        if self.kind == "standard" or not np.all(np.isfinite(d_measured)):
+            # the standard rule; or nothing measured yet, so nothing to validate
+            margin, raised = float("nan"), False
+            safe = standard_rule(V - (0.0 if self.kind == "standard" else self.V_L), self.threshold)
         else:
-            margin = reliability_margin(d_measured, *self.bound.at(x))
+            lo, hi = self.bound.at(x)
+            d = self._filtered(d_measured, 0.5 * (lo + hi), t)
+            margin = reliability_margin(d, lo, hi)
             safe, V_L = validated_rule(V, self.V_L, margin, self.system.lambda_L, self.threshold)
             raised, self.V_L = V_L > self.V_L, V_L
         u = self.safe_control(x, dV) if safe else np.asarray(u_desired, dtype=np.float64)

@@ -193,3 +193,20 @@ def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Pa
     bad = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--plant",
                                    "learned", "--out", str(tmp_path / "x")])  # fmt: skip
     assert bad.exit_code == 2 and "--plant-model" in bad.output
+
+
+def test_validated_supervisor_reacts_to_persistent_not_single_outliers(quad_kernel) -> None:
+    """The measurement is low-passed (0.2 s): one sample at the box's edge passes, the
+    same value held for a second contracts the set."""
+    x, desired = np.array([1.5, 0.0, 420.0]), np.array([420.0])
+    sup = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    ticks = np.arange(60) / 30.0
+    for t in ticks[:30]:
+        assert not sup.decide(x, desired, np.array([0.0, 0.0]), t).raised
+    assert not sup.decide(x, desired, np.array([1.95, 0.0]), ticks[30]).raised  # one outlier
+    raised = [sup.decide(x, desired, np.array([1.95, 0.0]), t).raised for t in ticks[31:]]
+    assert any(raised) and sup.V_L > 0
+    # nothing measured yet (NaN): no validation, the standard rule against V_L
+    fresh = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    d = fresh.decide(x, desired, np.full(2, np.nan), 0.0)
+    assert not d.raised and not d.safe and np.isnan(d.margin)

@@ -1,0 +1,220 @@
+"""The paper's quadrotor experiments (section V-B), simulated end to end.
+
+Every run is a flight of the true plant with a supervisor in the loop, written as a log,
+ingested and learned from exactly like a user's log:
+
+* fig3 / fig4: run 1 under the conservative prior kernel Omega0; a GP on run 1 gives
+  Omega1; run 2 under Omega1 with the validated supervisor (contractions); a GP on runs
+  1 + 2 gives Omega2. Fig. 3: the altitude of both runs with the interventions; Fig. 4:
+  2-D sections of Omega0, Omega1, the contracted Omega1 and Omega2 at hover rotor speed.
+* fig5: experiment 2 (K down to the floor, a prior 10x too small) with a true
+  disturbance the prior does not cover: the standard supervisor against the validated
+  one, same flight, same seed.
+
+The supervisors run at the command rate (30 Hz) while the kernel assumes switching in
+continuous time, so here they switch to ``u*`` at ``V <= threshold`` = 0.02 rather than
+at 0 (the paper's rule, and the replay's default): with threshold 0 the state crosses
+the tight learned boundary by up to a tick's worth of motion before ``u*`` acts (the
+README states the measured difference). ``fig3.json`` also holds run 2 flown under the
+standard supervisor with the same Omega1.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from ..kernels.grid import Grid
+from ..kernels.safeset import SafeSet
+from ..kernels.solver import DisturbanceBox, SolverSettings, solve
+from ..pipeline.ingest import ingest_logs
+from ..pipeline.learn import learn_batches
+from ..pipeline.profiles import load_profile
+from ..systems import System, load_system
+from ..systems.tables import DisturbanceTable
+from .campaign import simulate_campaign
+from .counterfactual import _trace, metrics
+from .simulator import Truth
+from .supervisors import Decision, DisturbanceBound, Supervisor
+
+
+@dataclass
+class OnlineSupervisor:
+    """A supervisor in the loop of a live (simulated) flight: it sees the plant's
+    disturbance plus measurement noise ``noise`` (k,) and keeps its decisions."""
+
+    supervisor: Supervisor
+    noise: np.ndarray
+    seed: int
+    decisions: list[Decision] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 4])
+
+    def __call__(self, t: float, x: np.ndarray, u: np.ndarray, d_last: np.ndarray) -> np.ndarray:
+        measured = d_last + self._rng.normal(0.0, 1.0, d_last.shape) * self.noise
+        decision = self.supervisor.decide(x, u, measured, t)
+        self.decisions.append(decision)
+        return decision.u
+
+
+def measurement_noise(system: System) -> np.ndarray:
+    """The noise (k,) on the disturbance a live supervisor measures (system file)."""
+    value = system.simulator.get("measurement_noise")
+    return np.zeros(system.nd) if value is None else np.asarray(value, dtype=np.float64)
+
+
+def compute_kernel(
+    system: System, shape: tuple[int, ...], table: Path | None, accuracy: str = "fast"
+) -> SafeSet:
+    """The discriminating kernel under the prior (``table`` None) or a learned table."""
+    grid = Grid.for_system(system, shape)
+    box = DisturbanceBox.prior(system) if table is None else DisturbanceBox.from_table(
+        table, system, grid
+    )  # fmt: skip
+    sol = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
+    if not sol.converged:
+        raise RuntimeError(f"kernel {shape} did not converge (residual {sol.residual:.2e})")
+    return SafeSet.from_solution(system, sol)
+
+
+@dataclass
+class Run:
+    """One supervised flight: its log, true trajectory, per-tick trace and metrics."""
+
+    name: str
+    log: Path
+    truth: Truth
+    trace: pl.DataFrame
+    metrics: dict[str, Any]
+
+
+def fly(
+    system: System,
+    out: Path,
+    name: str,
+    supervisor: Supervisor,
+    effects: Mapping[str, Any],
+    seed: int,
+    duration: float,
+) -> Run:
+    """Fly one supervised flight, write it as a log under ``out/name``."""
+    hook = OnlineSupervisor(supervisor, measurement_noise(system), seed)
+    supervisor.reset()
+    (record,) = simulate_campaign(
+        system, out / name, 1, duration, effects, seed=seed, supervise=lambda _: hook
+    )
+    trace = _trace(system, record.truth, hook.decisions, None)
+    return Run(name, record.path, record.truth, trace,
+               metrics(system, record.truth, trace, supervisor, "truth"))  # fmt: skip
+
+
+def learn_tables(system: System, logs: list[Path], out: Path, seed: int) -> list[Path]:
+    """Ingest ``logs`` and learn one GP batch per flight (cumulative); the table paths."""
+    result = ingest_logs(logs, system, load_profile(system.name), out / "ingest", seed=seed)
+    if result.failures:
+        raise RuntimeError(f"ingest failed: {result.failures}")
+    doc = json.loads((out / "ingest" / "ingest.json").read_text())
+    flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
+    models = learn_batches(system, doc["batches"]["list"], out / "ingest", out, flights,
+                           seed=seed, restarts=1)  # fmt: skip
+    return [out / f"batch_{b.index}" / "disturbance.npz" for b in models]
+
+
+def _inside(a: np.ndarray, b: np.ndarray) -> float:
+    """Fraction of the set ``a`` (bool grid) that lies in ``b``."""
+    return float(np.sum(a & b) / max(np.sum(a), 1))
+
+
+#: V level [units of V] at which the sampled supervisors of the experiments switch.
+THRESHOLD = 0.02
+
+
+def fig34(
+    out: Path,
+    shape: tuple[int, ...] = (41, 41, 41),
+    seed: int = 3,
+    duration: float = 60.0,
+    effects: Mapping[str, Any] | None = None,
+    threshold: float = THRESHOLD,
+) -> dict[str, Any]:
+    """Runs 1 and 2 of experiment 1 and the kernels Omega0, Omega1, Omega2; run 2 is
+    also flown under the standard supervisor for comparison."""
+    effects = dict(effects or {"ground_effect": 0.4, "linear_drag": 0.3})
+    q = load_system("quadrotor")
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    omega0 = compute_kernel(q, shape, None)
+    timings["omega0"] = time.perf_counter() - t
+    run1 = fly(q, out, "run1", Supervisor("validated", q, omega0, DisturbanceBound(q), threshold),
+               effects, seed, duration)  # fmt: skip
+    (table1,) = learn_tables(q, [run1.log], out / "learn1", seed)
+    t = time.perf_counter()
+    omega1 = compute_kernel(q, shape, table1)
+    timings["omega1"] = time.perf_counter() - t
+    bound1 = DisturbanceBound(q, DisturbanceTable.load(table1, q))
+    run2 = fly(q, out, "run2", Supervisor("validated", q, omega1, bound1, threshold), effects,
+               seed, duration)  # fmt: skip
+    run2_standard = fly(q, out, "run2_standard", Supervisor("standard", q, omega1, bound1,
+                        threshold), effects, seed, duration)  # fmt: skip
+    tables = learn_tables(q, [run1.log, run2.log], out / "learn2", seed)
+    omega2 = compute_kernel(q, shape, tables[-1])
+    V_L = float(run2.metrics["final_V_L"])
+    sets = {"omega0": omega0.V >= 0, "omega1": omega1.V >= 0, "omega2": omega2.V >= 0,
+            "omega1_contracted": omega1.V >= V_L}  # fmt: skip
+    for name, s in (("omega0", omega0), ("omega1", omega1), ("omega2", omega2)):
+        s.save(out / f"{name}.npz")
+    doc = {
+        "effects": effects, "seed": seed, "grid": list(shape),
+        "threshold": threshold,
+        "runs": {"run1": run1.metrics, "run2": run2.metrics,
+                 "run2_standard": run2_standard.metrics},
+        "volume_fraction": {k: float(np.mean(v)) for k, v in sets.items()},
+        "omega0_inside_omega2": _inside(sets["omega0"], sets["omega2"]),
+        "omega2_inside_omega1": _inside(sets["omega2"], sets["omega1"]),
+        "contracted_V_L": V_L,
+        "kernel_seconds": timings,
+    }  # fmt: skip
+    return {
+        "doc": doc,
+        "runs": [run1, run2, run2_standard],
+        "sets": (omega0, omega1, omega2),
+        "V_L": V_L,
+    }
+
+
+def fig5(
+    out: Path,
+    shape: tuple[int, ...] = (41, 41, 41),
+    seed: int = 5,
+    duration: float = 60.0,
+    effects: Mapping[str, Any] | None = None,
+    threshold: float = THRESHOLD,
+) -> dict[str, Any]:
+    """Experiment 2: a prior 10x too small, standard against validated, same flight."""
+    effects = dict(effects or {"bias": -1.0, "ground_effect": 0.4})
+    q = load_system("quadrotor:experiment2")
+    omega0 = compute_kernel(q, shape, None)
+    runs = [
+        fly(
+            q,
+            out,
+            kind,
+            Supervisor(kind, q, omega0, DisturbanceBound(q), threshold),
+            effects,
+            seed,
+            duration,
+        )
+        for kind in ("standard", "validated")
+    ]
+    doc = {"effects": effects, "seed": seed, "grid": list(shape), "variant": "experiment2",
+           "threshold": threshold,
+           "standard": runs[0].metrics, "validated": runs[1].metrics}  # fmt: skip
+    return {"doc": doc, "runs": runs, "omega0": omega0}

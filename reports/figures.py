@@ -1,0 +1,133 @@
+"""Figures shared by the reports and the paper experiments (matplotlib, no display).
+
+Each function returns a :class:`matplotlib.figure.Figure`; :func:`save_figure` writes it
+as PNG and PDF atomically, :func:`png_bytes` as bytes for the reports.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import polars as pl
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from ..kernels.safeset import SafeSet
+from ..systems import System
+
+plt.rcParams.update({"svg.fonttype": "none", "figure.dpi": 100, "font.size": 9})
+COLOURS = {"recorded": "0.45", "standard": "tab:red", "validated": "tab:blue", "none": "0.3"}
+
+
+def constraint_interval(system: System) -> tuple[float, float] | None:
+    """The interval of the tracked state inside K (others at mid-grid), if bounded."""
+    if system.tracked is None:
+        return None
+    i = system.state_index(system.tracked)
+    line = np.linspace(system.grid_min[i], system.grid_max[i], 2001)
+    X = np.tile(0.5 * (system.grid_min + system.grid_max), (line.size, 1))
+    X[:, i] = line
+    inside = line[system.l_batch(X) >= 0]
+    return (float(inside.min()), float(inside.max())) if inside.size else None
+
+
+def _shade(ax: plt.Axes, t: np.ndarray, mask: np.ndarray, colour: str, label: str) -> None:
+    """Shade the time intervals where ``mask`` holds."""
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        return
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        ax.axvspan(t[a], t[min(b + 1, len(t) - 1)], color=colour, alpha=0.18, lw=0,
+                   label=label if k == 0 else None)  # fmt: skip
+
+
+def trajectory_figure(
+    system: System, traces: Mapping[str, pl.DataFrame], title: str, shade: str | None = None
+) -> Figure:
+    """The tracked state of each trace on one time axis, with K, the reference, the
+    safe-control intervals (of ``shade``, default the last trace with a supervisor) and
+    the contractions of the validated supervisor marked."""
+    name = system.tracked or system.state_names[0]
+    fig, ax = plt.subplots(figsize=(8.0, 3.6), layout="constrained")
+    band = constraint_interval(system)
+    if band is not None:
+        ax.axhline(band[0], color="k", lw=0.8, ls="--")
+        ax.axhline(band[1], color="k", lw=0.8, ls="--", label="K")
+    ref_drawn = False
+    for label, tr in traces.items():
+        t = tr["t"].to_numpy()
+        if "ref" in tr.columns and not ref_drawn:
+            ax.plot(t, tr["ref"].to_numpy(), color="0.7", lw=0.8, label="reference")
+            ref_drawn = True
+        colour = next((c for k, c in COLOURS.items() if label.startswith(k)), None)
+        ax.plot(t, tr[name].to_numpy(), lw=1.0, color=colour, label=label)
+        if "raised" in tr.columns:
+            raised = tr["raised"].to_numpy()
+            if raised.any():
+                ax.plot(t[raised], tr[name].to_numpy()[raised], "v", ms=3, color=colour,
+                        label=f"{label}: contraction")  # fmt: skip
+    with_safe = [k for k, tr in traces.items() if "safe" in tr.columns]
+    target = shade if shade in traces else (with_safe[-1] if with_safe else None)
+    if target is not None:
+        tr = traces[target]
+        _shade(ax, tr["t"].to_numpy(), tr["safe"].to_numpy(), COLOURS.get(target, "tab:green"),
+               f"{target}: safe control u*")  # fmt: skip
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"{name}")
+    ax.set_title(title)
+    fig.legend(loc="outside lower center", fontsize=7, ncols=4, frameon=False)
+    return fig
+
+
+def slices_figure(
+    sets: Mapping[str, tuple[SafeSet, float]],
+    dims: tuple[int, int],
+    fixed: Mapping[int, float],
+    title: str,
+) -> Figure:
+    """Level curves ``V = level`` of each safe set on a 2-D section (other states fixed)."""
+    fig, ax = plt.subplots(figsize=(5.2, 4.0), layout="constrained")
+    styles = ["-", "--", ":", "-."]
+    handles = []
+    for k, (label, (safe, level)) in enumerate(sets.items()):
+        xa, xb, V = safe.slice2d(dims, dict(fixed), resolution=241)
+        ax.contour(xa, xb, V.T, levels=[level], colors=[f"C{k}"], linestyles=styles[k % 4])
+        handles.append(Line2D([], [], color=f"C{k}", ls=styles[k % 4], label=label))
+    names = next(iter(sets.values()))[0].grid.names
+    ax.set_xlabel(names[dims[0]])
+    ax.set_ylabel(names[dims[1]])
+    ax.set_title(title)
+    ax.legend(handles=handles, loc="upper right", fontsize=7)
+    return fig
+
+
+def save_figure(fig: Figure, stem: Path) -> list[Path]:
+    """Write ``stem.png`` and ``stem.pdf`` atomically; closes the figure."""
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        path = stem.with_suffix(f".{ext}")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        fig.savefig(tmp, format=ext, dpi=150)
+        tmp.replace(path)
+        paths.append(path)
+    plt.close(fig)
+    return paths
+
+
+def png_bytes(fig: Figure, dpi: int = 110) -> bytes:
+    """The figure as PNG bytes; closes the figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    return buf.getvalue()

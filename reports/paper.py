@@ -1,0 +1,50 @@
+"""Figures and JSON of the paper's experiments (``reachaudit paper``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..replay.batch import finite, write_json
+from ..systems import load_system
+from .figures import save_figure, slices_figure, trajectory_figure
+
+HOVER_W = 420.0  # rad/s: the section of Fig. 4
+
+
+def write_fig34(result: dict[str, Any], out: Path) -> list[Path]:
+    """fig3 (altitude of runs 1 and 2) and fig4 (sections of the kernels) with JSON."""
+    q = load_system("quadrotor")
+    run1, run2, _ = result["runs"]
+    fig3 = trajectory_figure(
+        q, {"recorded": run1.trace, "validated": run2.trace},
+        "Fig. 3: run 1 (grey, under Omega0) and run 2 (blue, validated under Omega1); "
+        "shading: run 2 under u*",
+    )  # fmt: skip
+    files = save_figure(fig3, out / "fig3")
+    omega0, omega1, omega2 = result["sets"]
+    fig4 = slices_figure(
+        {"Omega0 (prior)": (omega0, 0.0), "Omega1 (GP, run 1)": (omega1, 0.0),
+         f"Omega1 contracted (V >= {result['V_L']:.3f})": (omega1, result["V_L"]),
+         "Omega2 (GP, runs 1+2)": (omega2, 0.0)},
+        (0, 1), {2: HOVER_W}, f"Fig. 4: kernels at rotor speed {HOVER_W:g} rad/s",
+    )  # fmt: skip
+    files += save_figure(fig4, out / "fig4")
+    doc = finite(result["doc"])
+    write_json(doc, out / "fig3.json")
+    write_json(doc, out / "fig4.json")
+    return [*files, out / "fig3.json", out / "fig4.json"]
+
+
+def write_fig5(result: dict[str, Any], out: Path) -> list[Path]:
+    """fig5: experiment 2, standard against validated supervisor, with JSON."""
+    q = load_system("quadrotor:experiment2")
+    standard, validated = result["runs"]
+    fig = trajectory_figure(
+        q, {"standard": standard.trace, "validated": validated.trace},
+        "Fig. 5: prior 10x too small; shading: validated supervisor's safe control",
+        shade="validated",
+    )  # fmt: skip
+    files = save_figure(fig, out / "fig5")
+    write_json(finite(result["doc"]), out / "fig5.json")
+    return [*files, out / "fig5.json"]
