@@ -19,11 +19,11 @@ class MinJerkPath:
 
     def __call__(self, time: float) -> tuple[float, float, float]:
         """Value, first and second derivative at ``time`` [s]."""
-        k = int(np.clip(np.searchsorted(self.t, time, side="right") - 1, 0, len(self.t) - 2))
+        k = min(max(int(np.searchsorted(self.t, time, side="right")) - 1, 0), len(self.t) - 2)
         t0, t1 = self.t[k], self.t[k + 1]
         y0, y1 = self.y[k], self.y[k + 1]
         T = t1 - t0
-        s = float(np.clip((time - t0) / T, 0.0, 1.0))
+        s = min(max(float((time - t0) / T), 0.0), 1.0)
         pos = 10 * s**3 - 15 * s**4 + 6 * s**5
         vel = (30 * s**2 - 60 * s**3 + 30 * s**4) / T
         acc = (60 * s - 180 * s**2 + 120 * s**3) / T**2

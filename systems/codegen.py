@@ -170,8 +170,20 @@ _FIXED = '''
 
 @njit(**JIT)
 def f(x, u, d):
-    """xdot = h(x) + g(x) u + G_d(x) d."""
-    return h(x) + g(x) @ u + gd(x) @ d
+    """xdot = h(x) + g(x) u + G_d(x) d (products written out: BLAS calls on 3x1
+    matrices cost more than the arithmetic)."""
+    out = h(x)
+    G = g(x)
+    Gd = gd(x)
+    for i in range(NX):
+        gu = 0.0
+        for j in range(NU):
+            gu += G[i, j] * u[j]
+        gdd = 0.0
+        for q in range(ND):
+            gdd += Gd[i, q] * d[q]
+        out[i] = out[i] + gu + gdd
+    return out
 
 
 @njit(parallel=True, **JIT)
