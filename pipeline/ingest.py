@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -65,8 +66,16 @@ def write_json(path: Path, doc: Any) -> None:
     tmp.replace(path)
 
 
+def flight_name(path: Path, metadata: dict[str, str]) -> str:
+    """The flight's name as the log gives it (metadata ``flight_id``, else the file name):
+    for display only, it may hold any character."""
+    return metadata.get("flight_id") or (path.name if path.is_dir() else path.stem)
+
+
 def _flight_id(path: Path, metadata: dict[str, str], taken: set[str]) -> str:
-    base = metadata.get("flight_id") or (path.name if path.is_dir() else path.stem)
+    """A unique id that is safe as a folder name: the flight's name with every character
+    other than letters, digits, ``.``, ``_`` and ``-`` replaced by ``_``."""
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", flight_name(path, metadata)).strip(".") or "flight"
     fid, k = base, 2
     while fid in taken:
         fid, k = f"{base}_{k}", k + 1
@@ -147,6 +156,7 @@ def ingest_logs(
         folder = _write_flight(out, fid, tables)
         report = {
             "flight_id": fid,
+            "flight_name": flight_name(path, metadata),
             "log": str(path),
             "sha256": file_digest(path),
             **info,

@@ -564,15 +564,117 @@ def paper(
     raise typer.Exit(_run(body))
 
 
+def _audit(
+    logs: list[Path], system: str, profile: str | None, out: Path, settings: Any
+) -> tuple[Any, dict[str, Path]]:
+    """Run one audit with a status line and write its reports."""
+    from .audit import run_audit
+    from .pipeline.profiles import ProfileError, load_profile
+    from .reports.audit_report import write_reports
+    from .systems import load_system
+
+    sys_model = load_system(system)
+    try:
+        prof = load_profile(profile or sys_model.name)
+    except ProfileError as exc:
+        raise UsageError(str(exc)) from None
+    start = time.perf_counter()
+    with err.status(f"auditing {len(logs)} log(s)") as status:
+        result = run_audit(logs, sys_model, prof, out, settings, progress=status.update)
+        status.update("writing the reports")
+        files = write_reports(result)
+    for fail in result.failures:
+        err.print(f"[red]failed[/] {fail.get('log', fail.get('flight'))}: {fail['error']}")
+    colour = {"PASS": "green", "WARN": "yellow", "FAIL": "red"}
+    for f in result.flights:
+        cells = "  ".join(f"{k} [{colour[v]}]{v}[/]" for k, v in f.verdicts.items())
+        err.print(f"{f.flight_id} (Omega_{f.omega})  {cells}")
+    built, reused = result.manifest["cache"]["built"], result.manifest["cache"]["reused"]
+    err.print(f"audit in {time.perf_counter() - start:.0f} s (computed {built}, reused {reused}); "
+              f"report: {files['html']}, {files['pdf']}")  # fmt: skip
+    return result, files
+
+
+@app.command()
+def audit(
+    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    system: SystemOpt = "quadrotor",
+    profile: Annotated[
+        str | None, typer.Option(help="Profile file (default: the system's).")
+    ] = None,
+    grid: Annotated[
+        str | None, typer.Option(help="Kernel grid, N,N,... (default: the system file's).")
+    ] = None,
+    accuracy: Annotated[str, typer.Option(help="Kernels: fast or accurate.")] = "fast",
+    desired: Annotated[
+        str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
+    ] = "controller",
+    threshold: Annotated[float, typer.Option(help="Apply u* once V <= threshold.")] = 0.0,
+    seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
+
+    Example: reachaudit audit data/sample/quadrotor/*.mcap --system quadrotor --out audit/
+    """
+    from .audit import AuditSettings
+
+    def body() -> int:
+        try:
+            shape = tuple(int(v) for v in grid.split(",")) if grid else None
+        except ValueError:
+            raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
+        settings = AuditSettings(accuracy=accuracy, grid=shape, seed=seed, desired=desired,
+                                 threshold=threshold)  # fmt: skip
+        result, files = _audit(logs, system, profile, out, settings)
+        if as_json:
+            typer.echo(
+                json.dumps({k: str(v) for k, v in files.items()} | {"unsafe": result.unsafe})
+            )
+        if result.unsafe:
+            return 1
+        return 2 if result.failures else 0
+
+    raise typer.Exit(_run(body))
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
+        "reachaudit-demo"
+    ),
+) -> None:
+    """Audit the bundled sample logs (3 quadrotor flights, 3 cart-pole runs).
+
+    Example: reachaudit demo --out reachaudit-demo
+    """
+    from . import data
+    from .audit import AuditSettings
+
+    def body() -> int:
+        sample = Path(data.__file__).parent / "sample"
+        found = False
+        for system, pattern in (("quadrotor", "*.mcap"), ("cartpole", "*.bag")):
+            logs = sorted((sample / system).glob(pattern))
+            if not logs:
+                raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
+            result, _ = _audit(logs, system, None, out / system, AuditSettings())
+            found = found or result.unsafe
+        err.print(f"demo reports: {out / 'quadrotor' / 'report.html'}, "
+                  f"{out / 'cartpole' / 'report.html'} (and report.pdf beside each)")  # fmt: skip
+        return 0
+
+    raise typer.Exit(_run(body))
+
+
 def _pending(command: str, issue: int) -> None:
     err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
     raise typer.Exit(2)
 
 
 _PENDING = {
-    "audit": (7, "The main job: ingest, learn, kernels, replay and report."),
     "gap": (8, "Diagnose the sim-to-real gap."),
-    "demo": (7, "Audit and gap diagnosis of the bundled sample logs."),
 }
 
 

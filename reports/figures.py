@@ -47,8 +47,14 @@ def _shade(ax: plt.Axes, t: np.ndarray, mask: np.ndarray, colour: str, label: st
     edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
     for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-        ax.axvspan(t[a], t[min(b + 1, len(t) - 1)], color=colour, alpha=0.18, lw=0,
-                   label=label if k == 0 else None)  # fmt: skip
+        ax.axvspan(
+            t[a],
+            t[min(b + 1, len(t) - 1)],
+            color=colour,
+            alpha=0.18,
+            lw=0,
+            label=label if k == 0 else None,
+        )
 
 
 def trajectory_figure(
@@ -74,14 +80,25 @@ def trajectory_figure(
         if "raised" in tr.columns:
             raised = tr["raised"].to_numpy()
             if raised.any():
-                ax.plot(t[raised], tr[name].to_numpy()[raised], "v", ms=3, color=colour,
-                        label=f"{label}: contraction")  # fmt: skip
+                ax.plot(
+                    t[raised],
+                    tr[name].to_numpy()[raised],
+                    "v",
+                    ms=3,
+                    color=colour,
+                    label=f"{label}: contraction",
+                )
     with_safe = [k for k, tr in traces.items() if "safe" in tr.columns]
     target = shade if shade in traces else (with_safe[-1] if with_safe else None)
     if target is not None:
         tr = traces[target]
-        _shade(ax, tr["t"].to_numpy(), tr["safe"].to_numpy(), COLOURS.get(target, "tab:green"),
-               f"{target}: safe control u*")  # fmt: skip
+        _shade(
+            ax,
+            tr["t"].to_numpy(),
+            tr["safe"].to_numpy(),
+            COLOURS.get(target, "tab:green"),
+            f"{target}: safe control u*",
+        )
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"{name}")
     ax.set_title(title)
@@ -131,3 +148,57 @@ def png_bytes(fig: Figure, dpi: int = 110) -> bytes:
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return buf.getvalue()
+
+
+def section_point(system: System, safe: SafeSet, dims: tuple[int, int]) -> dict[int, float]:
+    """Where a 2-D section cuts the other states: 0 where the grid holds it, else its
+    middle (the quadrotor's rotor speed: 430 rad/s, near hover)."""
+    fixed = {}
+    for i in range(safe.grid.ndim):
+        if i not in dims:
+            lo, hi = safe.grid.lo[i], safe.grid.hi[i]
+            fixed[i] = 0.0 if lo <= 0.0 <= hi else 0.5 * (lo + hi)
+    return fixed
+
+
+def disturbance_figure(
+    system: System, tables: Mapping[str, object], channel: str, title: str
+) -> Figure:
+    """GP mean and ``m sigma`` band of ``channel`` along the table's first state, the
+    others at 0 (or mid-range), one curve per table (:class:`DisturbanceTable`)."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.2), layout="constrained")
+    prior_lo = system.d_prior_lo[system.channel_index(channel)]
+    prior_hi = system.d_prior_hi[system.channel_index(channel)]
+    dim_name = ""
+    for k, (label, table) in enumerate(tables.items()):
+        i = table.dims[0]  # type: ignore[attr-defined]
+        dim_name = system.state_names[i]
+        lo = table.lo[0]  # type: ignore[attr-defined]
+        hi = lo + table.dx[0] * (table.shape[0] - 1)  # type: ignore[attr-defined]
+        s = np.linspace(lo, hi, 200)
+        X = np.zeros((s.size, system.nx))
+        for j, d in enumerate(table.dims):  # type: ignore[attr-defined]
+            a = table.lo[j]  # type: ignore[attr-defined]
+            b = a + table.dx[j] * (table.shape[j] - 1)  # type: ignore[attr-defined]
+            X[:, d] = 0.0 if a <= 0.0 <= b else 0.5 * (a + b)
+        X[:, i] = s
+        mu, sd = table.at_many(X)  # type: ignore[attr-defined]
+        c = table.channels.index(channel)  # type: ignore[attr-defined]
+        m = table.m  # type: ignore[attr-defined]
+        ax.plot(s, mu[:, c], color=f"C{k}", lw=1.2, label=f"{label}: mean")
+        ax.fill_between(
+            s,
+            mu[:, c] - m * sd[:, c],
+            mu[:, c] + m * sd[:, c],
+            color=f"C{k}",
+            alpha=0.15,
+            lw=0,
+            label=f"{label}: +/- {m:g} sigma",
+        )
+    ax.axhline(prior_lo, color="k", ls=":", lw=0.8, label="prior D0")
+    ax.axhline(prior_hi, color="k", ls=":", lw=0.8)
+    ax.set_xlabel(dim_name)
+    ax.set_ylabel(f"d_{channel}")
+    ax.set_title(title)
+    fig.legend(loc="outside lower center", fontsize=7, ncols=3, frameon=False)
+    return fig

@@ -1,0 +1,419 @@
+"""``reachaudit audit``: from logs to a safety verdict per flight and supervisor.
+
+Ingest the logs; in flight order, learn the GP of each cumulative batch and compute the
+kernel of each (Omega_0 from the prior D0, Omega_k from batches 1..k); replay flight k+1
+under Omega_k with the standard and the validated supervisor on the learned plant (the
+GP mean of all flights); then write the reports. GP fits, kernels and replays are
+cached by content (:mod:`reachaudit.cache`): a rerun with one more log computes only
+what the new log changes. Ingestion is re-run every time (about a second a log).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from . import __version__
+from .cache import Cache, digest, file_hash
+from .kernels.grid import Grid
+from .kernels.safeset import SafeSet
+from .kernels.solver import DisturbanceBox, SolverSettings, solve
+from .pipeline.ingest import IngestResult, ingest_logs
+from .pipeline.learn import learn_batches
+from .pipeline.profiles import Profile
+from .replay.batch import finite, replay_one, write_json, write_parquet
+from .replay.counterfactual import Plant, RecordedFlight, learned_plant
+from .replay.supervisors import DisturbanceBound
+from .systems import System
+from .systems.tables import DisturbanceTable
+
+SUPERVISORS = ("standard", "validated")
+
+
+@dataclass(frozen=True)
+class AuditSettings:
+    """What an audit computes with; every field goes into the cache keys and manifest."""
+
+    accuracy: str = "fast"
+    grid: tuple[int, ...] | None = None
+    m: float = 2.0
+    restarts: int = 1
+    seed: int = 0
+    desired: str = "controller"
+    threshold: float = 0.0
+    max_samples: int = 4000
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class KernelInfo:
+    """One safe set Omega_k of the audit."""
+
+    index: int
+    source: str
+    path: Path
+    volume_fraction: float
+    converged: bool
+    iterations: int
+    seconds: float
+    table: Path | None
+
+
+@dataclass
+class FlightAudit:
+    """One flight: which safe set it was replayed under, metrics, verdicts, traces."""
+
+    flight_id: str
+    name: str
+    log: str
+    omega: int
+    metrics: dict[str, dict[str, Any]]
+    verdicts: dict[str, str]
+    reasons: dict[str, str]
+    traces: dict[str, pl.DataFrame] = field(repr=False)
+
+
+@dataclass
+class AuditResult:
+    """Everything the reports show."""
+
+    system: System
+    out: Path
+    flights: list[FlightAudit]
+    kernels: list[KernelInfo]
+    batches: list[dict[str, Any]]
+    failures: list[dict[str, str]]
+    manifest: dict[str, Any]
+    plant: str
+
+    @property
+    def unsafe(self) -> bool:
+        """Whether any counterfactual replay left K or collided."""
+        return any(f.verdicts.get(s) == "FAIL" for f in self.flights for s in SUPERVISORS)
+
+
+def verdict(metrics: dict[str, Any], converged: bool = True) -> tuple[str, str]:
+    """PASS / WARN / FAIL of one replay and why."""
+    if metrics["collisions"] > 0 or metrics["violations"] > 0:
+        return "FAIL", (
+            f"{metrics['violations']} exit(s) from K ({metrics['time_outside_K']:.2f} s, "
+            f"{metrics['worst_depth']:.3f} deep), {metrics['collisions']} collision(s)"
+        )
+    notes = []
+    if not converged:
+        notes.append("its safe set did not converge")
+    if metrics.get("contractions", 0) > 0:
+        notes.append(f"{metrics['contractions']} contraction(s): the model was contradicted")
+    if metrics.get("safe_control_fraction", 0.0) > 0.5:
+        notes.append(f"safe control {100 * metrics['safe_control_fraction']:.0f}% of the time")
+    if notes:
+        return "WARN", "; ".join(notes)
+    return "PASS", "stayed in K, no collision"
+
+
+def _versions() -> dict[str, str]:
+    import matplotlib
+    import numba
+    import scipy
+    import sklearn
+
+    return {
+        "reachaudit": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "polars": pl.__version__,
+        "scipy": scipy.__version__,
+        "scikit-learn": sklearn.__version__,
+        "matplotlib": matplotlib.__version__,
+        "platform": platform.platform(),
+    }
+
+
+def run_audit(
+    logs: list[Path],
+    system: System,
+    profile: Profile,
+    out: Path,
+    settings: AuditSettings | None = None,
+    progress: Any = None,
+) -> AuditResult:
+    """The audit of ``logs`` into ``out`` (see the module doc); no report yet."""
+    settings = settings or AuditSettings()
+    say = progress or (lambda _text: None)
+    out = Path(out)
+    cache = Cache(out / "cache")
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    say("ingesting")
+    ingested = ingest_logs(
+        logs, system, profile, out / "ingest", seed=settings.seed, max_samples=settings.max_samples
+    )
+    timings["ingest"] = time.perf_counter() - t
+    if not ingested.flights:
+        raise ValueError(
+            "no log could be read: " + "; ".join(f["error"] for f in ingested.failures)
+        )
+
+    t = time.perf_counter()
+    tables, batch_reports = _learn(system, ingested, out, cache, settings, say)
+    timings["learn"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    kernels = _kernels(system, tables, out, cache, settings, say)
+    timings["kernels"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    plant = (
+        learned_plant(DisturbanceTable.load(tables[-1], system)) if tables else Plant("recorded")
+    )
+    flights, failures = _replays(system, ingested, kernels, plant, out, cache, settings, say)
+    timings["replay"] = time.perf_counter() - t
+
+    doc = {
+        "system": system.name,
+        "plant": plant.name,
+        "flights": {f.flight_id: f.metrics for f in flights},
+        "failures": failures,
+    }
+    write_json(finite(doc), out / "replay.json")
+    manifest = {
+        "reachaudit": __version__,
+        "created_unix": round(time.time(), 3),
+        "versions": _versions(),
+        "system": {
+            "name": system.name,
+            "variant": system.variant,
+            "digest": system.digest,
+            "source": system.source,
+        },
+        "profile": profile.name,
+        "settings": settings.as_dict(),
+        "inputs": [
+            {"log": str(f.log), "flight_id": f.flight_id, "sha256": f.report["sha256"]}
+            for f in ingested.flights
+        ],
+        "failures": ingested.failures + failures,
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        "cache": {"built": cache.built, "reused": cache.reused},
+    }
+    write_json(manifest, out / "manifest.json")
+    return AuditResult(
+        system,
+        out,
+        flights,
+        kernels,
+        batch_reports,
+        ingested.failures + failures,
+        manifest,
+        plant.name,
+    )
+
+
+def _learn(
+    system: System,
+    ingested: IngestResult,
+    out: Path,
+    cache: Cache,
+    settings: AuditSettings,
+    say: Any,
+) -> tuple[list[Path], list[dict[str, Any]]]:
+    """One GP per cumulative batch, each cached by its data (and the next flight's, which
+    calibrates it); the table paths and the batch reports, in order."""
+    doc = json.loads((out / "ingest" / "ingest.json").read_text())
+    flights = [(f.flight_id, f.residuals) for f in ingested.flights if f.residuals is not None]
+    hashes = {
+        f.flight_id: file_hash(f.folder / "residuals.parquet")
+        for f in ingested.flights
+        if f.residuals is not None
+    }
+    order = [fid for fid, _ in flights]
+    tables, reports = [], []
+    for entry in doc["batches"]["list"]:
+        k = entry["batch"]
+        last = order.index(entry["flights"][-1])
+        following = order[last + 1] if last + 1 < len(order) else None
+        key = digest(
+            "learn",
+            system.digest,
+            file_hash(out / "ingest" / entry["file"]),
+            hashes.get(following),
+            following,
+            settings.m,
+            settings.seed,
+            settings.restarts,
+        )
+
+        def build(folder: Path, entry: dict[str, Any] = entry) -> None:
+            say(f"learning batch {entry['batch']} ({len(entry['flights'])} flights)")
+            learn_batches(
+                system,
+                [entry],
+                out / "ingest",
+                folder,
+                flights,
+                m=settings.m,
+                seed=settings.seed,
+                restarts=settings.restarts,
+            )
+
+        cached = cache.get_or_build("learn", key, build)
+        target = out / "learn" / f"batch_{k}"
+        shutil.rmtree(target, ignore_errors=True)
+        shutil.copytree(cached / f"batch_{k}", target)
+        tables.append(target / "disturbance.npz")
+        with np.load(target / "disturbance.npz", allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+        reports.append({"batch": k, "flights": entry["flights"], "table": str(target), **meta})
+    return tables, reports
+
+
+def _kernels(
+    system: System,
+    tables: list[Path],
+    out: Path,
+    cache: Cache,
+    settings: AuditSettings,
+    say: Any,
+) -> list[KernelInfo]:
+    """Omega_0 from the prior and Omega_k from table k, cached by their inputs."""
+    grid = Grid.for_system(system, settings.grid)
+    solver = SolverSettings.with_accuracy(settings.accuracy)
+    infos = []
+    for k, table in enumerate([None, *tables]):
+        source = "prior D0" if table is None else f"GP batch {k}"
+        key = digest(
+            "kernel",
+            system.digest,
+            list(grid.shape),
+            settings.accuracy,
+            None if table is None else file_hash(table),
+        )
+
+        def build(folder: Path, table: Path | None = table, k: int = k) -> None:
+            say(f"kernel Omega_{k} ({'x'.join(map(str, grid.shape))})")
+            box = (
+                DisturbanceBox.prior(system)
+                if table is None
+                else DisturbanceBox.from_table(table, system, grid)
+            )
+            SafeSet.from_solution(system, solve(system, grid, box, solver)).save(
+                folder / "safe_set.npz"
+            )
+
+        cached = cache.get_or_build("kernel", key, build)
+        target = out / "kernels" / f"omega_{k}.npz"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(cached / "safe_set.npz", target)
+        safe = SafeSet.load(target)
+        infos.append(
+            KernelInfo(
+                k,
+                source,
+                target,
+                safe.volume_fraction,
+                safe.converged,
+                safe.iterations,
+                float(safe.meta.get("seconds", 0.0)),
+                table,
+            )
+        )
+    return infos
+
+
+def _replays(
+    system: System,
+    ingested: IngestResult,
+    kernels: list[KernelInfo],
+    plant: Plant,
+    out: Path,
+    cache: Cache,
+    settings: AuditSettings,
+    say: Any,
+) -> tuple[list[FlightAudit], list[dict[str, str]]]:
+    """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors."""
+    audits, failures = [], []
+    plant_key = None if plant.table is None else file_hash(Path(plant.table.path))
+    for i, f in enumerate(ingested.flights):
+        info = kernels[min(i, len(kernels) - 1)]
+        say(f"replaying {f.flight_id} under Omega_{info.index}")
+        key = digest(
+            "replay",
+            system.digest,
+            file_hash(f.folder / "signals.parquet"),
+            file_hash(info.path),
+            plant.name,
+            plant_key,
+            settings.desired,
+            settings.seed,
+            settings.threshold,
+        )
+        try:
+            flight = RecordedFlight.load(system, f.folder, str(f.log))
+
+            def build(
+                folder: Path, flight: RecordedFlight = flight, info: KernelInfo = info
+            ) -> None:
+                safe = SafeSet.load(info.path)
+                bound = DisturbanceBound(
+                    system,
+                    None if info.table is None else DisturbanceTable.load(info.table, system),
+                )
+                metrics, replays = replay_one(
+                    system,
+                    flight,
+                    safe,
+                    bound,
+                    plant,
+                    SUPERVISORS,
+                    settings.desired,
+                    settings.seed,
+                    settings.threshold,
+                )
+                for kind, r in replays.items():
+                    write_parquet(r.trace, folder / f"{kind}.parquet")
+                write_json(finite(metrics), folder / "metrics.json")
+
+            cached = cache.get_or_build("replay", key, build)
+        except (ValueError, KeyError, OSError) as exc:
+            failures.append({"flight": f.flight_id, "error": str(exc)})
+            continue
+        target = out / "replay" / f.flight_id
+        shutil.rmtree(target, ignore_errors=True)
+        shutil.copytree(cached, target)
+        metrics = json.loads((target / "metrics.json").read_text())
+        traces = {k: pl.read_parquet(target / f"{k}.parquet") for k in SUPERVISORS}
+        traces["recorded"] = pl.DataFrame(
+            {
+                "t": flight.t,
+                **{n: flight.x[:, j] for j, n in enumerate(system.state_names)},
+                **({"ref": flight.ref} if flight.ref is not None else {}),
+            }
+        )
+        verdicts, reasons = {}, {}
+        for kind, m in metrics.items():
+            if kind == "recorded":
+                bad = m["violations"] > 0 or m["collisions"] > 0
+                verdicts[kind] = "FAIL" if bad else "PASS"
+                reasons[kind] = verdict(m)[1] if bad else "stayed in K, no collision"
+            else:
+                verdicts[kind], reasons[kind] = verdict(m, info.converged)
+        name = str(f.report.get("flight_name", f.flight_id))
+        audits.append(
+            FlightAudit(
+                f.flight_id, name, str(f.log), info.index, metrics, verdicts, reasons, traces
+            )
+        )
+    return audits, failures

@@ -1,0 +1,60 @@
+"""A content-addressed cache of intermediate results (one folder per result).
+
+A result's key is the SHA-256 of everything it depends on: input file hashes, settings,
+the code version and the system's digest. It is built in a temporary folder and renamed
+into place when complete, so an interrupted run never leaves a result that looks done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+
+
+def digest(*parts: Any) -> str:
+    """A stable key for JSON-able parts (plus the code version)."""
+    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def file_hash(path: Path) -> str:
+    """SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Cache:
+    """Results under ``root/<stage>/<key>/``; counts what it built and what it reused."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.built: dict[str, int] = {}
+        self.reused: dict[str, int] = {}
+
+    def get_or_build(self, stage: str, key: str, build: Callable[[Path], None]) -> Path:
+        """The folder of ``stage/key``, built by ``build(tmp_folder)`` if missing."""
+        final = self.root / stage / key
+        if final.is_dir():
+            self.reused[stage] = self.reused.get(stage, 0) + 1
+            return final
+        tmp = final.with_name(f".{key}.{os.getpid()}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        try:
+            build(tmp)
+            tmp.rename(final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.built[stage] = self.built.get(stage, 0) + 1
+        return final

@@ -1,0 +1,349 @@
+"""The audit's reports: one self-contained HTML file, a PDF with the same content, and
+machine-readable ``summary.json`` and ``junit.xml``.
+
+The HTML works offline: no script, no external resource; figures are PNG data URIs and
+element ids are numbered, never derived from names found in a log. Every string from a
+log goes through jinja2's autoescaping (HTML) or is reduced to Latin-1 text (PDF).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jinja2
+from fpdf import FPDF
+
+from ..kernels.safeset import SafeSet
+from ..systems.tables import DisturbanceTable
+from .figures import (
+    disturbance_figure,
+    png_bytes,
+    section_point,
+    slices_figure,
+    trajectory_figure,
+)
+
+SUPERVISOR_ORDER = ("recorded", "standard", "validated")
+METRICS = (
+    ("violations", "exits from K", "{:d}"),
+    ("time_outside_K", "time outside K [s]", "{:.2f}"),
+    ("worst_depth", "worst depth", "{:.3f}"),
+    ("collisions", "collisions", "{:d}"),
+    ("min_V", "min V", "{:.3f}"),
+    ("safe_control_fraction", "safe control", "{:.1%}"),
+    ("switches", "switches", "{:d}"),
+    ("contractions", "contractions", "{:d}"),
+    ("final_V_L", "final V_L", "{:.3f}"),
+    ("tracking_cost", "tracking cost", "{:.4f}"),
+    ("plant", "plant", "{}"),
+)
+
+
+def _fmt(value: Any, spec: str) -> str:
+    if value is None:
+        return "-"
+    try:
+        return spec.format(value)
+    except (ValueError, TypeError):
+        return str(value)
+
+
+@dataclass
+class Figure:
+    """A rendered figure: PNG bytes, a caption and the sentence on how to read it."""
+
+    png: bytes
+    caption: str
+    how: str
+
+    @property
+    def uri(self) -> str:
+        """The PNG as a data URI."""
+        return "data:image/png;base64," + base64.b64encode(self.png).decode()
+
+
+def _figures(result: Any) -> dict[str, Any]:
+    """Every figure of the report, rendered once for HTML and PDF."""
+    system = result.system
+    flights = []
+    for f in result.flights:
+        fig = trajectory_figure(
+            system,
+            {
+                "recorded": f.traces["recorded"],
+                "standard": f.traces["standard"],
+                "validated": f.traces["validated"],
+            },
+            f"{f.flight_id}: under Omega_{f.omega}",
+            shade="validated",
+        )
+        flights.append(
+            Figure(
+                png_bytes(fig),
+                f"{system.tracked or system.state_names[0]} along the flight",
+                "The recorded flight (grey) against K (dashed) and its counterfactual re-runs "
+                "under the standard (red) and the validated (blue) supervisor on the learned "
+                "plant; shading marks where the validated supervisor applied the safe control, "
+                "triangles its contractions.",
+            )
+        )
+    sets = {f"Omega_{k.index} ({k.source})": (SafeSet.load(k.path), 0.0) for k in result.kernels}
+    first = next(iter(sets.values()))[0]
+    fixed = section_point(system, first, (0, 1))
+    where = ", ".join(f"{first.grid.names[i]} = {v:g}" for i, v in fixed.items())
+    kernels = Figure(
+        png_bytes(slices_figure(sets, (0, 1), fixed, f"Safe sets at {where}")),
+        "The safe sets Omega_k on a 2-D section",
+        "Each curve is the boundary {V = 0} of one safe set: inside it the supervisor lets "
+        "the task control act, on it the safe control takes over; sets learned from more "
+        "flights should grow from the prior's and settle.",
+    )
+    gps = []
+    tables = {
+        f"batch {b['batch']}": DisturbanceTable.load(Path(b["table"]) / "disturbance.npz", system)
+        for b in result.batches
+    }
+    for channel in system.learned_channels:
+        if tables and all(channel in t.channels for t in tables.values()):
+            gps.append(
+                Figure(
+                    png_bytes(
+                        disturbance_figure(
+                            system, tables, channel, f"GP disturbance model, channel {channel}"
+                        )
+                    ),
+                    f"Learned disturbance d_{channel}",
+                    "Mean and mu +/- m sigma band of each batch's GP along the first input state "
+                    "(the others at 0 or mid-range), against the prior bound D0 (dotted): the "
+                    "band is the D(x) the safe sets are computed with.",
+                )
+            )
+    return {"flights": flights, "kernels": kernels, "gps": gps}
+
+
+def _rows(result: Any) -> list[dict[str, Any]]:
+    """Per flight: id, anchor, the verdicts and metrics per supervisor, formatted."""
+    rows = []
+    for i, f in enumerate(result.flights, start=1):
+        per = []
+        for kind in SUPERVISOR_ORDER:
+            m = f.metrics.get(kind, {})
+            per.append(
+                {
+                    "kind": kind,
+                    "verdict": f.verdicts.get(kind, "-"),
+                    "reason": f.reasons.get(kind, ""),
+                    "values": [_fmt(m.get(key), spec) for key, _, spec in METRICS],
+                }
+            )
+        rows.append(
+            {
+                "id": f.flight_id,
+                "name": f.name,
+                "anchor": f"flight-{i}",
+                "log": f.log,
+                "omega": f.omega,
+                "supervisors": per,
+            }
+        )
+    return rows
+
+
+def _calibration(result: Any) -> list[dict[str, Any]]:
+    out = []
+    for b in result.batches:
+        cal = b.get("calibration") or {}
+        for channel, c in (cal.get("channels") or {}).items():
+            out.append(
+                {
+                    "batch": b["batch"],
+                    "flights": ", ".join(b["flights"]),
+                    "held_out": cal.get("flight", "-"),
+                    "channel": channel,
+                    "inside": _fmt(c.get("inside_m_sigma"), "{:.1%}"),
+                    "rms": _fmt(c.get("rms_residual_minus_mu"), "{:.3f}"),
+                }
+            )
+    return out
+
+
+TEMPLATE = "audit.html.j2"
+
+
+def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
+    """The self-contained HTML report, written atomically."""
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
+        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
+        undefined=jinja2.StrictUndefined,
+    )
+    html = env.get_template(TEMPLATE).render(
+        system=result.system.name,
+        rows=_rows(result),
+        metrics=[m[1] for m in METRICS],
+        figures=figures,
+        kernels=result.kernels,
+        calibration=_calibration(result),
+        failures=result.failures,
+        manifest=json.dumps(result.manifest, indent=2),
+        plant=result.plant,
+        unsafe=result.unsafe,
+    )
+    _atomic_write(path, html.encode())
+    return path
+
+
+def _latin1(text: Any) -> str:
+    """Text the PDF core fonts can show (anything else becomes '?')."""
+    return str(text).encode("latin-1", "replace").decode("latin-1")
+
+
+def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
+    """The PDF report with a bookmark per section, written atomically."""
+    import io
+
+    pdf = FPDF(orientation="P", unit="mm", format="A4")
+    pdf.set_auto_page_break(True, margin=15)
+    pdf.set_title(_latin1(f"reachaudit safety audit: {result.system.name}"))
+    pdf.add_page()
+
+    def heading(text: str, level: int = 0) -> None:
+        pdf.start_section(_latin1(text), level=level)
+        pdf.set_font("Helvetica", "B", 14 if level == 0 else 11)
+        pdf.multi_cell(0, 7, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.set_font("Helvetica", "", 9)
+
+    def para(text: str) -> None:
+        pdf.set_font("Helvetica", "", 9)
+        pdf.multi_cell(0, 4.5, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.ln(1)
+
+    def figure(fig: Figure) -> None:
+        pdf.image(io.BytesIO(fig.png), w=180)
+        pdf.set_font("Helvetica", "I", 8)
+        pdf.multi_cell(0, 4, _latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT")
+        pdf.ln(2)
+
+    heading("Verdicts")
+    para(
+        f"System {result.system.name}; counterfactual plant: {result.plant}. "
+        "FAIL: the flight left K or collided; WARN: it stayed safe but the model was "
+        "contradicted or the safe control dominated; PASS: neither."
+    )
+    rows = _rows(result)
+    links = [pdf.add_link() for _ in rows]
+    with pdf.table(col_widths=(60, 30, 30, 30), text_align="LEFT") as table:
+        head = table.row()
+        for h in ("flight", *SUPERVISOR_ORDER):
+            head.cell(h)
+        for row, link in zip(rows, links, strict=True):
+            r = table.row()
+            r.cell(_latin1(row["id"]), link=link)
+            for s in row["supervisors"]:
+                r.cell(s["verdict"])
+    for row, fig, link in zip(rows, figures["flights"], links, strict=True):
+        pdf.add_page()
+        pdf.set_link(link, page=pdf.page_no())
+        heading(f"Flight {row['id']}")
+        para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
+        figure(fig)
+        with pdf.table(text_align="LEFT", col_widths=(30, 14, 14, 14)) as table:
+            head = table.row()
+            for h in ("metric", *SUPERVISOR_ORDER):
+                head.cell(h)
+            for j, name in enumerate(m[1] for m in METRICS):
+                r = table.row()
+                r.cell(name)
+                for s in row["supervisors"]:
+                    r.cell(_latin1(s["values"][j]))
+        for s in row["supervisors"]:
+            para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
+    pdf.add_page()
+    heading("Safe sets")
+    figure(figures["kernels"])
+    for k in result.kernels:
+        para(
+            f"Omega_{k.index} ({k.source}): volume {k.volume_fraction:.3f} of the grid, "
+            f"{'converged' if k.converged else 'NOT converged'} after {k.iterations} steps."
+        )
+    pdf.add_page()
+    heading("GP disturbance models")
+    for fig in figures["gps"]:
+        figure(fig)
+    for c in _calibration(result):
+        para(
+            f"batch {c['batch']} ({c['flights']}), channel {c['channel']}: {c['inside']} of "
+            f"held-out flight {c['held_out']} inside mu +/- m sigma."
+        )
+    pdf.add_page()
+    heading("Provenance")
+    pdf.set_font("Courier", "", 7)
+    pdf.multi_cell(
+        0, 3.2, _latin1(json.dumps(result.manifest, indent=1)), new_x="LMARGIN", new_y="NEXT"
+    )
+    _atomic_write(path, bytes(pdf.output()))
+    return path
+
+
+def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
+    """``summary.json`` (every verdict) and ``junit.xml`` (a test case per flight and
+    supervisor, failures as failures)."""
+    summary = {
+        "system": result.system.name,
+        "plant": result.plant,
+        "unsafe": result.unsafe,
+        "flights": {
+            f.flight_id: {k: {"verdict": f.verdicts[k], "reason": f.reasons[k]} for k in f.verdicts}
+            for f in result.flights
+        },
+        "failures": result.failures,
+    }
+    _atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    cases = [(f, k) for f in result.flights for k in SUPERVISOR_ORDER if k in f.verdicts]
+    suite = ET.Element(
+        "testsuite",
+        name=f"reachaudit {result.system.name}",
+        tests=str(len(cases) + len(result.failures)),
+        failures=str(sum(f.verdicts[k] == "FAIL" for f, k in cases)),
+        errors=str(len(result.failures)),
+    )
+    for f, k in cases:
+        case = ET.SubElement(suite, "testcase", classname=f.flight_id, name=k)
+        if f.verdicts[k] == "FAIL":
+            ET.SubElement(case, "failure", message=f.reasons[k])
+        elif f.verdicts[k] == "WARN":
+            ET.SubElement(case, "system-out").text = f"WARN: {f.reasons[k]}"
+    for fail in result.failures:
+        case = ET.SubElement(
+            suite, "testcase", classname=fail.get("flight", fail.get("log", "?")), name="ingest"
+        )
+        ET.SubElement(case, "error", message=fail["error"])
+    xml = ET.tostring(suite, encoding="utf-8", xml_declaration=True)
+    _atomic_write(out / "junit.xml", xml)
+    return out / "summary.json", out / "junit.xml"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def write_reports(result: Any) -> dict[str, Path]:
+    """All reports of an audit into its output folder."""
+    figures = _figures(result)
+    out = result.out
+    summary, junit = write_summary(result, out)
+    return {
+        "html": write_html(result, figures, out / "report.html"),
+        "pdf": write_pdf(result, figures, out / "report.pdf"),
+        "summary": summary,
+        "junit": junit,
+    }

@@ -1,0 +1,148 @@
+"""reachaudit audit: cached stages, verdicts, the HTML and PDF reports, CI outputs."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit.cli import app
+from reachaudit.pipeline.logwriters import write_log
+from reachaudit.replay.campaign import EPOCH_NS, simulate_campaign
+from reachaudit.replay.sensors import SENSORS
+from reachaudit.replay.simulator import simulate_flight
+from reachaudit.systems import load_system
+
+QUAD = load_system("quadrotor")
+NASTY = '<script>alert("x")</script>&amp'
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> list[Path]:
+    """Three 20 s flights; the third renamed so that its flight id is hostile HTML."""
+    root = tmp_path_factory.mktemp("logs")
+    simulate_campaign(QUAD, root, flights=3, duration=20.0, seed=21,
+                      effects={"ground_effect": 0.4, "linear_drag": 0.3})  # fmt: skip
+    paths = sorted(root.glob("*.mcap"))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def audited(logs, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("audit")
+    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out), "--json"])
+    assert res.exit_code in (0, 1), res.output
+    return out
+
+
+def test_audit_writes_every_output(audited: Path) -> None:
+    for name in ("report.html", "report.pdf", "manifest.json", "summary.json", "junit.xml",
+                 "replay.json", "kernels/omega_0.npz", "kernels/omega_2.npz",
+                 "learn/batch_1/disturbance.npz"):  # fmt: skip
+        assert (audited / name).exists(), name
+    summary = json.loads((audited / "summary.json").read_text())
+    assert len(summary["flights"]) == 2
+    for per in summary["flights"].values():
+        assert set(per) == {"recorded", "standard", "validated"}
+        assert all(v["verdict"] in ("PASS", "WARN", "FAIL") for v in per.values())
+    manifest = json.loads((audited / "manifest.json").read_text())
+    assert {"versions", "settings", "inputs", "timings_s", "cache"} <= set(manifest)
+    assert all(len(i["sha256"]) == 64 for i in manifest["inputs"])
+    suite = ET.parse(audited / "junit.xml").getroot()
+    assert suite.tag == "testsuite" and int(suite.get("tests")) == 6
+
+
+def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: Path) -> None:
+    doc = json.loads((audited / "replay.json").read_text())
+    assert doc["plant"] == "learned"
+    html = (audited / "report.html").read_text()
+    assert "Omega_0" in html and "Omega_1" in html
+    summary = json.loads((audited / "summary.json").read_text())
+    # the recorded flights dive below K on purpose: the flight as flown fails
+    assert all(per["recorded"]["verdict"] == "FAIL" for per in summary["flights"].values())
+
+
+def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
+    logs, tmp_path: Path
+) -> None:
+    out = tmp_path / "a"
+    first = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
+    assert first.exit_code in (0, 1), first.output
+    again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
+    assert again.exit_code == first.exit_code
+    cache = json.loads((out / "manifest.json").read_text())["cache"]
+    assert cache["built"] == {} and cache["reused"] == {"learn": 2, "kernel": 3, "replay": 2}
+    more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out)])
+    assert more.exit_code in (0, 1), more.output
+    cache = json.loads((out / "manifest.json").read_text())["cache"]
+    # batch 2 is recalibrated on the new flight 3; batch 3, Omega_3 and every replay
+    # (the learned plant is now the GP of all three flights) are new
+    assert cache["built"] == {"learn": 2, "kernel": 2, "replay": 3}, cache
+    assert cache["reused"] == {"learn": 1, "kernel": 2}, cache
+
+
+def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:
+    pypdf = pytest.importorskip("pypdf")
+    reader = pypdf.PdfReader(audited / "report.pdf")
+    titles = [o.title for o in reader.outline if not isinstance(o, list)]
+    assert titles[0] == "Verdicts"
+    assert {"Safe sets", "GP disturbance models", "Provenance"} <= set(titles)
+    assert sum(t.startswith("Flight ") for t in titles) == 2
+    assert len(reader.pages) >= 5
+    assert "Verdicts" in reader.pages[0].extract_text()
+
+
+def test_a_hostile_flight_name_is_text_in_the_html(tmp_path: Path) -> None:
+    """A flight name from a log's metadata is escaped, never markup; folder names and
+    element ids never come from it."""
+    truth = simulate_flight(QUAD, {"ground_effect": 0.4}, duration=12.0, seed=4)
+    messages = SENSORS["quadrotor_default"](QUAD, truth, np.random.default_rng(1), EPOCH_NS)
+    log = write_log(messages, tmp_path / "hostile.mcap", "mcap", {"flight_id": NASTY})
+    out = tmp_path / "h"
+    res = CliRunner().invoke(app, ["audit", str(log), "--out", str(out)])
+    assert res.exit_code in (0, 1), res.output
+    html = (out / "report.html").read_text()
+    assert "<script" not in html.lower()
+    assert "&lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;&amp;amp" in html
+    assert [p.name for p in (out / "replay").iterdir()] == ["_script_alert__x____script__amp"]
+    pdf = (out / "report.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF")
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium (apt install chromium)")
+def test_report_in_a_headless_browser(audited: Path) -> None:
+    """No network request, no console error, every section and figure shown."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    requests, errors = [], []
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=str(CHROMIUM),
+            args=["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                  "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"],
+        )  # fmt: skip
+        context = browser.new_context(offline=True)
+        page = context.new_page()
+        page.on("request", lambda r: requests.append(r.url))
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto((audited / "report.html").resolve().as_uri())
+        for section in ("verdicts", "flights", "safe-sets", "gp", "provenance"):
+            assert page.locator(f"#{section}").is_visible(), section
+        images = page.locator("img")
+        assert images.count() >= 4
+        for i in range(images.count()):
+            ok = images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0")
+            assert ok, f"image {i} did not render"
+        page.screenshot(path=str(audited / "report.png"), full_page=False)
+        browser.close()
+    external = [u for u in requests if not u.startswith(("file:", "data:"))]
+    assert external == [] and errors == []
