@@ -229,6 +229,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
         pdf.set_font("Helvetica", "I", 8)
         pdf.multi_cell(0, 4, _latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT")
         pdf.ln(2)
+        pdf.set_font("Helvetica", "", 9)
 
     heading("Verdicts")
     para(

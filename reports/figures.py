@@ -76,7 +76,10 @@ def trajectory_figure(
             ax.plot(t, tr["ref"].to_numpy(), color="0.7", lw=0.8, label="reference")
             ref_drawn = True
         colour = next((c for k, c in COLOURS.items() if label.startswith(k)), None)
-        ax.plot(t, tr[name].to_numpy(), lw=1.0, color=colour, label=label)
+        dashed = label.startswith("validated") and len(traces) > 2  # over the standard's
+        ax.plot(
+            t, tr[name].to_numpy(), lw=1.0, color=colour, ls="--" if dashed else "-", label=label
+        )
         if "raised" in tr.columns:
             raised = tr["raised"].to_numpy()
             if raised.any():

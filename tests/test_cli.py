@@ -111,11 +111,19 @@ def test_config_file_supplies_options(tmp_path) -> None:
     assert json.loads((out / "truth.json").read_text())["seed"] == 9
 
 
-@pytest.mark.parametrize("command", ["audit", "gap", "demo"])
-def test_unbuilt_commands_say_so_and_exit_2(command: str) -> None:
-    result = runner.invoke(app, [command, "some.mcap"])
+@pytest.mark.parametrize("command", [["gap", "some.mcap"], ["paper", "fig1", "--out", "x"]])
+def test_unbuilt_commands_say_so_and_exit_2(command: list[str]) -> None:
+    result = runner.invoke(app, command)
     assert result.exit_code == 2
     assert "not implemented yet" in result.output
+
+
+def test_audit_of_unreadable_logs_says_which_and_exits_2(tmp_path) -> None:
+    bad = tmp_path / "broken.mcap"
+    bad.write_bytes(b"not an mcap file")
+    result = runner.invoke(app, ["audit", str(bad), "--out", str(tmp_path / "a")])
+    assert result.exit_code == 2
+    assert "broken.mcap" in result.output and not (tmp_path / "a" / "report.html").exists()
 
 
 def test_console_script_is_installed() -> None:
