@@ -668,31 +668,46 @@ def demo(
     raise typer.Exit(_run(body))
 
 
-def _pending(command: str, issue: int) -> None:
-    err.print(f"[yellow]reachaudit {command}[/] is not implemented yet (issue {issue}).")
-    raise typer.Exit(2)
+@app.command()
+def gap(
+    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    system: SystemOpt = "quadrotor",
+    profile: Annotated[
+        str | None, typer.Option(help="Profile file (default: the system's).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+) -> None:
+    """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
 
+    Example: reachaudit gap data/sample/quadrotor/*.mcap --system quadrotor --out gap/
+    """
+    from .pipeline.gap import diagnose, load_flights
+    from .replay.batch import finite, write_json
 
-_PENDING = {
-    "gap": (8, "Diagnose the sim-to-real gap."),
-}
+    def body() -> int:
+        sys_model, result = _ingest(logs, system, profile, out / "ingest")
+        if not result.flights:
+            raise UsageError("no log could be read")
+        with err.status("diagnosing"):
+            doc = diagnose(sys_model, load_flights(sys_model, out / "ingest"))
+        doc["failures"] = result.failures
+        write_json(finite(doc), out / "gap.json")
+        err.print(doc["verdict"])
+        err.print(f"wrote {out / 'gap.json'}")
+        if as_json:
+            typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": doc["selected"],
+                                   "verdict": doc["verdict"]}))  # fmt: skip
+        channels = doc["channels"].values()
+        unexplained = any(
+            c["unexplained_significant"] or (c["significant_gap"] and not c["selected"])
+            for c in channels
+        )
+        if unexplained:
+            return 1
+        return 2 if result.failures else 0
 
-
-def _register_pending(name: str, issue: int, text: str) -> None:
-    def command(
-        args: Annotated[list[str] | None, typer.Argument(hidden=True)] = None,
-    ) -> None:
-        _pending(name, issue)
-
-    command.__doc__ = f"{text} [not implemented yet]"
-    app.command(
-        name,
-        context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
-    )(command)
-
-
-for _name, (_issue, _text) in _PENDING.items():
-    _register_pending(_name, _issue, _text)
+    raise typer.Exit(_run(body))
 
 
 if __name__ == "__main__":  # pragma: no cover

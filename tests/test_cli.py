@@ -111,9 +111,8 @@ def test_config_file_supplies_options(tmp_path) -> None:
     assert json.loads((out / "truth.json").read_text())["seed"] == 9
 
 
-@pytest.mark.parametrize("command", [["gap", "some.mcap"], ["paper", "fig1", "--out", "x"]])
-def test_unbuilt_commands_say_so_and_exit_2(command: list[str]) -> None:
-    result = runner.invoke(app, command)
+def test_unbuilt_paper_figure_says_so_and_exits_2() -> None:
+    result = runner.invoke(app, ["paper", "fig1", "--out", "x"])
     assert result.exit_code == 2
     assert "not implemented yet" in result.output
 

@@ -1,0 +1,162 @@
+"""The effect library of the gap diagnosis: every effect of a system file as a candidate.
+
+A candidate is the system's ``[effects.NAME]`` table (EFFECTS.md vocabulary): its channel,
+its scalar parameters with physical bounds, and its compiled value function. What the
+diagnoser compares with a residual is the candidate's **feature**: the effect's value
+along the logged samples, put through the same smoothing kernel ``L`` as the residual's
+model terms (``d = L(xdot) - L(h + g u)``, so an effect ``e`` shows up as ``L(e)``), with
+delayed controls taken from the logged command. Registering an effect is adding a table
+to the system file; nothing here names an effect.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+from ..systems import Effect, System
+from . import derivatives
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """The valid and invalid samples of one ingested flight, per segment, for features.
+
+    ``t`` (N,), states ``X`` (N, n), controls ``U`` (N, m), signals ``SIG`` (N, s),
+    residuals ``D`` (N, k), ``valid`` (N,), ``segment`` (N,) ids and the smoothing
+    ``sigma`` (in samples) of each segment, sample period ``dt``.
+    """
+
+    flight_id: str
+    t: np.ndarray
+    X: np.ndarray
+    U: np.ndarray
+    SIG: np.ndarray
+    D: np.ndarray
+    valid: np.ndarray
+    segment: np.ndarray
+    sigma: dict[int, float]
+    dt: float
+
+    @classmethod
+    def from_tables(
+        cls,
+        system: System,
+        flight_id: str,
+        residuals: pl.DataFrame,
+        signals: pl.DataFrame,
+        report: dict,
+    ) -> FlightData:
+        """From ``residuals.parquet``, ``signals.parquet`` and the flight's ingest report."""
+        table = (
+            residuals.join(
+                signals.select(["t", *[c for c in system.signal_names if c in signals.columns]]),
+                on="t",
+                how="left",
+            )
+            if system.signal_names
+            else residuals
+        )
+        sig = np.zeros((table.height, len(system.signal_names)))
+        for j, name in enumerate(system.signal_names):
+            if name in table.columns:
+                sig[:, j] = table[name].fill_null(np.nan).to_numpy()
+            elif name.endswith("0") and name[:-1] in table.columns:  # v0: the take-off value
+                first = table[name[:-1]].drop_nulls().drop_nans()
+                sig[:, j] = float(first[0]) if len(first) else np.nan
+        D = np.column_stack(
+            [
+                table[f"d_{c}"].fill_null(np.nan).to_numpy()
+                if f"d_{c}" in table.columns
+                else np.full(table.height, np.nan)
+                for c in system.channel_names
+            ]
+        )
+        rate = float(report.get("rate_hz", 100.0))
+        sigma = {
+            int(s["segment"]): float(s["filter_sigma_s"]) * rate
+            for s in report.get("segments", [])
+            if "filter_sigma_s" in s
+        }
+        valid = table["valid"].to_numpy().astype(bool) & np.isfinite(D).all(axis=1)
+        valid &= np.isfinite(sig).all(axis=1) if sig.size else valid
+        return cls(
+            flight_id,
+            table["t"].to_numpy(),
+            table.select(system.state_names).to_numpy().astype(np.float64),
+            table.select(system.control_names).to_numpy().astype(np.float64),
+            np.nan_to_num(sig),
+            np.nan_to_num(D),
+            valid,
+            table["segment"].to_numpy()
+            if "segment" in table.columns
+            else np.zeros(table.height, int),
+            sigma,
+            1.0 / rate,
+        )
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One effect as the diagnoser sees it."""
+
+    effect: Effect
+
+    @property
+    def name(self) -> str:
+        """The vocabulary name."""
+        return self.effect.name
+
+    @property
+    def channel(self) -> str:
+        """The disturbance channel it acts on."""
+        return self.effect.channel_name
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Physical lower and upper bounds of its parameters."""
+        p = self.effect.params
+        return np.array([q.lo for q in p]), np.array([q.hi for q in p])
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Its parameters, in order."""
+        return tuple(q.name for q in self.effect.params)
+
+    def raw(self, data: FlightData, p: np.ndarray) -> np.ndarray:
+        """The effect's value (N,) at every sample with parameters ``p``, unsmoothed."""
+        ulag = data.U
+        if self.effect.delay_param is not None:
+            tau = float(p[self.param_names.index(self.effect.delay_param)])
+            ulag = np.empty_like(data.U)
+            for s in np.unique(data.segment):
+                rows = data.segment == s
+                for j in range(data.U.shape[1]):
+                    # the command held over each sample (ZOH), looked up tau earlier
+                    ulag[rows, j] = np.interp(data.t[rows] - tau, data.t[rows], data.U[rows, j])
+        return self.effect.batch(
+            np.ascontiguousarray(data.X),
+            np.ascontiguousarray(data.U),
+            np.ascontiguousarray(ulag),
+            np.ascontiguousarray(data.SIG),
+            np.asarray(p, dtype=np.float64),
+        )
+
+    def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
+        """``L(effect)``: the value smoothed segment by segment like the residual."""
+        value = self.raw(data, p)
+        out = np.empty_like(value)
+        for s in np.unique(data.segment):
+            rows = data.segment == s
+            sigma = data.sigma.get(int(s))
+            out[rows] = (
+                value[rows] if not sigma else derivatives.filt(value[rows], sigma, data.dt, 0)
+            )
+        return out
+
+
+def candidates(system: System) -> list[Candidate]:
+    """Every effect of the system file, in the file's order."""
+    return [Candidate(e) for e in system.effects.values()]

@@ -1,0 +1,403 @@
+"""Sim-to-real gap diagnosis: where the nominal model fails, which effect explains it.
+
+Per disturbance channel, on the valid residual samples of every ingested flight:
+
+* **where**: the residual binned over the GP's input states, each bin's mean with a
+  standard error from the *effective* sample count (samples over the residual's
+  correlation lag), significant where ``|mean| > z SE`` (z: 5% two-sided over all bins,
+  Bonferroni) and above 10% of the residual's RMS; and the
+  stretches of time where the online-validation margin would fall below ``lambda_L``
+  under the prior D0;
+* **which**: forward selection over the effect library (:mod:`.effects`), each
+  candidate's parameters fitted by bounded least squares on the training flights and
+  judged by its error on the **held-out** flight (leave one flight out; a single flight
+  is cut into four time blocks). A candidate enters if it lowers the pooled held-out
+  mean squared residual by more than ``min_gain`` and in every fold; candidates that
+  fit the data as well as a selected one are reported as indistinguishable from it;
+  a candidate whose largest physical value barely moves the residual is "not excited";
+* **how far it shrinks**: held-out RMS before and after, the explained fraction, and
+  whether a significant gap remains once the selected effects are in the model.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import scipy.optimize
+import scipy.stats
+
+from ..systems import System
+from .batches import correlation_lag
+from .effects import Candidate, FlightData, candidates
+
+#: A candidate must lower the pooled held-out MSE by this fraction to be selected.
+MIN_GAIN = 0.05
+#: Held-out MSE within this fraction of a selected model's: indistinguishable.
+TIE = 0.02
+#: A leftover bin mean counts as unexplained above this fraction of the nominal RMS.
+REMAINING = 0.2
+#: Bins need this many effective samples to be judged.
+MIN_EFFECTIVE = 5.0
+
+
+@dataclass(frozen=True)
+class Model:
+    """Selected candidates of one channel and their parameters."""
+
+    names: tuple[str, ...]
+    params: dict[str, np.ndarray]
+
+
+def load_flights(system: System, ingest_dir: Path) -> list[FlightData]:
+    """Every ingested flight with residuals, in the order of ``ingest.json``."""
+    doc = json.loads((Path(ingest_dir) / "ingest.json").read_text())
+    out = []
+    for report in doc["flights"]:
+        folder = Path(ingest_dir) / report["flight_id"]
+        if not report.get("residuals") or not (folder / "residuals.parquet").exists():
+            continue
+        out.append(
+            FlightData.from_tables(
+                system,
+                report["flight_id"],
+                pl.read_parquet(folder / "residuals.parquet"),
+                pl.read_parquet(folder / "signals.parquet"),
+                report,
+            )
+        )
+    return out
+
+
+def _prediction(model: list[Candidate], params: list[np.ndarray], data: FlightData) -> np.ndarray:
+    out = np.zeros(len(data.t))
+    for cand, p in zip(model, params, strict=True):
+        out += cand.feature(data, p)
+    return out
+
+
+def fit(
+    model: list[Candidate], flights: list[FlightData], channel: int, rows: list[np.ndarray]
+) -> list[np.ndarray]:
+    """Bounded least-squares parameters of ``model`` on the samples ``rows`` of each flight."""
+    if not model:
+        return []
+    sizes = [len(c.param_names) for c in model]
+    lo = np.concatenate([c.bounds[0] for c in model])
+    hi = np.concatenate([c.bounds[1] for c in model])
+    x0 = np.clip(np.concatenate([c.effect.defaults() for c in model]), lo, hi)
+
+    def split(x: np.ndarray) -> list[np.ndarray]:
+        return np.split(x, np.cumsum(sizes)[:-1])
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        ps = split(x)
+        return np.concatenate(
+            [
+                (f.D[:, channel] - _prediction(model, ps, f))[r]
+                for f, r in zip(flights, rows, strict=True)
+            ]
+        )
+
+    scale = np.maximum(hi - lo, 1e-9)
+    sol = scipy.optimize.least_squares(
+        residual, x0, bounds=(lo, hi), x_scale=scale, diff_step=1e-4, max_nfev=200
+    )
+    return split(sol.x)
+
+
+def _folds(flights: list[FlightData]) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
+    """(train rows, test rows) per flight of each fold: leave one flight out, or four
+    time blocks of a single flight."""
+    valid = [f.valid for f in flights]
+    if len(flights) >= 2:
+        return [
+            (
+                [v if j != i else np.zeros_like(v) for j, v in enumerate(valid)],
+                [v if j == i else np.zeros_like(v) for j, v in enumerate(valid)],
+            )
+            for i in range(len(flights))
+        ]
+    (v,) = valid
+    block = np.minimum((np.arange(len(v)) * 4) // max(len(v), 1), 3)
+    return [([v & (block != b)], [v & (block == b)]) for b in range(4)]
+
+
+def heldout(
+    model: list[Candidate], flights: list[FlightData], channel: int
+) -> tuple[float, np.ndarray, list[list[np.ndarray]]]:
+    """Pooled held-out MSE, per-fold MSE and the parameters fitted in each fold."""
+    sq, n, per_fold, params = 0.0, 0, [], []
+    for train, test in _folds(flights):
+        ps = fit(model, flights, channel, train)
+        err = np.concatenate(
+            [
+                (f.D[:, channel] - _prediction(model, ps, f))[r]
+                for f, r in zip(flights, test, strict=True)
+            ]
+        )
+        sq += float(np.sum(err**2))
+        n += err.size
+        per_fold.append(float(np.mean(err**2)) if err.size else np.nan)
+        params.append(ps)
+    return sq / max(n, 1), np.asarray(per_fold), params
+
+
+def _excited(cand: Candidate, flights: list[FlightData], noise: float) -> tuple[bool, float]:
+    """Whether the effect at its largest physical size moves the residual by more than
+    the noise anywhere it is sampled: RMS of its feature over the valid samples."""
+    lo, hi = cand.bounds
+    rms = 0.0
+    for p in (lo, hi):
+        values = np.concatenate([cand.feature(f, p)[f.valid] for f in flights])
+        rms = max(rms, float(np.sqrt(np.mean(values**2))) if values.size else 0.0)
+    return rms > 0.5 * noise, rms
+
+
+def noise_level(flights: list[FlightData], channel: int) -> float:
+    """The residual's sample-to-sample noise (robust spread of differences / sqrt 2),
+    the floor below which nothing is resolvable."""
+    steps = np.concatenate([np.diff(f.D[f.valid, channel]) for f in flights])
+    if steps.size < 10:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(steps - np.median(steps))) / np.sqrt(2.0))
+
+
+def _lag(flight: FlightData, values: np.ndarray) -> int:
+    table = pl.DataFrame({"t": flight.t, "segment": flight.segment, "r": values})
+    return correlation_lag(table.filter(pl.Series(flight.valid)), ["r"], 1.0 / flight.dt)
+
+
+def where(
+    system: System,
+    flights: list[FlightData],
+    channel: int,
+    residual: list[np.ndarray],
+    cells: int = 64,
+    floor: float | None = None,
+) -> list[dict[str, Any]]:
+    """Significant bins of the residual over the GP's input states (see the module doc);
+    about ``cells`` bins in all (8 x 8 over two states, 3 x 3 x 3 x 3 over four), by
+    quantiles; ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
+    dims = [system.state_index(n) for n in system.gp_inputs]
+    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
+    r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
+    lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
+    if r.size == 0:
+        return []
+    bins = max(2, round(cells ** (1.0 / len(dims))))
+    edges = [np.quantile(X[:, j], np.linspace(0, 1, bins + 1)) for j in range(len(dims))]
+    idx = np.stack(
+        [
+            np.clip(np.searchsorted(e, X[:, j], side="right") - 1, 0, bins - 1)
+            for j, e in enumerate(edges)
+        ],
+        axis=1,
+    )
+    floor = max(0.1 * float(np.sqrt(np.mean(r**2))) if floor is None else floor, 1e-9)
+    keys = np.unique(idx, axis=0)
+    # two-sided 5% over all bins at once (Bonferroni): about 3.4 SE for 64 bins
+    z = float(scipy.stats.norm.isf(0.025 / max(len(keys), 1)))
+    out = []
+    for key in keys:
+        m = np.all(idx == key, axis=1)
+        n_eff = m.sum() / lag
+        if n_eff < MIN_EFFECTIVE:
+            continue
+        mean, sd = float(r[m].mean()), float(r[m].std())
+        se = sd / np.sqrt(n_eff)
+        if abs(mean) > z * se and abs(mean) > floor:
+            out.append(
+                {
+                    "channel": system.channel_names[channel],
+                    "region": {
+                        system.gp_inputs[j]: [
+                            round(float(edges[j][k]), 4),
+                            round(float(edges[j][k + 1]), 4),
+                        ]
+                        for j, k in enumerate(key)
+                    },
+                    "mean": round(mean, 5),
+                    "standard_error": round(float(se), 5),
+                    "samples": int(m.sum()),
+                    "effective_samples": round(float(n_eff), 1),
+                }
+            )
+    out.sort(key=lambda b: -abs(b["mean"]))
+    return out
+
+
+def time_segments(
+    system: System, flights: list[FlightData], channel: int, min_s: float = 0.2
+) -> list[dict[str, Any]]:
+    """Stretches of at least ``min_s`` where the residual's reliability margin in the prior
+    box of its channel is at or below ``lambda_L`` (the validated supervisor would contract)."""
+    lo, hi = system.d_prior_lo[channel], system.d_prior_hi[channel]
+    if hi <= lo:
+        return []
+    out = []
+    for f in flights:
+        d = f.D[:, channel]
+        margin = np.minimum(d - lo, hi - d) / (0.5 * (hi - lo))
+        low = (margin <= system.lambda_L) & f.valid
+        edges = np.diff(np.concatenate([[0], low.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+            if f.t[b - 1] - f.t[a] >= min_s:
+                out.append(
+                    {
+                        "channel": system.channel_names[channel],
+                        "flight": f.flight_id,
+                        "t": [round(float(f.t[a]), 3), round(float(f.t[b - 1]), 3)],
+                        "min_margin": round(float(margin[a:b].min()), 3),
+                    }
+                )
+    return out
+
+
+def diagnose_channel(
+    system: System, flights: list[FlightData], channel: str, library: list[Candidate]
+) -> dict[str, Any]:
+    """Forward selection on one channel; every candidate's held-out numbers."""
+    c = system.channel_index(channel)
+    pool = [k for k in library if k.channel == channel]
+    noise = noise_level(flights, c)
+    base, base_folds, _ = heldout([], flights, c)
+    report: dict[str, dict[str, Any]] = {}
+    excited = {}
+    for cand in pool:
+        ok, rms = _excited(cand, flights, noise)
+        excited[cand.name] = ok
+        err, folds, params = heldout([cand], flights, c) if ok else (np.nan, None, None)
+        report[cand.name] = {
+            "name": cand.name,
+            "channel": channel,
+            "excited": ok,
+            "feature_rms_at_bounds": round(rms, 5),
+            "heldout_rms_alone": None if not ok else round(float(np.sqrt(err)), 5),
+        }
+    selected: list[Candidate] = []
+    current, current_folds = base, base_folds
+    while True:
+        trials = []
+        for cand in pool:
+            if cand in selected or not excited[cand.name]:
+                continue
+            err, folds, _ = heldout([*selected, cand], flights, c)
+            trials.append((err, folds, cand))
+        if not trials:
+            break
+        err, folds, cand = min(trials, key=lambda x: x[0])
+        if not (err < (1 - MIN_GAIN) * current and np.all(folds < current_folds)):
+            break
+        ties = [k.name for e, _, k in trials if k is not cand and e <= err * (1 + TIE)]
+        selected.append(cand)
+        report[cand.name]["tied_with"] = ties
+        current, current_folds = err, folds
+    all_rows = [f.valid for f in flights]
+    params = fit(selected, flights, c, all_rows)
+    final = [f.D[:, c] - _prediction(selected, params, f) for f in flights]
+    for cand, p in zip(selected, params, strict=True):
+        report[cand.name]["params"] = {
+            n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)
+        }
+        alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
+        report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
+    # what is left counts if it is systematic and a fifth of the gap there was at first
+    remaining = where(system, flights, c, final, floor=REMAINING * float(np.sqrt(base)))
+    nominal_where = where(system, flights, c, [f.D[:, c] for f in flights])
+    groups = []
+    for cand in selected:
+        group = [cand.name, *report[cand.name].get("tied_with", [])]
+        if len(group) > 1:
+            groups.append(sorted(group))
+    return {
+        "selected": [k.name for k in selected],
+        "params": {k.name: report[k.name]["params"] for k in selected},
+        "effects": report,
+        "heldout_rms_nominal": round(float(np.sqrt(base)), 5),
+        "heldout_rms_final": round(float(np.sqrt(current)), 5),
+        "explained_fraction": round(1.0 - current / base, 4) if base > 0 else 0.0,
+        "noise_level": round(noise, 5),
+        "significant_gap": bool(nominal_where),
+        "unexplained_significant": bool(remaining),
+        "indistinguishable": groups,
+        "where": nominal_where,
+        "where_after": remaining,
+        "time_segments": time_segments(system, flights, c),
+    }
+
+
+def diagnose(system: System, flights: list[FlightData]) -> dict[str, Any]:
+    """The whole diagnosis as ``gap.json`` (CLI.md), every channel with residuals."""
+    if not flights:
+        raise ValueError("no flight with residuals to diagnose")
+    library = candidates(system)
+    channels = {
+        ch: diagnose_channel(system, flights, ch, library) for ch in system.learned_channels
+    }
+    effects = []
+    for ch, rep in channels.items():
+        base = rep["heldout_rms_nominal"]
+        for name, e in rep["effects"].items():
+            alone = e.get("heldout_rms_alone")
+            effects.append(
+                {
+                    "name": name,
+                    "channel": ch,
+                    "selected": name in rep["selected"],
+                    "params": e.get("params", {}),
+                    "excited": e["excited"],
+                    "heldout_rms_before": base,
+                    "heldout_rms_after": alone,
+                    "explained_fraction": None
+                    if alone is None or base == 0
+                    else round(1 - (alone / base) ** 2, 4),
+                    "tied_with": e.get("tied_with", []),
+                }
+            )
+    effects.sort(key=lambda e: (not e["selected"], e["heldout_rms_after"] or np.inf))
+    selected = [n for rep in channels.values() for n in rep["selected"]]
+    verdict = _verdict(channels, selected)
+    return {
+        "system": system.name,
+        "logs": [f.flight_id for f in flights],
+        "selected": selected,
+        "verdict": verdict,
+        "effects": effects,
+        "channels": {
+            ch: {k: v for k, v in rep.items() if k not in ("effects",)}
+            for ch, rep in channels.items()
+        },
+        "where": [b for rep in channels.values() for b in rep["where"]]
+        + [s for rep in channels.values() for s in rep["time_segments"]],
+    }
+
+
+def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
+    """The diagnosis in one sentence."""
+    parts = []
+    for ch, rep in channels.items():
+        if not rep["significant_gap"] and not rep["selected"]:
+            parts.append(f"{ch}: no significant gap")
+            continue
+        if rep["selected"]:
+            text = (
+                f"{ch}: {', '.join(rep['selected'])} explain {100 * rep['explained_fraction']:.0f}%"
+            )
+            text += " of the held-out residual variance"
+            if rep["indistinguishable"]:
+                text += (
+                    " (indistinguishable here: "
+                    + "; ".join(" / ".join(g) for g in rep["indistinguishable"])
+                    + ")"
+                )
+        else:
+            text = f"{ch}: a significant gap that no known effect explains (unknown effect)"
+        if rep["selected"] and rep["unexplained_significant"]:
+            text += "; a significant gap remains unexplained"
+        parts.append(text)
+    return "; ".join(parts) + "."
