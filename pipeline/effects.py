@@ -125,6 +125,10 @@ class Candidate:
         """Its parameters, in order."""
         return tuple(q.name for q in self.effect.params)
 
+    def defaults(self) -> np.ndarray:
+        """The vocabulary's default parameters."""
+        return self.effect.defaults()
+
     def raw(self, data: FlightData, p: np.ndarray) -> np.ndarray:
         """The effect's value (N,) at every sample with parameters ``p``, unsmoothed."""
         ulag = data.U
@@ -160,3 +164,52 @@ class Candidate:
 def candidates(system: System) -> list[Candidate]:
     """Every effect of the system file, in the file's order."""
     return [Candidate(e) for e in system.effects.values()]
+
+
+@dataclass(frozen=True)
+class TimingShift:
+    """A nuisance, not an effect: the logged command off in time by ``shift`` [s] against
+    the states (a sample of transport latency, a clock offset). Its feature on a channel
+    is what the mistimed command puts into the residual there,
+    ``L(pinv(G_d) g(x) (u(t - shift) - u(t)))``; the diagnoser fits it before any effect,
+    so that a timing error is not taken for actuator lag or delay."""
+
+    system: System
+    channel: str
+    limit: float = 0.03
+
+    name = "timing_shift"
+    param_names = ("shift",)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The shift's range [s]."""
+        return np.array([-self.limit]), np.array([self.limit])
+
+    def defaults(self) -> np.ndarray:
+        """No shift."""
+        return np.zeros(1)
+
+    def gain(self, data: FlightData) -> np.ndarray:
+        """``pinv(G_d) g`` (N, m) on this channel: how the command enters it."""
+        _, g, gd = self.system.dynamics_batch(data.X)
+        c = self.system.channel_index(self.channel)
+        return np.einsum("nj,njm->nm", np.linalg.pinv(gd)[:, c, :], g)
+
+    def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
+        """The mistimed command's residual, smoothed like the residual."""
+        shift = float(p[0])
+        du = np.zeros_like(data.U)
+        for s in np.unique(data.segment):
+            rows = data.segment == s
+            for j in range(data.U.shape[1]):
+                du[rows, j] = np.interp(data.t[rows] - shift, data.t[rows], data.U[rows, j])
+        value = np.einsum("nm,nm->n", self.gain(data), du - data.U)
+        out = np.empty_like(value)
+        for s in np.unique(data.segment):
+            rows = data.segment == s
+            sigma = data.sigma.get(int(s))
+            out[rows] = (
+                value[rows] if not sigma else derivatives.filt(value[rows], sigma, data.dt, 0)
+            )
+        return out

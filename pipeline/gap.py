@@ -5,7 +5,8 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 * **where**: the residual binned over the GP's input states, each bin's mean with a
   standard error from the *effective* sample count (samples over the residual's
   correlation lag), significant where ``|mean| > z SE`` (z: 5% two-sided over all bins,
-  Bonferroni) and above 10% of the residual's RMS; and the
+  Bonferroni), above 10% of the residual's RMS, and of the same sign in every flight that
+  visits the bin (a systematic gap replicates; a chance one does not); and the
   stretches of time where the online-validation margin would fall below ``lambda_L``
   under the prior D0;
 * **which**: forward selection over the effect library (:mod:`.effects`), each
@@ -14,7 +15,7 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
   is cut into four time blocks). A candidate enters if it lowers the pooled held-out
   mean squared residual by more than ``min_gain`` and in every fold; candidates that
   fit the data as well as a selected one are reported as indistinguishable from it;
-  a candidate whose largest physical value barely moves the residual is "not excited";
+  a candidate whose feature barely varies over these flights is "not excited";
 * **how far it shrinks**: held-out RMS before and after, the explained fraction, and
   whether a significant gap remains once the selected effects are in the model.
 """
@@ -33,7 +34,7 @@ import scipy.stats
 
 from ..systems import System
 from .batches import correlation_lag
-from .effects import Candidate, FlightData, candidates
+from .effects import Candidate, FlightData, TimingShift, candidates
 
 #: A candidate must lower the pooled held-out MSE by this fraction to be selected.
 MIN_GAIN = 0.05
@@ -89,7 +90,7 @@ def fit(
     sizes = [len(c.param_names) for c in model]
     lo = np.concatenate([c.bounds[0] for c in model])
     hi = np.concatenate([c.bounds[1] for c in model])
-    x0 = np.clip(np.concatenate([c.effect.defaults() for c in model]), lo, hi)
+    x0 = np.clip(np.concatenate([c.defaults() for c in model]), lo, hi)
 
     def split(x: np.ndarray) -> list[np.ndarray]:
         return np.split(x, np.cumsum(sizes)[:-1])
@@ -148,14 +149,22 @@ def heldout(
 
 
 def _excited(cand: Candidate, flights: list[FlightData], noise: float) -> tuple[bool, float]:
-    """Whether the effect at its largest physical size moves the residual by more than
-    the noise anywhere it is sampled: RMS of its feature over the valid samples."""
+    """Whether these flights let the effect be judged: at either end of its physical
+    range its feature must *vary* by more than half the residual noise (its standard
+    deviation over the valid samples); a feature that is constant by construction (a
+    bias) is judged by its size instead. A ground effect never flown near the ground is
+    a near-constant offset, which cannot be told from a bias."""
     lo, hi = cand.bounds
-    rms = 0.0
+    spread = 0.0
     for p in (lo, hi):
         values = np.concatenate([cand.feature(f, p)[f.valid] for f in flights])
-        rms = max(rms, float(np.sqrt(np.mean(values**2))) if values.size else 0.0)
-    return rms > 0.5 * noise, rms
+        if values.size == 0:
+            continue
+        size = float(np.sqrt(np.mean(values**2)))
+        varies = float(values.std())
+        constant = varies <= 1e-9 * max(size, 1e-300)
+        spread = max(spread, size if constant else varies)
+    return spread > 0.5 * noise, spread
 
 
 def noise_level(flights: list[FlightData], channel: int) -> float:
@@ -186,6 +195,7 @@ def where(
     dims = [system.state_index(n) for n in system.gp_inputs]
     X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
     r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
+    who = np.concatenate([np.full(int(f.valid.sum()), i) for i, f in enumerate(flights)])
     lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
     if r.size == 0:
         return []
@@ -210,7 +220,7 @@ def where(
             continue
         mean, sd = float(r[m].mean()), float(r[m].std())
         se = sd / np.sqrt(n_eff)
-        if abs(mean) > z * se and abs(mean) > floor:
+        if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, lag):
             out.append(
                 {
                     "channel": system.channel_names[channel],
@@ -229,6 +239,17 @@ def where(
             )
     out.sort(key=lambda b: -abs(b["mean"]))
     return out
+
+
+def _replicates(r: np.ndarray, who: np.ndarray, mean: float, lag: int) -> bool:
+    """A systematic gap shows in every flight that visits the bin enough: each such
+    flight's mean there has the sign of the pooled mean (with one flight: True)."""
+    signs = [
+        np.sign(r[who == i].mean())
+        for i in np.unique(who)
+        if (who == i).sum() / lag >= MIN_EFFECTIVE / 2
+    ]
+    return len(signs) < 2 or all(sg == np.sign(mean) for sg in signs)
 
 
 def time_segments(
@@ -276,10 +297,19 @@ def diagnose_channel(
             "name": cand.name,
             "channel": channel,
             "excited": ok,
-            "feature_rms_at_bounds": round(rms, 5),
+            "feature_spread_at_bounds": round(rms, 5),
             "heldout_rms_alone": None if not ok else round(float(np.sqrt(err)), 5),
         }
-    selected: list[Candidate] = []
+    # the command's timing first: a shift that explains the residual is a logging fault
+    nuisance: list[Any] = []
+    timing = TimingShift(system, channel)
+    nominal = base
+    if np.any(timing.gain(flights[0]) != 0):
+        err, folds, _ = heldout([timing], flights, c)
+        if err < (1 - MIN_GAIN) * base and np.all(folds < base_folds):
+            nuisance = [timing]
+            base, base_folds = err, folds
+    selected: list[Any] = list(nuisance)
     current, current_folds = base, base_folds
     while True:
         trials = []
@@ -300,27 +330,34 @@ def diagnose_channel(
     all_rows = [f.valid for f in flights]
     params = fit(selected, flights, c, all_rows)
     final = [f.D[:, c] - _prediction(selected, params, f) for f in flights]
+    shift = None
     for cand, p in zip(selected, params, strict=True):
+        if cand in nuisance:
+            shift = round(float(p[0]), 5)
+            continue
         report[cand.name]["params"] = {
             n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)
         }
         alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
         report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
+    effects = [k for k in selected if k not in nuisance]
     # what is left counts if it is systematic and a fifth of the gap there was at first
-    remaining = where(system, flights, c, final, floor=REMAINING * float(np.sqrt(base)))
+    remaining = where(system, flights, c, final, floor=REMAINING * float(np.sqrt(nominal)))
     nominal_where = where(system, flights, c, [f.D[:, c] for f in flights])
     groups = []
-    for cand in selected:
+    for cand in effects:
         group = [cand.name, *report[cand.name].get("tied_with", [])]
         if len(group) > 1:
             groups.append(sorted(group))
     return {
-        "selected": [k.name for k in selected],
-        "params": {k.name: report[k.name]["params"] for k in selected},
+        "selected": [k.name for k in effects],
+        "params": {k.name: report[k.name]["params"] for k in effects},
         "effects": report,
-        "heldout_rms_nominal": round(float(np.sqrt(base)), 5),
+        "timing_shift_s": shift,
+        "heldout_rms_nominal": round(float(np.sqrt(nominal)), 5),
+        "heldout_rms_timing_corrected": round(float(np.sqrt(base)), 5),
         "heldout_rms_final": round(float(np.sqrt(current)), 5),
-        "explained_fraction": round(1.0 - current / base, 4) if base > 0 else 0.0,
+        "explained_fraction": round(1.0 - current / nominal, 4) if nominal > 0 else 0.0,
         "noise_level": round(noise, 5),
         "significant_gap": bool(nominal_where),
         "unexplained_significant": bool(remaining),
@@ -336,9 +373,12 @@ def diagnose(system: System, flights: list[FlightData]) -> dict[str, Any]:
     if not flights:
         raise ValueError("no flight with residuals to diagnose")
     library = candidates(system)
-    channels = {
-        ch: diagnose_channel(system, flights, ch, library) for ch in system.learned_channels
-    }
+    measured = [
+        c
+        for k, c in enumerate(system.channel_names)
+        if any(np.any(f.D[f.valid, k] != 0) for f in flights)
+    ]
+    channels = {ch: diagnose_channel(system, flights, ch, library) for ch in measured}
     effects = []
     for ch, rep in channels.items():
         base = rep["heldout_rms_nominal"]
@@ -381,8 +421,13 @@ def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
     """The diagnosis in one sentence."""
     parts = []
     for ch, rep in channels.items():
+        timing = rep.get("timing_shift_s")
+        note = f" (the command is logged {1000 * timing:+.1f} ms off)" if timing else ""
         if not rep["significant_gap"] and not rep["selected"]:
-            parts.append(f"{ch}: no significant gap")
+            parts.append(f"{ch}: no significant gap{note}")
+            continue
+        if not rep["selected"] and timing and not rep["unexplained_significant"]:
+            parts.append(f"{ch}: the gap is a timing fault{note}, not an effect")
             continue
         if rep["selected"]:
             text = (
@@ -399,5 +444,5 @@ def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
             text = f"{ch}: a significant gap that no known effect explains (unknown effect)"
         if rep["selected"] and rep["unexplained_significant"]:
             text += "; a significant gap remains unexplained"
-        parts.append(text)
+        parts.append(text + note)
     return "; ".join(parts) + "."

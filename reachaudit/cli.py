@@ -676,16 +676,37 @@ def gap(
     profile: Annotated[
         str | None, typer.Option(help="Profile file (default: the system's).")
     ] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
+    flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
+    duration: Annotated[float, typer.Option(min=5.0, help="gap validate: flight [s].")] = 30.0,
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
     """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
 
     Example: reachaudit gap data/sample/quadrotor/*.mcap --system quadrotor --out gap/
+
+    `reachaudit gap validate --system S --out DIR` instead simulates flights with each effect
+    of the library withheld from the model (and none, a pair, one outside the library),
+    diagnoses them and writes the confusion table to DIR/validation.json.
     """
     from .pipeline.gap import diagnose, load_flights
     from .replay.batch import finite, write_json
 
+    def validation() -> int:
+        from .gap_validate import validate
+        from .systems import load_system
+
+        with err.status("validating the diagnosis") as status:
+            doc = validate(load_system(system), seeds, flights, duration, progress=status.update)
+        write_json(finite(doc), out / "validation.json")
+        for case, rate in doc["correct_fraction"].items():
+            err.print(f"{case:20s} {100 * rate:5.0f}% right  {doc['confusion'][case]}")
+        err.print(f"wrote {out / 'validation.json'}")
+        return 0
+
     def body() -> int:
+        if [str(p) for p in logs] == ["validate"]:
+            return validation()
         sys_model, result = _ingest(logs, system, profile, out / "ingest")
         if not result.flights:
             raise UsageError("no log could be read")

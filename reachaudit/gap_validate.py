@@ -1,0 +1,168 @@
+"""``reachaudit gap validate``: the diagnosis judged on flights whose truth is known.
+
+For each case (every effect of the library alone, none, a pair, and an effect outside
+the library) and each seed: simulate flights with the effect in the plant and withheld
+from the model, ingest them like logs, diagnose, and compare the verdict with the truth.
+Magnitudes are drawn from the middle third of each parameter's physical range, per seed.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .pipeline.gap import diagnose, load_flights
+from .pipeline.ingest import ingest_logs
+from .pipeline.profiles import load_profile
+from .replay.campaign import simulate_campaign
+from .systems import System, load_system
+from .systems.model import BUILTIN, _file_text
+
+#: The effect outside every library: a smooth altitude-periodic force (quadrotor) or a
+#: position-dependent one (cart-pole) that no vocabulary effect has the shape of.
+OUTSIDE = {
+    "quadrotor": ("accel", "a*sin(6.0*z)", "a", 0.6),
+    "cartpole": ("force", "a*sin(12.0*p)", "a", 2.0),
+}
+PAIRS = {
+    "quadrotor": ("ground_effect", "linear_drag"),
+    "cartpole": ("coulomb_friction", "viscous_friction"),
+}
+
+
+def _outside_system(system: System, folder: Path) -> System:
+    """The system file plus one effect the diagnoser's library does not hold."""
+    channel, expr, param, value = OUTSIDE[system.name]
+    text, _ = _file_text(system.name if system.name in BUILTIN else system.source)
+    bounds = f'default = {value}, min = 0.0, max = {2 * value}, unit = "1"'
+    text += (
+        f'\n[effects.outside_library]\nchannel = "{channel}"\nexpr = "{expr}"\n'
+        f"params = {{ {param} = {{ {bounds} }} }}\n"
+    )
+    path = folder / f"{system.name}_outside.toml"
+    path.write_text(text)
+    return load_system(path)
+
+
+def cases(system: System) -> list[tuple[str, list[str]]]:
+    """(case name, effects in the plant) of a validation."""
+    out = [(name, [name]) for name in system.effects]
+    out.append(("none", []))
+    if system.name in PAIRS:
+        out.append(("pair", list(PAIRS[system.name])))
+    if system.name in OUTSIDE:
+        out.append(("outside_library", ["outside_library"]))
+    return out
+
+
+def _magnitudes(
+    system: System, names: list[str], rng: np.random.Generator
+) -> dict[str, dict[str, float]]:
+    """Each effect's parameters from the middle third of their physical range."""
+    out = {}
+    for name in names:
+        eff = system.effect(name)
+        out[name] = {
+            p.name: float(rng.uniform(p.lo + (p.hi - p.lo) / 3, p.hi - (p.hi - p.lo) / 3))
+            for p in eff.params
+        }
+    return out
+
+
+def validate(
+    system: System,
+    seeds: int = 5,
+    flights: int = 3,
+    duration: float = 30.0,
+    only: list[str] | None = None,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case."""
+    say = progress or (lambda _t: None)
+    profile = load_profile(system.name)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        outside = _outside_system(system, root) if system.name in OUTSIDE else None
+        for case, names in cases(system):
+            if only and case not in only:
+                continue
+            for seed in range(seeds):
+                rng = np.random.default_rng([seed, zlib.crc32(case.encode())])
+                plant = outside if case == "outside_library" else system
+                effects = _magnitudes(plant, names, rng)
+                say(f"{case} seed {seed}")
+                start = time.perf_counter()
+                folder = root / f"{case}_{seed}"
+                simulate_campaign(
+                    plant, folder / "logs", flights, duration, effects, seed=1000 + seed
+                )
+                logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
+                ingest_logs(logs, system, profile, folder / "ingest", seed=seed)
+                doc = diagnose(system, load_flights(system, folder / "ingest"))
+                truth = set(names) - {"outside_library"}
+                selected = set(doc["selected"])
+                groups = [
+                    set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]
+                ]
+                named = selected == truth or any(
+                    truth <= g | selected and selected <= g | truth for g in groups
+                )
+                # the channel where the plant's effects act (all channels for "none")
+                acting = {plant.effect(n).channel_name for n in names} or set(doc["channels"])
+                unexplained = any(
+                    ch["unexplained_significant"] or (ch["significant_gap"] and not ch["selected"])
+                    for name, ch in doc["channels"].items()
+                    if name in acting
+                )
+                errors = {}
+                for name in truth & selected:
+                    fitted = next(e["params"] for e in doc["effects"] if e["name"] == name)
+                    errors[name] = {
+                        k: round(fitted[k] - v, 5) for k, v in effects[name].items() if k in fitted
+                    }
+                rows.append(
+                    {
+                        "case": case,
+                        "seed": seed,
+                        "effects": effects,
+                        "selected": sorted(selected),
+                        "correct": named
+                        if case != "outside_library"
+                        else (unexplained and not _claims_most(doc)),
+                        "unexplained": unexplained,
+                        "param_errors": errors,
+                        "rms": {
+                            ch: [r["heldout_rms_nominal"], r["heldout_rms_final"], r["noise_level"]]
+                            for ch, r in doc["channels"].items()
+                        },
+                        "seconds": round(time.perf_counter() - start, 1),
+                    }
+                )
+    table: dict[str, dict[str, int]] = {}
+    for r in rows:
+        verdict = ", ".join(r["selected"]) or "none"
+        table.setdefault(r["case"], {}).setdefault(verdict, 0)
+        table[r["case"]][verdict] += 1
+    rate = {
+        case: float(np.mean([r["correct"] for r in rows if r["case"] == case])) for case in table
+    }
+    return {
+        "system": system.name,
+        "seeds": seeds,
+        "flights": flights,
+        "duration": duration,
+        "confusion": table,
+        "correct_fraction": rate,
+        "runs": rows,
+    }
+
+
+def _claims_most(doc: dict[str, Any]) -> bool:
+    """Whether some library effect is said to explain most of a channel's residual."""
+    return any(ch["selected"] and ch["explained_fraction"] > 0.5 for ch in doc["channels"].values())

@@ -1,0 +1,143 @@
+"""Sim-to-real gap diagnosis: which effect, its parameters, held-out judgement, guards."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from reachaudit.cli import app
+from reachaudit.gap_validate import validate
+from reachaudit.pipeline import derivatives
+from reachaudit.pipeline.effects import candidates
+from reachaudit.pipeline.gap import diagnose, load_flights
+from reachaudit.pipeline.ingest import ingest_logs
+from reachaudit.pipeline.profiles import load_profile
+from reachaudit.replay.campaign import simulate_campaign
+from reachaudit.replay.controllers import AltitudeTracking
+from reachaudit.replay.simulator import simulate_flight, with_simulator_settings
+from reachaudit.systems import load_system
+
+ROOT = Path(__file__).resolve().parents[1] / "data" / "sample"
+QUAD = load_system("quadrotor")
+
+
+def _diagnose(system, root: Path, flights: int, effects: dict, seed: int, **kw) -> dict:
+    simulate_campaign(system, root / "logs", flights, 30.0, effects, seed=seed, **kw)
+    logs = sorted(p for p in (root / "logs").iterdir() if p.name != "truth.json")
+    base = load_system(system.name)
+    ingest_logs(logs, base, load_profile(base.name), root / "ingest")
+    return diagnose(base, load_flights(base, root / "ingest"))
+
+
+def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: Path) -> None:
+    """The samples fly ground effect r = 0.4 m and linear drag c = 0.3 1/s."""
+    logs = [str(p) for p in sorted((ROOT / "quadrotor").glob("*.mcap"))]
+    res = CliRunner().invoke(app, ["gap", *logs, "--out", str(tmp_path), "--json"])
+    assert res.exit_code in (0, 1), res.output
+    doc = json.loads((tmp_path / "gap.json").read_text())
+    assert set(doc["selected"]) == {"ground_effect", "linear_drag"}
+    accel = doc["channels"]["accel"]
+    assert accel["params"]["ground_effect"]["r"] == pytest.approx(0.4, abs=0.04)
+    assert accel["params"]["linear_drag"]["c"] == pytest.approx(0.3, abs=0.04)
+    assert accel["explained_fraction"] > 0.85 and not accel["unexplained_significant"]
+    # CLI.md: every candidate, best first, with held-out numbers
+    first = doc["effects"][0]
+    assert first["selected"] and {"heldout_rms_before", "heldout_rms_after"} <= set(first)
+    assert doc["where"] and all("region" in w or "t" in w for w in doc["where"])
+    # the rotor channel's command is logged 2 ms late (transport latency): a timing
+    # fault is found, not an actuator lag
+    assert "actuator_lag" not in doc["selected"]
+    assert doc["channels"]["rotor"]["timing_shift_s"] == pytest.approx(-0.002, abs=0.0015)
+
+
+def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
+    logs = [str(p) for p in sorted((ROOT / "cartpole").glob("*.bag"))]
+    res = CliRunner().invoke(app, ["gap", *logs, "--system", "cartpole", "--out", str(tmp_path)])
+    assert res.exit_code in (0, 1), res.output
+    doc = json.loads((tmp_path / "gap.json").read_text())
+    assert doc["selected"] == ["coulomb_friction"]
+    assert doc["channels"]["force"]["params"]["coulomb_friction"]["mu"] == pytest.approx(
+        1.5, abs=0.15
+    )
+
+
+def test_no_effect_selects_nothing(tmp_path: Path) -> None:
+    doc = _diagnose(QUAD, tmp_path, 3, {}, seed=31)
+    assert doc["selected"] == []
+
+
+def test_an_effect_outside_the_library_is_flagged_not_explained() -> None:
+    doc = validate(QUAD, seeds=1, only=["outside_library"])
+    (run,) = doc["runs"]
+    assert run["correct"], run  # unexplained on its channel, no effect claims most of it
+
+
+def test_guard_command_logged_one_sample_late(tmp_path: Path) -> None:
+    """A 10 ms (one sample) transport delay on every topic's log time, no effect: the
+    diagnosis finds the shift and names no effect (not actuator lag, not delay)."""
+    late = with_simulator_settings(QUAD, {"latency": {"transport": 0.01}})
+    doc = _diagnose(late, tmp_path, 3, {}, seed=32)
+    assert doc["selected"] == []
+    assert doc["channels"]["rotor"]["timing_shift_s"] == pytest.approx(-0.01, abs=0.003)
+
+
+def test_guard_features_are_smoothed_like_the_residual(tmp_path: Path) -> None:
+    """The residual is L(xdot) - L(h + g u), so an effect appears as L(effect): each
+    candidate's feature is its value through the same kernel, segment by segment."""
+    sample = tmp_path / "ingest"
+    logs = sorted((ROOT / "quadrotor").glob("*.mcap"))[:1]
+    ingest_logs(logs, QUAD, load_profile("quadrotor"), sample)
+    (flight,) = load_flights(QUAD, sample)
+    ground = next(c for c in candidates(QUAD) if c.name == "ground_effect")
+    p = np.array([0.4])
+    raw, smooth = ground.raw(flight, p), ground.feature(flight, p)
+    seg = flight.segment == flight.segment[0]
+    want = derivatives.filt(raw[seg], flight.sigma[int(flight.segment[0])], flight.dt, 0)
+    np.testing.assert_allclose(smooth[seg], want)
+    assert np.max(np.abs(smooth - raw)) > 0.05  # near the floor the kernel matters
+
+
+def test_guard_contact_and_saturation_samples_are_left_out(tmp_path: Path) -> None:
+    ingest_logs(sorted((ROOT / "quadrotor").glob("*.mcap"))[:1], QUAD,
+                load_profile("quadrotor"), tmp_path)  # fmt: skip
+    (flight,) = load_flights(QUAD, tmp_path)
+    import polars as pl
+
+    table = pl.read_parquet(next(tmp_path.glob("*/residuals.parquet")))
+    flagged = table["flag"].is_in(["contact", "saturation"]).to_numpy()
+    assert flagged.any() and not np.any(flight.valid & flagged)
+
+
+def test_guard_an_effect_in_a_region_never_flown_is_not_excited(tmp_path: Path) -> None:
+    """Hovering at 1.5 m: a ground effect there is a near-constant offset that cannot be
+    told from a bias, so it is reported as not excited and never selected."""
+    from reachaudit.pipeline.logwriters import write_log
+    from reachaudit.replay.campaign import EPOCH_NS
+    from reachaudit.replay.sensors import SENSORS
+
+    hold = (np.array([0.0, 30.0, 60.0]), np.array([1.5, 1.5, 1.5]))
+    logs = []
+    for i in range(2):
+        rng = np.random.default_rng(i)
+        ctrl = AltitudeTracking(QUAD, QUAD.simulator["gains"], rng, 30.0, reference=hold)
+        truth = simulate_flight(QUAD, {"ground_effect": 0.5}, 30.0, seed=40 + i,
+                                controller=ctrl, initial=np.array([1.5, 0.0, 420.0]))  # fmt: skip
+        msgs = SENSORS["quadrotor_default"](QUAD, truth, rng, EPOCH_NS + i * 10**12)
+        logs.append(write_log(msgs, tmp_path / f"hover{i}.mcap", "mcap", {}))
+    ingest_logs(logs, QUAD, load_profile("quadrotor"), tmp_path / "ingest")
+    doc = diagnose(QUAD, load_flights(QUAD, tmp_path / "ingest"))
+    ground = next(e for e in doc["effects"] if e["name"] == "ground_effect")
+    assert not ground["excited"] and "ground_effect" not in doc["selected"]
+
+
+@pytest.mark.slow
+def test_validation_names_each_withheld_effect_in_most_seeds() -> None:
+    """The issue's bar (opt-in, several minutes): each effect alone, none, a pair."""
+    for name in ("quadrotor", "cartpole"):
+        doc = validate(load_system(name), seeds=5)
+        for case, rate in doc["correct_fraction"].items():
+            assert rate >= 0.8, (name, case, doc["confusion"][case])
