@@ -645,27 +645,46 @@ def demo(
         "reachaudit-demo"
     ),
 ) -> None:
-    """Audit the bundled sample logs (3 quadrotor flights, 3 cart-pole runs).
+    """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole runs).
 
     Example: reachaudit demo --out reachaudit-demo
     """
     from . import data
     from .audit import AuditSettings
+    from .replay.batch import finite, write_json
 
     def body() -> int:
         sample = Path(data.__file__).parent / "sample"
-        found = False
         for system, pattern in (("quadrotor", "*.mcap"), ("cartpole", "*.bag")):
             logs = sorted((sample / system).glob(pattern))
             if not logs:
                 raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
             result, _ = _audit(logs, system, None, out / system, AuditSettings())
-            found = found or result.unsafe
-        err.print(f"demo reports: {out / 'quadrotor' / 'report.html'}, "
-                  f"{out / 'cartpole' / 'report.html'} (and report.pdf beside each)")  # fmt: skip
+            with err.status(f"gap diagnosis of the {system} logs"):
+                doc = _gap_doc(result.system, out / system / "ingest")
+            write_json(finite(doc), out / system / "gap.json")
+            err.print(f"gap: {doc['verdict']}")
+        err.print(
+            f"demo reports: {out / 'quadrotor' / 'report.html'}, "
+            f"{out / 'cartpole' / 'report.html'} (report.pdf and gap.json beside each)"
+        )
         return 0
 
     raise typer.Exit(_run(body))
+
+
+def _gap_doc(sys_model: Any, ingest_dir: Path) -> dict[str, Any]:
+    """The gap diagnosis of an ingest folder, with the trajectory-level check of the
+    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop)."""
+    from .pipeline.gap import diagnose, load_flights
+    from .replay.counterfactual import RecordedFlight
+    from .replay.divergence import divergence
+
+    doc = diagnose(sys_model, load_flights(sys_model, ingest_dir))
+    effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
+    recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
+    doc["trajectory"] = divergence(sys_model, recorded, effects)
+    return doc
 
 
 @app.command()
@@ -689,7 +708,6 @@ def gap(
     of the library withheld from the model (and none, a pair, one outside the library),
     diagnoses them and writes the confusion table to DIR/validation.json.
     """
-    from .pipeline.gap import diagnose, load_flights
     from .replay.batch import finite, write_json
 
     def validation() -> int:
@@ -711,7 +729,7 @@ def gap(
         if not result.flights:
             raise UsageError("no log could be read")
         with err.status("diagnosing"):
-            doc = diagnose(sys_model, load_flights(sys_model, out / "ingest"))
+            doc = _gap_doc(sys_model, out / "ingest")
         doc["failures"] = result.failures
         write_json(finite(doc), out / "gap.json")
         err.print(doc["verdict"])

@@ -3,7 +3,7 @@
 For each case (every effect of the library alone, none, a pair, and an effect outside
 the library) and each seed: simulate flights with the effect in the plant and withheld
 from the model, ingest them like logs, diagnose, and compare the verdict with the truth.
-Magnitudes are drawn from the middle third of each parameter's physical range, per seed.
+Magnitudes are drawn per seed at mid-range (see :func:`_magnitudes`), never tuned.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.optimize
 
 from .pipeline.gap import diagnose, load_flights
 from .pipeline.ingest import ingest_logs
@@ -60,17 +61,52 @@ def cases(system: System) -> list[tuple[str, list[str]]]:
     return out
 
 
+def _null_value(system: System, name: str, rng: np.random.Generator) -> float | None:
+    """The parameter value inside the physical range where the effect vanishes (e.g. a
+    gain of 1, a shift of 0), or None when it vanishes nowhere inside (a radius)."""
+    eff = system.effect(name)
+    if len(eff.params) != 1:
+        return None
+    p = eff.params[0]
+    n = 64
+    X = rng.uniform(system.grid_min, system.grid_max, (n, system.nx))
+    U = rng.uniform(system.u_min, system.u_max, (n, system.nu))
+    ulag = rng.uniform(system.u_min, system.u_max, (n, system.nu))
+    sig = rng.uniform(5.0, 15.0, (n, len(system.signal_names)))
+
+    def size(v: float) -> float:
+        return float(np.abs(eff.batch(X, U, ulag, sig, np.array([v]))).max())
+
+    biggest = max(size(p.lo), size(p.hi))
+    best = scipy.optimize.minimize_scalar(
+        size, bounds=(p.lo, p.hi), method="bounded", options={"xatol": 1e-10}
+    )
+    inside = p.lo < best.x < p.hi
+    return float(best.x) if inside and best.fun <= 1e-6 * max(biggest, 1e-300) else None
+
+
 def _magnitudes(
     system: System, names: list[str], rng: np.random.Generator
 ) -> dict[str, dict[str, float]]:
-    """Each effect's parameters from the middle third of their physical range."""
+    """Each effect at mid-range magnitude: its parameter from the middle third of the
+    physical range, or, where the range holds the value at which the effect vanishes,
+    from the middle third of the distance to the farther bound, on a random side."""
     out = {}
     for name in names:
         eff = system.effect(name)
-        out[name] = {
-            p.name: float(rng.uniform(p.lo + (p.hi - p.lo) / 3, p.hi - (p.hi - p.lo) / 3))
-            for p in eff.params
-        }
+        null = _null_value(system, name, rng)
+        values = {}
+        for p in eff.params:
+            if null is None:
+                values[p.name] = float(
+                    rng.uniform(p.lo + (p.hi - p.lo) / 3, p.hi - (p.hi - p.lo) / 3)
+                )
+                continue
+            reach = max(null - p.lo, p.hi - null)
+            dist = rng.uniform(reach / 3, 2 * reach / 3)
+            sides = [sd for sd in (-1.0, 1.0) if p.lo <= null + sd * dist <= p.hi]
+            values[p.name] = float(null + rng.choice(sides) * dist)
+        out[name] = values
     return out
 
 
