@@ -651,7 +651,6 @@ def demo(
     """
     from . import data
     from .audit import AuditSettings
-    from .replay.batch import finite, write_json
 
     def body() -> int:
         sample = Path(data.__file__).parent / "sample"
@@ -661,29 +660,35 @@ def demo(
                 raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
             result, _ = _audit(logs, system, None, out / system, AuditSettings())
             with err.status(f"gap diagnosis of the {system} logs"):
-                doc = _gap_doc(result.system, out / system / "ingest")
-            write_json(finite(doc), out / system / "gap.json")
+                doc = _gap_doc(result.system, out / system / "ingest", out / system)
             err.print(f"gap: {doc['verdict']}")
         err.print(
             f"demo reports: {out / 'quadrotor' / 'report.html'}, "
-            f"{out / 'cartpole' / 'report.html'} (report.pdf and gap.json beside each)"
+            f"{out / 'cartpole' / 'report.html'} (report.pdf, gap.html, gap.pdf beside each)"
         )
         return 0
 
     raise typer.Exit(_run(body))
 
 
-def _gap_doc(sys_model: Any, ingest_dir: Path) -> dict[str, Any]:
+def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path) -> dict[str, Any]:
     """The gap diagnosis of an ingest folder, with the trajectory-level check of the
-    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop)."""
+    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop), written as
+    ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``."""
     from .pipeline.gap import diagnose, load_flights
+    from .replay.batch import finite, write_json
     from .replay.counterfactual import RecordedFlight
     from .replay.divergence import divergence
+    from .reports.gap_report import write_gap_reports
 
-    doc = diagnose(sys_model, load_flights(sys_model, ingest_dir))
+    flights = load_flights(sys_model, ingest_dir)
+    doc = diagnose(sys_model, flights)
     effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
     recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
     doc["trajectory"] = divergence(sys_model, recorded, effects)
+    doc = finite(doc)
+    write_json(doc, out / "gap.json")
+    write_gap_reports(sys_model, flights, doc, out)
     return doc
 
 
@@ -729,11 +734,11 @@ def gap(
         if not result.flights:
             raise UsageError("no log could be read")
         with err.status("diagnosing"):
-            doc = _gap_doc(sys_model, out / "ingest")
-        doc["failures"] = result.failures
-        write_json(finite(doc), out / "gap.json")
+            doc = _gap_doc(sys_model, out / "ingest", out)
         err.print(doc["verdict"])
-        err.print(f"wrote {out / 'gap.json'}")
+        err.print(f"wrote {out / 'gap.json'}, {out / 'gap.html'}, {out / 'gap.pdf'}")
+        for fail in result.failures:
+            err.print(f"[red]failed[/] {fail['log']}: {fail['error']}")
         if as_json:
             typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": doc["selected"],
                                    "verdict": doc["verdict"]}))  # fmt: skip

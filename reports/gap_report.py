@@ -1,0 +1,163 @@
+"""``gap.html`` and ``gap.pdf``: the sim-to-real gap diagnosis for a person.
+
+The verdict in one sentence, the ranking of every candidate with its held-out numbers,
+per channel the residual map before and after the selected effects, a flight's residual
+against the selected model, and the trajectory-level check.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import jinja2
+import matplotlib.pyplot as plt
+import numpy as np
+from fpdf import FPDF
+
+from ..pipeline.effects import FlightData, candidates
+from ..systems import System
+from .audit_report import Figure, _atomic_write, _latin1
+from .figures import png_bytes
+
+
+def _prediction(
+    system: System, flight: FlightData, params: dict[str, dict[str, float]]
+) -> np.ndarray:
+    """The selected effects' features summed (one channel's params)."""
+    by_name = {c.name: c for c in candidates(system)}
+    out = np.zeros(len(flight.t))
+    for name, p in params.items():
+        cand = by_name[name]
+        out += cand.feature(flight, np.array([p[k] for k in cand.param_names]))
+    return out
+
+
+def _map_figure(system: System, flights: list[FlightData], channel: str, params: dict) -> Figure:
+    """Mean residual over the first two GP inputs, before and after the selected effects."""
+    c = system.channel_index(channel)
+    dims = [system.state_index(n) for n in system.gp_inputs[:2]]
+    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
+    before = np.concatenate([f.D[f.valid, c] for f in flights])
+    after = before - np.concatenate([_prediction(system, f, params)[f.valid] for f in flights])
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2), layout="constrained", sharey=True)
+    edges = [np.quantile(X[:, j], np.linspace(0, 1, 13)) for j in range(2)]
+    vmax = float(np.quantile(np.abs(before), 0.95)) or 1.0
+    for ax, values, title in zip(
+        axes, (before, after), ("nominal model", "with the selected effects"), strict=True
+    ):
+        sums, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges, weights=values)
+        counts, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges)
+        mean = np.where(counts >= 10, sums / np.maximum(counts, 1), np.nan)
+        mesh = ax.pcolormesh(edges[0], edges[1], mean.T, cmap="RdBu_r", vmin=-vmax, vmax=vmax)
+        ax.set_title(title)
+        ax.set_xlabel(system.gp_inputs[0])
+    axes[0].set_ylabel(system.gp_inputs[1])
+    fig.colorbar(mesh, ax=axes, label=f"mean d_{channel}")
+    return Figure(
+        png_bytes(fig),
+        f"Residual map of channel {channel}",
+        "Each cell is the mean residual of the samples in it (quantile bins, cells "
+        "with fewer than 10 samples blank): colour left of the selected effects, "
+        "pale right of them means the effects explain the gap there.",
+    )
+
+
+def _trace_figure(system: System, flight: FlightData, channel: str, params: dict) -> Figure:
+    c = system.channel_index(channel)
+    fig, ax = plt.subplots(figsize=(8.0, 2.8), layout="constrained")
+    d = np.where(flight.valid, flight.D[:, c], np.nan)
+    ax.plot(flight.t, d, lw=0.6, color="0.4", label="residual (valid samples)")
+    if params:
+        ax.plot(
+            flight.t,
+            _prediction(system, flight, params),
+            lw=1.0,
+            color="tab:red",
+            label=" + ".join(params),
+        )
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"d_{channel}")
+    ax.legend(loc="upper right", fontsize=7)
+    return Figure(
+        png_bytes(fig),
+        f"Residual of {flight.flight_id}, channel {channel}",
+        "The measured residual against the selected effects' prediction with the "
+        "fitted parameters: where the red line follows the grey one, the effect "
+        "accounts for the gap.",
+    )
+
+
+def write_gap_reports(
+    system: System, flights: list[FlightData], doc: dict[str, Any], out: Path
+) -> dict[str, Path]:
+    """``gap.html`` and ``gap.pdf`` into ``out``, atomically."""
+    figures = []
+    for channel, rep in doc["channels"].items():
+        figures.append(_map_figure(system, flights, channel, rep["params"]))
+        figures.append(_trace_figure(system, flights[0], channel, rep["params"]))
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
+        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
+        undefined=jinja2.StrictUndefined,
+    )
+    html = env.get_template("gap.html.j2").render(
+        doc=doc, figures=figures, raw=json.dumps(doc, indent=2)
+    )
+    _atomic_write(out / "gap.html", html.encode())
+
+    pdf = FPDF(orientation="P", unit="mm", format="A4")
+    pdf.set_auto_page_break(True, margin=15)
+    pdf.set_title(_latin1(f"reachaudit gap diagnosis: {system.name}"))
+    pdf.add_page()
+
+    def heading(text: str) -> None:
+        pdf.start_section(_latin1(text))
+        pdf.set_font("Helvetica", "B", 14)
+        pdf.multi_cell(0, 7, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.set_font("Helvetica", "", 9)
+
+    heading("Verdict")
+    pdf.multi_cell(0, 5, _latin1(doc["verdict"]), new_x="LMARGIN", new_y="NEXT")
+    heading("Candidates")
+    with pdf.table(text_align="LEFT", col_widths=(30, 14, 12, 12, 16, 16, 16)) as table:
+        head = table.row()
+        for h in (
+            "effect",
+            "channel",
+            "selected",
+            "excited",
+            "held-out RMS before",
+            "after",
+            "explained",
+        ):
+            head.cell(h)
+        for e in doc["effects"]:
+            row = table.row()
+            for v in (
+                e["name"],
+                e["channel"],
+                "yes" if e["selected"] else "",
+                "yes" if e["excited"] else "no",
+                e["heldout_rms_before"],
+                e["heldout_rms_after"],
+                e["explained_fraction"],
+            ):
+                row.cell(_latin1("-" if v is None else v))
+    for fig in figures:
+        pdf.add_page()
+        heading(fig.caption)
+        pdf.image(io.BytesIO(fig.png), w=180)
+        pdf.set_font("Helvetica", "I", 8)
+        pdf.multi_cell(0, 4, _latin1(fig.how), new_x="LMARGIN", new_y="NEXT")
+    if "trajectory" in doc:
+        pdf.add_page()
+        heading("Trajectories")
+        pdf.set_font("Courier", "", 8)
+        pdf.multi_cell(
+            0, 3.5, _latin1(json.dumps(doc["trajectory"], indent=1)), new_x="LMARGIN", new_y="NEXT"
+        )
+    _atomic_write(out / "gap.pdf", bytes(pdf.output()))
+    return {"html": out / "gap.html", "pdf": out / "gap.pdf"}
