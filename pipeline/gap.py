@@ -13,7 +13,8 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
   candidate's parameters fitted by bounded least squares on the training flights and
   judged by its error on the **held-out** flight (leave one flight out; a single flight
   is cut into four time blocks). A candidate enters if it lowers the pooled held-out
-  mean squared residual by more than ``min_gain`` and in every fold; candidates that
+  mean squared residual by 5% of what is left and 2% of the nominal model's, and in
+  every fold; candidates that
   fit the data as well as a selected one are reported as indistinguishable from it;
   a candidate whose feature barely varies over these flights is "not excited";
 * **how far it shrinks**: held-out RMS before and after, the explained fraction, and
@@ -38,6 +39,9 @@ from .effects import Candidate, FlightData, TimingShift, candidates
 
 #: A candidate must lower the pooled held-out MSE by this fraction to be selected.
 MIN_GAIN = 0.05
+#: ... and by this fraction of the nominal model's held-out MSE: an effect must explain a
+#: share of the gap, not a sliver of what the effects before it left.
+MIN_SHARE = 0.02
 #: Held-out MSE within this fraction of a selected model's: indistinguishable.
 TIE = 0.02
 #: A leftover bin mean counts as unexplained above this fraction of the nominal RMS.
@@ -321,7 +325,8 @@ def diagnose_channel(
         if not trials:
             break
         err, folds, cand = min(trials, key=lambda x: x[0])
-        if not (err < (1 - MIN_GAIN) * current and np.all(folds < current_folds)):
+        needed = max(MIN_GAIN * current, MIN_SHARE * nominal)
+        if not (err < current - needed and np.all(folds < current_folds)):
             break
         ties = [k.name for e, _, k in trials if k is not cand and e <= err * (1 + TIE)]
         selected.append(cand)

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from . import __version__
 
@@ -52,7 +53,7 @@ def _load_config(ctx: typer.Context, path: Path | None) -> None:
     try:
         doc = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        err.print(f"[red]error:[/] cannot read config {path}: {exc}")
+        err.print(f"[red]error:[/] cannot read config {escape(str(path))}: {escape(str(exc))}")
         raise typer.Exit(2) from None
     ctx.default_map = {k.replace("-", "_"): v for k, v in doc.items()}
 
@@ -113,7 +114,7 @@ def _run(fn: Any) -> Any:
         return fn()
     except (UsageError, SystemFileError, KeyError, ValueError, FileNotFoundError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        err.print(f"[red]error:[/] {msg}")
+        err.print(f"[red]error:[/] {escape(str(msg))}")
         raise typer.Exit(2) from None
 
 
@@ -230,7 +231,7 @@ def _ingest(
             **batching,
         )  # fmt: skip
     for fail in result.failures:
-        err.print(f"[red]failed[/] {fail['error']}")
+        err.print(f"[red]failed[/] {escape(fail['error'])}")
     return sys_model, result
 
 
@@ -507,7 +508,7 @@ def replay(
             )  # fmt: skip
         findings = unsafe(doc)
         for fail in doc["failures"]:
-            err.print(f"[red]failed[/] {fail['flight']}: {fail['error']}")
+            err.print(f"[red]failed[/] {escape(fail['flight'])}: {escape(fail['error'])}")
         for fid, per in doc["flights"].items():
             line = "  ".join(
                 f"{k}: {m['violations']} violations, {m['collisions']} collisions"
@@ -584,7 +585,8 @@ def _audit(
         status.update("writing the reports")
         files = write_reports(result)
     for fail in result.failures:
-        err.print(f"[red]failed[/] {fail.get('log', fail.get('flight'))}: {fail['error']}")
+        where = str(fail.get("log", fail.get("flight")))
+        err.print(f"[red]failed[/] {escape(where)}: {escape(fail['error'])}")
     colour = {"PASS": "green", "WARN": "yellow", "FAIL": "red"}
     for f in result.flights:
         cells = "  ".join(f"{k} [{colour[v]}]{v}[/]" for k, v in f.verdicts.items())
@@ -673,7 +675,8 @@ def demo(
 
 def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path) -> dict[str, Any]:
     """The gap diagnosis of an ingest folder, with the trajectory-level check of the
-    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop), written as
+    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop; for a system
+    file with a ``[simulator]`` section, which flies the task), written as
     ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``."""
     from .pipeline.gap import diagnose, load_flights
     from .replay.batch import finite, write_json
@@ -685,7 +688,8 @@ def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path) -> dict[str, Any]:
     doc = diagnose(sys_model, flights)
     effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
     recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
-    doc["trajectory"] = divergence(sys_model, recorded, effects)
+    if sys_model.simulator:
+        doc["trajectory"] = divergence(sys_model, recorded, effects)
     doc = finite(doc)
     write_json(doc, out / "gap.json")
     write_gap_reports(sys_model, flights, doc, out)
@@ -738,7 +742,7 @@ def gap(
         err.print(doc["verdict"])
         err.print(f"wrote {out / 'gap.json'}, {out / 'gap.html'}, {out / 'gap.pdf'}")
         for fail in result.failures:
-            err.print(f"[red]failed[/] {fail['log']}: {fail['error']}")
+            err.print(f"[red]failed[/] {escape(fail['log'])}: {escape(fail['error'])}")
         if as_json:
             typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": doc["selected"],
                                    "verdict": doc["verdict"]}))  # fmt: skip

@@ -52,6 +52,15 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     # fault is found, not an actuator lag
     assert "actuator_lag" not in doc["selected"]
     assert doc["channels"]["rotor"]["timing_shift_s"] == pytest.approx(-0.002, abs=0.0015)
+    # trajectory level: the effects bring 1 s open-loop predictions closer to the log
+    one = doc["trajectory"]["open_loop"]["1s"]
+    assert one["rms_with_effects"] < 0.7 * one["rms_nominal"]
+    # the reports a person reads
+    html = (tmp_path / "gap.html").read_text()
+    assert doc["verdict"].split(":")[0] in html and "<script" not in html
+    pypdf = pytest.importorskip("pypdf")
+    titles = [o.title for o in pypdf.PdfReader(tmp_path / "gap.pdf").outline]
+    assert titles[:2] == ["Verdict", "Candidates"]
 
 
 def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
@@ -141,3 +150,41 @@ def test_validation_names_each_withheld_effect_in_most_seeds() -> None:
         doc = validate(load_system(name), seeds=5)
         for case, rate in doc["correct_fraction"].items():
             assert rate >= 0.8, (name, case, doc["confusion"][case])
+
+
+@pytest.mark.parametrize(
+    "fmt",
+    [
+        "bag",
+        pytest.param("mcap-ros1", marks=pytest.mark.slow),
+        pytest.param("mcap-json", marks=pytest.mark.slow),
+        pytest.param("ros2-db3", marks=pytest.mark.slow),
+        pytest.param("ros2-mcap", marks=pytest.mark.slow),
+    ],
+)
+def test_diagnosis_reads_every_container(fmt: str, tmp_path: Path) -> None:
+    """The diagnosis works on ingested tables, whatever container the logs came in."""
+    doc = _diagnose(QUAD, tmp_path, 2, {"linear_drag": 0.4}, seed=33, fmt=fmt)
+    assert doc["selected"] == ["linear_drag"]
+    assert doc["channels"]["accel"]["params"]["linear_drag"]["c"] == pytest.approx(0.4, abs=0.05)
+
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+CUB = REAL / "cognipilot_cubs2_cub_stabilize_2025_11_13.mcap"
+
+
+@pytest.mark.skipif(not CUB.exists(), reason="needs ../shared/data/real")
+def test_real_fixed_wing_with_a_simple_vertical_model(tmp_path: Path) -> None:
+    """A real recording with a user's system file: it runs, finds the gap where the
+    vehicle flares near its lowest altitude, and claims no simple effect explains it."""
+    here = Path(__file__).parent
+    system = str(here / "systems" / "vertical.toml")
+    profile = str(here / "profiles" / "cognipilot_cub_vertical.toml")
+    args = ["gap", str(CUB), "--system", system, "--profile", profile, "--out", str(tmp_path)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 1, res.output  # a significant gap left unexplained
+    doc = json.loads((tmp_path / "gap.json").read_text())
+    accel = doc["channels"]["accel"]
+    assert accel["significant_gap"] and doc["selected"] == []
+    assert "trajectory" not in doc  # no [simulator] in this system file
+    assert (tmp_path / "gap.html").exists()
