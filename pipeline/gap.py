@@ -191,34 +191,45 @@ def where(
     channel: int,
     residual: list[np.ndarray],
     cells: int = 64,
+    marginal: int = 16,
     floor: float | None = None,
 ) -> list[dict[str, Any]]:
-    """Significant bins of the residual over the GP's input states (see the module doc);
-    about ``cells`` bins in all (8 x 8 over two states, 3 x 3 x 3 x 3 over four), by
-    quantiles; ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
+    """Significant bins of the residual over the GP's input states (see the module doc):
+    about ``cells`` joint bins (8 x 8 over two states, 3 x 3 x 3 x 3 over four) and
+    ``marginal`` bins along each state alone (a gap that varies quickly along one state
+    averages out in coarse joint bins), by quantiles, Bonferroni over all of them;
+    ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
     dims = [system.state_index(n) for n in system.gp_inputs]
     X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
     r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
     who = np.concatenate([np.full(int(f.valid.sum()), i) for i, f in enumerate(flights)])
-    lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
     if r.size == 0:
         return []
-    bins = max(2, round(cells ** (1.0 / len(dims))))
-    edges = [np.quantile(X[:, j], np.linspace(0, 1, bins + 1)) for j in range(len(dims))]
-    idx = np.stack(
-        [
-            np.clip(np.searchsorted(e, X[:, j], side="right") - 1, 0, bins - 1)
-            for j, e in enumerate(edges)
-        ],
-        axis=1,
-    )
+    lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
     floor = max(0.1 * float(np.sqrt(np.mean(r**2))) if floor is None else floor, 1e-9)
-    keys = np.unique(idx, axis=0)
-    # two-sided 5% over all bins at once (Bonferroni): about 3.4 SE for 64 bins
-    z = float(scipy.stats.norm.isf(0.025 / max(len(keys), 1)))
+    groups = [(list(range(len(dims))), max(2, round(cells ** (1.0 / len(dims)))))]
+    if len(dims) > 1:
+        groups += [([j], marginal) for j in range(len(dims))]
+    regions = []
+    for which, bins in groups:
+        edges = [np.quantile(X[:, j], np.linspace(0, 1, bins + 1)) for j in which]
+        idx = np.stack(
+            [
+                np.clip(np.searchsorted(e, X[:, j], side="right") - 1, 0, bins - 1)
+                for j, e in zip(which, edges, strict=True)
+            ],
+            axis=1,
+        )
+        for key in np.unique(idx, axis=0):
+            box = {
+                system.gp_inputs[j]: [round(float(e[k]), 4), round(float(e[k + 1]), 4)]
+                for j, e, k in zip(which, edges, key, strict=True)
+            }
+            regions.append((box, np.all(idx == key, axis=1)))
+    # two-sided 5% over all bins at once (Bonferroni): about 3.6 SE for 100 bins
+    z = float(scipy.stats.norm.isf(0.025 / max(len(regions), 1)))
     out = []
-    for key in keys:
-        m = np.all(idx == key, axis=1)
+    for box, m in regions:
         n_eff = m.sum() / lag
         if n_eff < MIN_EFFECTIVE:
             continue
@@ -228,13 +239,7 @@ def where(
             out.append(
                 {
                     "channel": system.channel_names[channel],
-                    "region": {
-                        system.gp_inputs[j]: [
-                            round(float(edges[j][k]), 4),
-                            round(float(edges[j][k + 1]), 4),
-                        ]
-                        for j, k in enumerate(key)
-                    },
+                    "region": box,
                     "mean": round(mean, 5),
                     "standard_error": round(float(se), 5),
                     "samples": int(m.sum()),
