@@ -345,9 +345,17 @@ def diagnose_channel(
         if cand in nuisance:
             shift = round(float(p[0]), 5)
             continue
-        report[cand.name]["params"] = {
-            n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)
-        }
+        # a parameter the feature does not depend on (a battery's decay, when the
+        # residual is a function of the logged voltage) cannot be estimated from it
+        f0 = flights[0]
+        lo, hi = cand.bounds
+        fixed = np.allclose(cand.feature(f0, lo), cand.feature(f0, hi))
+        report[cand.name]["identifiable"] = not fixed
+        report[cand.name]["params"] = (
+            {}
+            if fixed
+            else {n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)}
+        )
         alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
         report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
     effects = [k for k in selected if k not in nuisance]

@@ -707,6 +707,12 @@ def gap(
     seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
     flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
     duration: Annotated[float, typer.Option(min=5.0, help="gap validate: flight [s].")] = 30.0,
+    case: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="gap validate: only these cases (an effect, none, pair, outside_library)."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
     """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
@@ -724,10 +730,12 @@ def gap(
         from .systems import load_system
 
         with err.status("validating the diagnosis") as status:
-            doc = validate(load_system(system), seeds, flights, duration, progress=status.update)
+            doc = validate(
+                load_system(system), seeds, flights, duration, only=case, progress=status.update
+            )
         write_json(finite(doc), out / "validation.json")
-        for case, rate in doc["correct_fraction"].items():
-            err.print(f"{case:20s} {100 * rate:5.0f}% right  {doc['confusion'][case]}")
+        for name, rate in doc["correct_fraction"].items():
+            err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
         err.print(f"wrote {out / 'validation.json'}")
         return 0
 

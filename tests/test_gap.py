@@ -188,3 +188,13 @@ def test_real_fixed_wing_with_a_simple_vertical_model(tmp_path: Path) -> None:
     assert accel["significant_gap"] and doc["selected"] == []
     assert "trajectory" not in doc  # no [simulator] in this system file
     assert (tmp_path / "gap.html").exists()
+
+
+def test_gap_validate_command_writes_the_confusion_table(tmp_path: Path) -> None:
+    args = ["gap", "validate", "--system", "quadrotor", "--seeds", "1", "--flights", "2",
+            "--duration", "20", "--case", "bias", "--out", str(tmp_path)]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "validation.json").read_text())
+    assert doc["confusion"] == {"bias": {"bias": 1}} or "thrust_gain" in str(doc["confusion"])
+    assert doc["correct_fraction"]["bias"] == 1.0
