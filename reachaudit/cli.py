@@ -673,10 +673,11 @@ def demo(
     raise typer.Exit(_run(body))
 
 
-def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path) -> dict[str, Any]:
+def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path, safety: bool = True) -> dict[str, Any]:
     """The gap diagnosis of an ingest folder, with the trajectory-level check of the
     selected effects (open loop over 0.5, 1 and 5 s windows, closed loop; for a system
-    file with a ``[simulator]`` section, which flies the task), written as
+    file with a ``[simulator]`` section, which flies the task) and, with ``safety``, the
+    D(x) width and kernel volume with and without them, written as
     ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``."""
     from .pipeline.gap import diagnose, load_flights
     from .replay.batch import finite, write_json
@@ -690,6 +691,10 @@ def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path) -> dict[str, Any]:
     recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
     if sys_model.simulator:
         doc["trajectory"] = divergence(sys_model, recorded, effects)
+    if safety:
+        from .gap_safety import safety_check
+
+        doc["safety"] = safety_check(sys_model, flights, doc)
     doc = finite(doc)
     write_json(doc, out / "gap.json")
     write_gap_reports(sys_model, flights, doc, out)
@@ -707,6 +712,9 @@ def gap(
     seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
     flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
     duration: Annotated[float, typer.Option(min=5.0, help="gap validate: flight [s].")] = 30.0,
+    safety: Annotated[
+        bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
+    ] = True,
     case: Annotated[
         list[str] | None,
         typer.Option(
@@ -746,7 +754,7 @@ def gap(
         if not result.flights:
             raise UsageError("no log could be read")
         with err.status("diagnosing"):
-            doc = _gap_doc(sys_model, out / "ingest", out)
+            doc = _gap_doc(sys_model, out / "ingest", out, safety)
         err.print(doc["verdict"])
         err.print(f"wrote {out / 'gap.json'}, {out / 'gap.html'}, {out / 'gap.pdf'}")
         for fail in result.failures:

@@ -55,6 +55,10 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     # trajectory level: the effects bring 1 s open-loop predictions closer to the log
     one = doc["trajectory"]["open_loop"]["1s"]
     assert one["rms_with_effects"] < 0.7 * one["rms_nominal"]
+    # safety level: with the effects in the model the GP has less to cover
+    safety = doc["safety"]["accel"]
+    assert safety["mean_width_after"] < 0.5 * safety["mean_width_before"]
+    assert safety["kernel_volume_after"] >= safety["kernel_volume_before"] - 0.01
     # the reports a person reads
     html = (tmp_path / "gap.html").read_text()
     assert doc["verdict"].split(":")[0] in html and "<script" not in html
@@ -65,7 +69,8 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
 
 def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
     logs = [str(p) for p in sorted((ROOT / "cartpole").glob("*.bag"))]
-    res = CliRunner().invoke(app, ["gap", *logs, "--system", "cartpole", "--out", str(tmp_path)])
+    args = ["gap", *logs, "--system", "cartpole", "--no-safety", "--out", str(tmp_path)]
+    res = CliRunner().invoke(app, args)
     assert res.exit_code in (0, 1), res.output
     doc = json.loads((tmp_path / "gap.json").read_text())
     assert doc["selected"] == ["coulomb_friction"]

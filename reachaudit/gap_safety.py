@@ -1,0 +1,110 @@
+"""How far the gap shrinks for safety: D(x) and the kernel with and without the effects.
+
+Before: a GP on the residuals of all flights, ``D(x) = mu +/- m sigma`` as the learn
+stage builds it. After: the selected effects join the model, a GP learns what they
+leave, and the kernel's box at each grid node is ``E(x) + mu_rest +/- m sigma_rest``,
+with ``E`` the effects' value at that node. This is exact for effects of the state
+alone; an effect that depends on the control cannot sit in a state-dependent box, so
+then the kernel comparison is left out (and said so).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .kernels.grid import Grid
+from .kernels.solver import DisturbanceBox, SolverSettings, solve
+from .pipeline.effects import Candidate, FlightData, candidates
+from .pipeline.gp import DisturbanceGP
+from .pipeline.learn import TableGrid
+from .systems import System
+
+MAX_SAMPLES = 800  # per GP: enough for a smooth D(x), seconds to fit
+
+
+def _fit(system: System, X: np.ndarray, y: np.ndarray, seed: int) -> DisturbanceGP:
+    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in system.gp_inputs)
+    return DisturbanceGP(periodic, restarts=1, seed=seed).fit(X, y)
+
+
+def _samples(flights: list[FlightData], values: list[np.ndarray], dims: list[int], seed: int):
+    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
+    y = np.concatenate([v[f.valid] for f, v in zip(flights, values, strict=True)])
+    if len(y) > MAX_SAMPLES:
+        keep = np.random.default_rng(seed).choice(len(y), MAX_SAMPLES, replace=False)
+        X, y = X[keep], y[keep]
+    return X, y
+
+
+def _state_only(cand: Candidate, system: System, p: np.ndarray) -> bool:
+    """Whether the effect's value ignores the control and the signals."""
+    rng = np.random.default_rng(0)
+    n = 32
+    X = rng.uniform(system.grid_min, system.grid_max, (n, system.nx))
+    U1 = rng.uniform(system.u_min, system.u_max, (n, system.nu))
+    U2 = rng.uniform(system.u_min, system.u_max, (n, system.nu))
+    S1 = rng.uniform(5, 15, (n, len(system.signal_names)))
+    S2 = rng.uniform(5, 15, (n, len(system.signal_names)))
+    a = cand.effect.batch(X, U1, U1, S1, p)
+    b = cand.effect.batch(X, U2, U2, S2, p)
+    return bool(np.allclose(a, b))
+
+
+def safety_check(
+    system: System, flights: list[FlightData], doc: dict[str, Any], m: float = 2.0, seed: int = 0
+) -> dict[str, Any]:
+    """Per channel with selected effects: mean D(x) width over the table grid before and
+    after, and the kernel volumes under both (when the effects depend on the state only)."""
+    by_name = {c.name: c for c in candidates(system)}
+    dims = [system.state_index(n) for n in system.gp_inputs]
+    table = TableGrid.for_system(system).points()
+    grid = Grid.for_system(system)
+    nodes = grid.points()
+    out: dict[str, Any] = {}
+    for channel, rep in doc["channels"].items():
+        if not rep["selected"] or channel not in system.learned_channels:
+            continue
+        c = system.channel_index(channel)
+        chosen = [
+            (by_name[n], np.array([rep["params"][n][k] for k in by_name[n].param_names]))
+            for n in rep["selected"]
+            if rep["params"].get(n)
+        ]
+        raw = [f.D[:, c] for f in flights]
+        rest = [
+            f.D[:, c] - sum((cd.feature(f, p) for cd, p in chosen), np.zeros(len(f.t)))
+            for f in flights
+        ]
+        before = _fit(system, *_samples(flights, raw, dims, seed), seed)
+        after = _fit(system, *_samples(flights, rest, dims, seed), seed)
+        _, sd_b = before.predict(table)
+        _, sd_a = after.predict(table)
+        entry: dict[str, Any] = {
+            "mean_width_before": round(float(np.mean(2 * m * sd_b)), 5),
+            "mean_width_after": round(float(np.mean(2 * m * sd_a)), 5),
+        }
+        if all(_state_only(cd, system, p) for cd, p in chosen):
+            boxes = {}
+            for label, gp, extra in (("before", before, None), ("after", after, chosen)):
+                mu, sd = gp.predict(nodes[:, dims])
+                centre = mu.copy()
+                if extra:
+                    zeros = np.zeros((len(nodes), system.nu))
+                    sig = np.zeros((len(nodes), len(system.signal_names)))
+                    for cd, p in extra:
+                        centre += cd.effect.batch(nodes, zeros, zeros, sig, p)
+                lo = np.repeat(system.d_prior_lo[None, :], len(nodes), axis=0)
+                hi = np.repeat(system.d_prior_hi[None, :], len(nodes), axis=0)
+                lo[:, c], hi[:, c] = centre - m * sd, centre + m * sd
+                boxes[label] = DisturbanceBox(lo, hi, f"gap {label}")
+            settings = SolverSettings.with_accuracy("fast")
+            for label, box in boxes.items():
+                sol = solve(system, grid, box, settings)
+                entry[f"kernel_volume_{label}"] = round(sol.volume_fraction, 4)
+                entry[f"kernel_converged_{label}"] = sol.converged
+        else:
+            entry["kernel"] = "not compared: a selected effect depends on the control"
+        out[channel] = entry
+    return out
