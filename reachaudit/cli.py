@@ -694,7 +694,7 @@ def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path, safety: bool = True) -
     if safety:
         from .gap_safety import safety_check
 
-        doc["safety"] = safety_check(sys_model, flights, doc)
+        doc["safety"] = safety_check(sys_model, flights, doc, recorded=recorded)
     doc = finite(doc)
     write_json(doc, out / "gap.json")
     write_gap_reports(sys_model, flights, doc, out)

@@ -15,10 +15,13 @@ from typing import Any
 import numpy as np
 
 from .kernels.grid import Grid
+from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.effects import Candidate, FlightData, candidates
 from .pipeline.gp import DisturbanceGP
 from .pipeline.learn import TableGrid
+from .replay.counterfactual import Plant, replay_flight
+from .replay.supervisors import Supervisor
 from .systems import System
 
 MAX_SAMPLES = 800  # per GP: enough for a smooth D(x), seconds to fit
@@ -38,6 +41,35 @@ def _samples(flights: list[FlightData], values: list[np.ndarray], dims: list[int
     return X, y
 
 
+class _GPBound:
+    """D(x) for the validated supervisor: ``E(x) + mu(x) +/- m sigma(x)`` on one channel,
+    the prior on the others (duck-types :class:`DisturbanceBound`)."""
+
+    def __init__(
+        self,
+        system: System,
+        channel: int,
+        gp: DisturbanceGP,
+        m: float,
+        effects: list[tuple[Candidate, np.ndarray]],
+    ) -> None:
+        self.system, self.channel, self.gp, self.m, self.effects = system, channel, gp, m, effects
+        self.dims = [system.state_index(n) for n in system.gp_inputs]
+        self.source = "gap GP bound"
+
+    def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mu, sd = self.gp.predict(x[self.dims][None, :])
+        centre = float(mu[0])
+        zeros = np.zeros(self.system.nu)
+        sig = np.zeros(len(self.system.signal_names))
+        for cand, p in self.effects:
+            centre += float(cand.effect.value(x, zeros, zeros, sig, p))
+        lo, hi = self.system.d_prior_lo.copy(), self.system.d_prior_hi.copy()
+        lo[self.channel] = centre - self.m * float(sd[0])
+        hi[self.channel] = centre + self.m * float(sd[0])
+        return lo, hi
+
+
 def _state_only(cand: Candidate, system: System, p: np.ndarray) -> bool:
     """Whether the effect's value ignores the control and the signals."""
     rng = np.random.default_rng(0)
@@ -53,10 +85,17 @@ def _state_only(cand: Candidate, system: System, p: np.ndarray) -> bool:
 
 
 def safety_check(
-    system: System, flights: list[FlightData], doc: dict[str, Any], m: float = 2.0, seed: int = 0
+    system: System,
+    flights: list[FlightData],
+    doc: dict[str, Any],
+    m: float = 2.0,
+    seed: int = 0,
+    recorded: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Per channel with selected effects: mean D(x) width over the table grid before and
-    after, and the kernel volumes under both (when the effects depend on the state only)."""
+    after, the kernel volumes under both (when the effects depend on the state only),
+    and, given the ``recorded`` flights, the validated supervisor's contractions when
+    they are replayed on their recorded residual under each kernel and bound."""
     by_name = {c.name: c for c in candidates(system)}
     dims = [system.state_index(n) for n in system.gp_inputs]
     table = TableGrid.for_system(system).points()
@@ -100,10 +139,22 @@ def safety_check(
                 lo[:, c], hi[:, c] = centre - m * sd, centre + m * sd
                 boxes[label] = DisturbanceBox(lo, hi, f"gap {label}")
             settings = SolverSettings.with_accuracy("fast")
+            bounds = {
+                "before": _GPBound(system, c, before, m, []),
+                "after": _GPBound(system, c, after, m, chosen),
+            }
             for label, box in boxes.items():
                 sol = solve(system, grid, box, settings)
                 entry[f"kernel_volume_{label}"] = round(sol.volume_fraction, 4)
                 entry[f"kernel_converged_{label}"] = sol.converged
+                if recorded:
+                    safe = SafeSet.from_solution(system, sol)
+                    count = 0
+                    for flight in recorded:
+                        sup = Supervisor("validated", system, safe, bounds[label])  # type: ignore[arg-type]
+                        r = replay_flight(system, flight, Plant("recorded"), sup, "recorded")
+                        count += int(r.metrics["contractions"])
+                    entry[f"contractions_{label}"] = count
         else:
             entry["kernel"] = "not compared: a selected effect depends on the control"
         out[channel] = entry

@@ -59,6 +59,7 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     safety = doc["safety"]["accel"]
     assert safety["mean_width_after"] < 0.5 * safety["mean_width_before"]
     assert safety["kernel_volume_after"] >= safety["kernel_volume_before"] - 0.01
+    assert {"contractions_before", "contractions_after"} <= set(safety)
     # the reports a person reads
     html = (tmp_path / "gap.html").read_text()
     assert doc["verdict"].split(":")[0] in html and "<script" not in html
