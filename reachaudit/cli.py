@@ -741,10 +741,13 @@ def gap(
             doc = validate(
                 load_system(system), seeds, flights, duration, only=case, progress=status.update
             )
+        from .reports.gap_report import write_validation_html
+
         write_json(finite(doc), out / "validation.json")
+        write_validation_html(finite(doc), out)
         for name, rate in doc["correct_fraction"].items():
             err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
-        err.print(f"wrote {out / 'validation.json'}")
+        err.print(f"wrote {out / 'validation.json'}, {out / 'validation.html'}")
         return 0
 
     def body() -> int:

@@ -161,3 +161,15 @@ def write_gap_reports(
         )
     _atomic_write(out / "gap.pdf", bytes(pdf.output()))
     return {"html": out / "gap.html", "pdf": out / "gap.pdf"}
+
+
+def write_validation_html(doc: dict[str, Any], out: Path) -> Path:
+    """``validation.html``: the confusion table and every run of ``gap validate``."""
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
+        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
+        undefined=jinja2.StrictUndefined,
+    )
+    path = out / "validation.html"
+    _atomic_write(path, env.get_template("validation.html.j2").render(doc=doc).encode())
+    return path

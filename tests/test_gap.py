@@ -204,3 +204,5 @@ def test_gap_validate_command_writes_the_confusion_table(tmp_path: Path) -> None
     doc = json.loads((tmp_path / "validation.json").read_text())
     assert doc["confusion"] == {"bias": {"bias": 1}} or "thrust_gain" in str(doc["confusion"])
     assert doc["correct_fraction"]["bias"] == 1.0
+    html = (tmp_path / "validation.html").read_text()
+    assert "Confusion table" in html and "bias" in html
