@@ -97,6 +97,17 @@ class FlightData:
             1.0 / rate,
         )
 
+    def smooth(self, value: np.ndarray) -> np.ndarray:
+        """``value`` (N,) through the residual's kernel ``L``, segment by segment."""
+        out = np.empty_like(value)
+        for s in np.unique(self.segment):
+            rows = self.segment == s
+            sigma = self.sigma.get(int(s))
+            out[rows] = (
+                value[rows] if not sigma else derivatives.filt(value[rows], sigma, self.dt, 0)
+            )
+        return out
+
 
 @dataclass(frozen=True)
 class Candidate:
@@ -150,15 +161,7 @@ class Candidate:
 
     def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
         """``L(effect)``: the value smoothed segment by segment like the residual."""
-        value = self.raw(data, p)
-        out = np.empty_like(value)
-        for s in np.unique(data.segment):
-            rows = data.segment == s
-            sigma = data.sigma.get(int(s))
-            out[rows] = (
-                value[rows] if not sigma else derivatives.filt(value[rows], sigma, data.dt, 0)
-            )
-        return out
+        return data.smooth(self.raw(data, p))
 
 
 def candidates(system: System) -> list[Candidate]:
@@ -204,12 +207,4 @@ class TimingShift:
             rows = data.segment == s
             for j in range(data.U.shape[1]):
                 du[rows, j] = np.interp(data.t[rows] - shift, data.t[rows], data.U[rows, j])
-        value = np.einsum("nm,nm->n", self.gain(data), du - data.U)
-        out = np.empty_like(value)
-        for s in np.unique(data.segment):
-            rows = data.segment == s
-            sigma = data.sigma.get(int(s))
-            out[rows] = (
-                value[rows] if not sigma else derivatives.filt(value[rows], sigma, data.dt, 0)
-            )
-        return out
+        return data.smooth(np.einsum("nm,nm->n", self.gain(data), du - data.U))

@@ -126,6 +126,12 @@ SystemOpt = Annotated[
         help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file.",
     ),
 ]
+LogsArg = Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")]
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.")]
+ProfileOpt = Annotated[
+    str | None,
+    typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
+]
 
 
 @app.command()
@@ -211,20 +217,26 @@ def simulate(
     _run(body)
 
 
+def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
+    """The system model and its profile (the named file, or the system's default)."""
+    from .pipeline.profiles import ProfileError, load_profile
+    from .systems import load_system
+
+    sys_model = load_system(system)
+    try:
+        return sys_model, load_profile(profile or sys_model.name)
+    except ProfileError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _ingest(
     logs: list[Path], system: str, profile: str | None, out: Path, **batching: Any
 ) -> tuple[Any, Any]:
     """Load the system and its profile and ingest ``logs`` into ``out`` with a status line;
     failures are printed. Returns the system and the ingest result."""
     from .pipeline.ingest import ingest_logs
-    from .pipeline.profiles import ProfileError, load_profile
-    from .systems import load_system
 
-    sys_model = load_system(system)
-    try:
-        prof = load_profile(profile or sys_model.name)
-    except ProfileError as exc:
-        raise UsageError(str(exc)) from None
+    sys_model, prof = _system_and_profile(system, profile)
     with err.status("ingesting") as status:
         result = ingest_logs(
             logs, sys_model, prof, out, progress=lambda p: status.update(f"ingesting {p}"),
@@ -237,13 +249,10 @@ def _ingest(
 
 @app.command()
 def ingest(
-    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    logs: LogsArg,
+    out: OutOpt,
     system: SystemOpt = "quadrotor",
-    profile: Annotated[
-        str | None,
-        typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
-    ] = None,
+    profile: ProfileOpt = None,
     batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
     batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
     max_samples: Annotated[
@@ -288,11 +297,9 @@ def learn(
     logs: Annotated[
         list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
     ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    out: OutOpt,
     system: SystemOpt = "quadrotor",
-    profile: Annotated[
-        str | None, typer.Option(help="Profile file (default: the system's).")
-    ] = None,
+    profile: ProfileOpt = None,
     m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
     batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
     batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
@@ -426,9 +433,9 @@ def kernel(
 
 @app.command()
 def replay(
-    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
+    logs: LogsArg,
     safe_set: Annotated[Path, typer.Option("--safe-set", help="A safe-set file (.npz).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    out: OutOpt,
     system: SystemOpt = "quadrotor",
     supervisor: Annotated[str, typer.Option(help="standard, validated or both.")] = "both",
     plant: Annotated[
@@ -454,9 +461,7 @@ def replay(
     threshold: Annotated[
         float, typer.Option(help="Apply u* once V <= threshold (0: the paper's rule).")
     ] = 0.0,
-    profile: Annotated[
-        str | None, typer.Option(help="Profile file (default: the system's).")
-    ] = None,
+    profile: ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
@@ -529,7 +534,7 @@ def replay(
 @app.command()
 def paper(
     figure: Annotated[str, typer.Argument(help="fig3, fig4 (one experiment: both) or fig5.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    out: OutOpt,
     grid: Annotated[str, typer.Option(help="Kernel grid, N,N,N.")] = "41,41,41",
     seed: Annotated[int | None, typer.Option(help="Seed of the flights.")] = None,
     duration: Annotated[float, typer.Option(min=5.0, help="Flight length [s].")] = 60.0,
@@ -570,15 +575,9 @@ def _audit(
 ) -> tuple[Any, dict[str, Path]]:
     """Run one audit with a status line and write its reports."""
     from .audit import run_audit
-    from .pipeline.profiles import ProfileError, load_profile
     from .reports.audit_report import write_reports
-    from .systems import load_system
 
-    sys_model = load_system(system)
-    try:
-        prof = load_profile(profile or sys_model.name)
-    except ProfileError as exc:
-        raise UsageError(str(exc)) from None
+    sys_model, prof = _system_and_profile(system, profile)
     start = time.perf_counter()
     with err.status(f"auditing {len(logs)} log(s)") as status:
         result = run_audit(logs, sys_model, prof, out, settings, progress=status.update)
@@ -599,12 +598,10 @@ def _audit(
 
 @app.command()
 def audit(
-    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    logs: LogsArg,
+    out: OutOpt,
     system: SystemOpt = "quadrotor",
-    profile: Annotated[
-        str | None, typer.Option(help="Profile file (default: the system's).")
-    ] = None,
+    profile: ProfileOpt = None,
     grid: Annotated[
         str | None, typer.Option(help="Kernel grid, N,N,... (default: the system file's).")
     ] = None,
@@ -703,12 +700,10 @@ def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path, safety: bool = True) -
 
 @app.command()
 def gap(
-    logs: Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")],
+    logs: LogsArg,
+    out: OutOpt,
     system: SystemOpt = "quadrotor",
-    profile: Annotated[
-        str | None, typer.Option(help="Profile file (default: the system's).")
-    ] = None,
+    profile: ProfileOpt = None,
     seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
     flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
     duration: Annotated[float, typer.Option(min=5.0, help="gap validate: flight [s].")] = 30.0,
