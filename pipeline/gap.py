@@ -78,7 +78,7 @@ def load_flights(system: System, ingest_dir: Path) -> list[FlightData]:
     return out
 
 
-def _prediction(model: list[Candidate], params: list[np.ndarray], data: FlightData) -> np.ndarray:
+def prediction(model: list[Candidate], params: list[np.ndarray], data: FlightData) -> np.ndarray:
     out = np.zeros(len(data.t))
     for cand, p in zip(model, params, strict=True):
         out += cand.feature(data, p)
@@ -103,7 +103,7 @@ def fit(
         ps = split(x)
         return np.concatenate(
             [
-                (f.D[:, channel] - _prediction(model, ps, f))[r]
+                (f.D[:, channel] - prediction(model, ps, f))[r]
                 for f, r in zip(flights, rows, strict=True)
             ]
         )
@@ -141,7 +141,7 @@ def heldout(
         ps = fit(model, flights, channel, train)
         err = np.concatenate(
             [
-                (f.D[:, channel] - _prediction(model, ps, f))[r]
+                (f.D[:, channel] - prediction(model, ps, f))[r]
                 for f, r in zip(flights, test, strict=True)
             ]
         )
@@ -339,7 +339,7 @@ def diagnose_channel(
         current, current_folds = err, folds
     all_rows = [f.valid for f in flights]
     params = fit(selected, flights, c, all_rows)
-    final = [f.D[:, c] - _prediction(selected, params, f) for f in flights]
+    final = [f.D[:, c] - prediction(selected, params, f) for f in flights]
     shift = None
     for cand, p in zip(selected, params, strict=True):
         if cand in nuisance:

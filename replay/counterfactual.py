@@ -249,15 +249,13 @@ def replay_flight(
         extra=flight.residual_at if plant.name == "recorded" else None,
         table=plant.table,
     )
-    trace = _trace(system, truth, decisions, controller)
+    trace = _trace(system, truth, decisions)
     name = "none" if supervisor is None else supervisor.kind
     return Replay(flight.flight_id, name, plant.name, trace, truth,
                   metrics(system, truth, trace, supervisor, plant.name))  # fmt: skip
 
 
-def _trace(
-    system: System, truth: Truth, decisions: list[Decision], controller: Any
-) -> pl.DataFrame:
+def _trace(system: System, truth: Truth, decisions: list[Decision]) -> pl.DataFrame:
     """Per control tick: the true state at the tick, the controls and the supervisor."""
     per_tick = len(truth.t) // len(truth.cmd_t)
     X = truth.x[::per_tick][: len(truth.cmd_t)]

@@ -111,7 +111,7 @@ def fly(
     (record,) = simulate_campaign(
         system, out / name, 1, duration, effects, seed=seed, supervise=lambda _: hook
     )
-    trace = _trace(system, record.truth, hook.decisions, None)
+    trace = _trace(system, record.truth, hook.decisions)
     return Run(name, record.path, record.truth, trace,
                metrics(system, record.truth, trace, supervisor, "truth"))  # fmt: skip
 

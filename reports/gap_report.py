@@ -18,6 +18,7 @@ import numpy as np
 from fpdf import FPDF
 
 from ..pipeline.effects import FlightData, candidates
+from ..pipeline.gap import prediction
 from ..systems import System
 from .audit_report import Figure, _atomic_write, _latin1
 from .figures import png_bytes
@@ -28,11 +29,9 @@ def _prediction(
 ) -> np.ndarray:
     """The selected effects' features summed (one channel's params)."""
     by_name = {c.name: c for c in candidates(system)}
-    out = np.zeros(len(flight.t))
-    for name, p in params.items():
-        cand = by_name[name]
-        out += cand.feature(flight, np.array([p[k] for k in cand.param_names]))
-    return out
+    model = [by_name[n] for n in params]
+    values = [np.array([params[n][k] for k in by_name[n].param_names]) for n in params]
+    return prediction(model, values, flight)
 
 
 def _map_figure(system: System, flights: list[FlightData], channel: str, params: dict) -> Figure:
