@@ -79,6 +79,7 @@ def load_flights(system: System, ingest_dir: Path) -> list[FlightData]:
 
 
 def prediction(model: list[Candidate], params: list[np.ndarray], data: FlightData) -> np.ndarray:
+    """The features of ``model`` with ``params`` summed along the flight (N,)."""
     out = np.zeros(len(data.t))
     for cand, p in zip(model, params, strict=True):
         out += cand.feature(data, p)
