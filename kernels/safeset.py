@@ -122,6 +122,7 @@ class SafeSet:
     def save(self, path: Path) -> Path:
         """Write the safe-set file atomically."""
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
         np.savez_compressed(
             tmp,

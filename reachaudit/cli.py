@@ -458,6 +458,13 @@ def replay(
     desired: Annotated[
         str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
     ] = "controller",
+    policy: Annotated[
+        Path | None,
+        typer.Option(
+            help="A learned PGSD policy (paper fig1's policies/*.json) as the desired "
+            "controller, in place of the task controller."
+        ),
+    ] = None,
     threshold: Annotated[
         float, typer.Option(help="Apply u* once V <= threshold (0: the paper's rule).")
     ] = 0.0,
@@ -473,6 +480,7 @@ def replay(
     from .kernels.safeset import SafeSet
     from .replay.batch import replay_flights, unsafe
     from .replay.counterfactual import PLANTS, Plant, RecordedFlight, learned_plant, truth_plant
+    from .replay.pgsd import LinearPolicy
     from .replay.supervisors import SUPERVISORS, DisturbanceBound
     from .systems.tables import DisturbanceTable
 
@@ -484,6 +492,8 @@ def replay(
             raise UsageError(f"--plant {plant!r}: use one of {', '.join(PLANTS)}")
         if plant == "learned" and plant_model is None:
             raise UsageError("--plant learned needs --plant-model (a disturbance.npz)")
+        if policy is not None and desired != "controller":
+            raise UsageError("--policy replaces the task controller: use --desired controller")
         sys_model, result = _ingest(logs, system, profile, out / "ingest")
         try:
             safe = SafeSet.load(safe_set)
@@ -492,6 +502,7 @@ def replay(
                 None if disturbance is None else DisturbanceTable.load(disturbance, sys_model),
             )
             model = None if plant_model is None else DisturbanceTable.load(plant_model, sys_model)
+            learned = None if policy is None else LinearPolicy.load(policy, sys_model)
         except (OSError, ValueError, KeyError) as exc:
             raise UsageError(f"cannot read an input: {exc}") from None
         logs_of = {f.flight_id: f.log for f in result.flights}
@@ -509,7 +520,7 @@ def replay(
         with err.status("replaying") as status:
             doc = replay_flights(
                 sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, threshold,
-                progress=lambda fid: status.update(f"replaying {fid}"),
+                progress=lambda fid: status.update(f"replaying {fid}"), policy=learned,
             )  # fmt: skip
         findings = unsafe(doc)
         for fail in doc["failures"]:
@@ -533,36 +544,51 @@ def replay(
 
 @app.command()
 def paper(
-    figure: Annotated[str, typer.Argument(help="fig3, fig4 (one experiment: both) or fig5.")],
+    figure: Annotated[
+        str, typer.Argument(help="fig1 (cart-pole PGSD), fig3, fig4 (one experiment: both), fig5.")
+    ],
     out: OutOpt,
-    grid: Annotated[str, typer.Option(help="Kernel grid, N,N,N.")] = "41,41,41",
-    seed: Annotated[int | None, typer.Option(help="Seed of the flights.")] = None,
-    duration: Annotated[float, typer.Option(min=5.0, help="Flight length [s].")] = 60.0,
+    grid: Annotated[
+        str | None, typer.Option(help="Kernel grid, N,N,... (default 41^3; cart-pole: 21^4).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the flights (fig1: the first).")] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="fig1: number of seeds.")] = 5,
+    duration: Annotated[
+        float | None, typer.Option(min=5.0, help="Flight length [s] (default 60; fig1: 100).")
+    ] = None,
 ) -> None:
-    """Re-run the paper's quadrotor experiments (section V-B), simulated end to end.
+    """Re-run the paper's experiments, simulated end to end: the cart-pole learning of
+    section V-A (fig1) and the quadrotor flights of V-B (fig3-fig5).
 
     Example: reachaudit paper fig5 --out paper/
     """
     from .replay import paper as experiments
-    from .reports.paper import write_fig5, write_fig34
+    from .replay.learning import LearningSettings
+    from .replay.learning import fig1 as learning_fig1
+    from .reports.paper import write_fig1, write_fig5, write_fig34
 
     def body() -> int:
         try:
-            shape = tuple(int(v) for v in grid.split(","))
+            shape = None if grid is None else tuple(int(v) for v in grid.split(","))
         except ValueError:
-            raise UsageError(f"--grid {grid!r}: write N,N,N") from None
+            raise UsageError(f"--grid {grid!r}: write N,N,...") from None
         start = time.perf_counter()
         with err.status(f"paper {figure}: flights, GPs and kernels"):
             if figure in ("fig3", "fig4"):
-                result = experiments.fig34(out, shape, 3 if seed is None else seed, duration)
+                first = 3 if seed is None else seed
+                result = experiments.fig34(out, shape or (41, 41, 41), first, duration or 60.0)
                 files = write_fig34(result, out)
             elif figure == "fig5":
-                result = experiments.fig5(out, shape, 5 if seed is None else seed, duration)
+                first = 5 if seed is None else seed
+                result = experiments.fig5(out, shape or (41, 41, 41), first, duration or 60.0)
                 files = write_fig5(result, out)
             elif figure == "fig1":
-                raise UsageError("paper fig1 (PGSD learning) is not implemented yet (issue 9)")
+                first = 0 if seed is None else seed
+                settings = LearningSettings(duration=duration or 100.0)
+                result = learning_fig1(out, list(range(first, first + seeds)), shape, settings)
+                files = write_fig1(result, out)
             else:
-                raise UsageError(f"unknown figure {figure!r}: use fig3, fig4 or fig5")
+                raise UsageError(f"unknown figure {figure!r}: use fig1, fig3, fig4 or fig5")
         err.print(f"paper {figure} in {time.perf_counter() - start:.0f} s: "
                   + ", ".join(str(f) for f in files))  # fmt: skip
         return 0

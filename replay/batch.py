@@ -18,6 +18,7 @@ import polars as pl
 from ..kernels.safeset import SafeSet
 from ..systems import System
 from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
+from .pgsd import LinearPolicy
 from .supervisors import DisturbanceBound, Supervisor
 
 
@@ -47,13 +48,14 @@ def replay_one(
     desired: str = "controller",
     seed: int = 0,
     threshold: float = 0.0,
+    policy: LinearPolicy | None = None,
 ) -> tuple[dict[str, Any], dict[str, Replay]]:
     """Metrics of one flight as logged and under each supervisor, and the replays."""
     metrics: dict[str, Any] = {"recorded": recorded_metrics(system, flight, safe_set)}
     replays: dict[str, Replay] = {}
     for kind in supervisors:
         sup = Supervisor(kind, system, safe_set, bound, threshold)
-        r = replay_flight(system, flight, plant, sup, desired, seed)
+        r = replay_flight(system, flight, plant, sup, desired, seed, policy)
         metrics[kind] = r.metrics
         replays[kind] = r
     return metrics, replays
@@ -71,8 +73,10 @@ def replay_flights(
     seed: int = 0,
     threshold: float = 0.0,
     progress: Callable[[str], None] | None = None,
+    policy: LinearPolicy | None = None,
 ) -> dict[str, Any]:
     """Replay every flight; a flight that cannot be replayed is listed, the others go on.
+    ``policy``, when given, is the desired controller in place of the task's.
 
     Returns (and writes as ``replay.json``) ``{"flights": {id: {supervisor: metrics}},
     "failures": [...], "settings": {...}}``.
@@ -83,7 +87,8 @@ def replay_flights(
         "safe_set": safe_set.meta.get("disturbance"),
         "bound": bound.source,
         "settings": {"desired": desired, "seed": seed, "threshold": threshold,
-                     "lambda_L": system.lambda_L, "supervisors": list(supervisors)},
+                     "lambda_L": system.lambda_L, "supervisors": list(supervisors),
+                     "policy": None if policy is None else policy.to_dict()},
         "flights": {},
         "failures": [],
     }  # fmt: skip
@@ -93,7 +98,16 @@ def replay_flights(
         try:
             plant = plant_for(flight)
             metrics, replays = replay_one(
-                system, flight, safe_set, bound, plant, supervisors, desired, seed, threshold
+                system,
+                flight,
+                safe_set,
+                bound,
+                plant,
+                supervisors,
+                desired,
+                seed,
+                threshold,
+                policy,
             )
         except (ValueError, KeyError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})

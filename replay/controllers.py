@@ -79,6 +79,21 @@ def linearise(system: System, x0: np.ndarray, u0: np.ndarray) -> tuple[np.ndarra
     return A, B
 
 
+def lqr_gain(
+    system: System, Q: np.ndarray, R: np.ndarray, x0: np.ndarray | None = None
+) -> np.ndarray:
+    """Continuous-time LQR gain ``K`` (m, n) of the nominal model linearised at ``x0``
+    (default the origin) with ``u = 0``: the control ``u = -K (x - x0)``."""
+    x0 = np.zeros(system.nx) if x0 is None else np.asarray(x0, dtype=np.float64)
+    A, B = linearise(system, x0, np.zeros(system.nu))
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    return np.linalg.solve(R, B.T @ P)
+
+
+#: The LQR weights of the cart-pole's upright balance (SwingUpExploration, PGSD's start).
+UPRIGHT_Q, UPRIGHT_R = np.diag([8.0, 1.0, 60.0, 3.0]), np.array([[0.05]])
+
+
 def wrap_angle(a: float) -> float:
     """Angle in [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
@@ -109,10 +124,7 @@ class SwingUpExploration:
         self.c = c
         self.gains = gains
         self.rng = rng
-        A, B = linearise(system, np.zeros(4), np.zeros(1))
-        Q, R = np.diag([8.0, 1.0, 60.0, 3.0]), np.array([[0.05]])
-        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
-        self.K = np.linalg.solve(R, B.T @ P)
+        self.K = lqr_gain(system, UPRIGHT_Q, UPRIGHT_R)
         n_refs = int(duration / gains["ref_step_s"]) + 2
         self.refs = rng.uniform(-gains["ref_max"], gains["ref_max"], n_refs)
         self.refs[0] = 0.0

@@ -30,6 +30,7 @@ import polars as pl
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
+from .pgsd import LinearPolicy
 from .simulator import Truth, simulate_flight
 from .supervisors import Decision, Supervisor
 
@@ -204,23 +205,27 @@ def replay_flight(
     supervisor: Supervisor | None,
     desired: str = "controller",
     seed: int = 0,
+    policy: LinearPolicy | None = None,
 ) -> Replay:
     """Fly ``flight`` again under ``supervisor`` (None: no supervisor) on ``plant``.
 
-    ``desired``: ``controller`` (the task controller re-run on the counterfactual state)
-    or ``recorded`` (the logged commands). The truth plant replays with the flight's own
-    seed, so without a supervisor it reproduces a simulated flight.
+    ``desired``: ``controller`` (the task controller re-run on the counterfactual state,
+    or ``policy``, a learned policy, in its place) or ``recorded`` (the logged
+    commands). The truth plant replays with the flight's own seed, so without a
+    supervisor or policy it reproduces a simulated flight.
     """
     if desired not in DESIRED:
         raise ValueError(f"desired {desired!r}: use one of {', '.join(DESIRED)}")
+    if policy is not None and desired != "controller":
+        raise ValueError("a learned policy replaces the task controller: desired 'controller'")
     rng = np.random.default_rng([seed, 3])
     noise = flight.measurement_noise()
     if plant.name == "truth":
         # the simulated flight itself: from its start state at time 0, for its duration
-        controller = None if desired == "controller" else _Recorded(flight, None)
+        controller = policy if desired == "controller" else _Recorded(flight, None)
         initial, start, duration = None, 0.0, plant.duration
     else:
-        task = _task_controller(system, flight, seed)
+        task = policy or _task_controller(system, flight, seed)
         controller = task if desired == "controller" else _Recorded(flight, task)
         initial, start, duration = flight.x[0], float(flight.t[0]), flight.duration
     if plant.name == "recorded":

@@ -98,11 +98,13 @@ class DisturbanceBound:
 
 @dataclass(frozen=True)
 class Decision:
-    """What a supervisor did at one control tick."""
+    """What a supervisor did at one control tick: the control, whether it was ``u*``,
+    ``V`` and ``dV/dx`` (n,) at the state, the critical level and the margin."""
 
     u: np.ndarray
     safe: bool
     V: float
+    dV: np.ndarray
     V_L: float
     margin: float
     raised: bool
@@ -170,4 +172,4 @@ class Supervisor:
             safe, V_L = validated_rule(V, self.V_L, margin, self.system.lambda_L, self.threshold)
             raised, self.V_L = V_L > self.V_L, V_L
         u = self.safe_control(x, dV) if safe else np.asarray(u_desired, dtype=np.float64)
-        return Decision(u, safe, V, self.V_L, margin, raised)
+        return Decision(u, safe, V, dV, self.V_L, margin, raised)

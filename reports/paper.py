@@ -5,7 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
 from ..replay.batch import finite, write_json
+from ..replay.learning import moving_average
 from ..systems import load_system
 from .figures import save_figure, slices_figure, trajectory_figure
 
@@ -48,3 +53,38 @@ def write_fig5(result: dict[str, Any], out: Path) -> list[Path]:
     files = save_figure(fig, out / "fig5")
     write_json(finite(result["doc"]), out / "fig5.json")
     return [*files, out / "fig5.json"]
+
+
+def learning_figure(result: dict[str, Any]) -> Figure:
+    """Fig. 1: moving averages of the quadratic cost (top) and of the fraction of time the
+    safe control is applied (bottom), mean over the seeds with their range shaded."""
+    window = result["settings"].window
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for safety, colour, label in ((False, "tab:red", "PGSD"),
+                                  (True, "tab:blue", "PGSD w/ V(x)")):  # fmt: skip
+        runs = result["runs"][safety]
+        t = runs[0].trace["t"].to_numpy()
+        for ax, column in ((top, "cost"), (bottom, "safe")):
+            series = np.array([moving_average(r.trace[column].to_numpy().astype(float), t,
+                                              window) for r in runs])  # fmt: skip
+            ax.fill_between(t, series.min(axis=0), series.max(axis=0), color=colour,
+                            alpha=0.15, linewidth=0)  # fmt: skip
+            ax.plot(t, series.mean(axis=0), color=colour,
+                    label=f"{label} (mean of {len(runs)} seeds, range shaded)")  # fmt: skip
+    top.set_ylabel("quadratic cost")
+    top.set_title(f"Moving average ({window:g} s window) of the quadratic cost")
+    bottom.set_ylabel("fraction")
+    bottom.set_title("Fraction of time the safe control is applied")
+    bottom.set_xlabel("time [s]")
+    top.legend(loc="upper right")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def write_fig1(result: dict[str, Any], out: Path) -> list[Path]:
+    """fig1: PGSD learning with and without the safety metric, with JSON."""
+    files = save_figure(learning_figure(result), out / "fig1")
+    write_json(finite(result["doc"]), out / "fig1.json")
+    return [*files, out / "fig1.json"]

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
 from reachaudit import __version__
 from reachaudit.cli import app
+
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 runner = CliRunner()
 
@@ -111,10 +114,40 @@ def test_config_file_supplies_options(tmp_path) -> None:
     assert json.loads((out / "truth.json").read_text())["seed"] == 9
 
 
-def test_unbuilt_paper_figure_says_so_and_exits_2() -> None:
-    result = runner.invoke(app, ["paper", "fig1", "--out", "x"])
+def test_unknown_paper_figure_says_which_exist_and_exits_2() -> None:
+    result = runner.invoke(app, ["paper", "fig2", "--out", "x"])
     assert result.exit_code == 2
-    assert "not implemented yet" in result.output
+    assert "use fig1, fig3, fig4 or fig5" in result.output
+
+
+def test_paper_fig1_then_replay_a_recorded_run_under_the_learned_policy(tmp_path) -> None:
+    """A short fig1 (one seed, 10 s, a coarse kernel) writes the figure, its JSON (CLI.md)
+    and the policies; a bundled cart-pole log then replays with a learned policy as the
+    desired controller, under both supervisors."""
+    out = tmp_path / "fig1"
+    args = ["paper", "fig1", "--out", str(out), "--seeds", "1", "--duration", "10",
+            "--grid", "11,11,11,11"]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "fig1.json").read_text())
+    for mode in ("with_safety", "without_safety"):
+        assert len(doc[mode]["safe_control_fraction"]) == 1 and len(doc[mode]["final_cost"]) == 1
+        assert doc[mode]["mean_final_cost"] == doc[mode]["final_cost"][0]
+    assert (out / "fig1.png").stat().st_size > 0 and (out / "fig1.pdf").stat().st_size > 0
+    policy = out / "policies" / "with_safety_seed0.json"
+    log = DATA / "sample" / "cartpole" / "cartpole_s7_f001.bag"
+    replay = tmp_path / "replay"
+    result = runner.invoke(app, ["replay", str(log), "--system", "cartpole", "--safe-set",
+                                 str(out / "omega0.npz"), "--policy", str(policy),
+                                 "--out", str(replay)])  # fmt: skip
+    assert result.exit_code in (0, 1), result.output
+    doc = json.loads((replay / "replay.json").read_text())
+    assert doc["settings"]["policy"]["theta"] == json.loads(policy.read_text())["theta"]
+    assert set(next(iter(doc["flights"].values()))) == {"recorded", "standard", "validated"}
+    bad = runner.invoke(app, ["replay", str(log), "--system", "quadrotor", "--safe-set",
+                              str(out / "omega0.npz"), "--policy", str(policy),
+                              "--out", str(tmp_path / "r2")])  # fmt: skip
+    assert bad.exit_code == 2 and "not 'quadrotor'" in bad.output
 
 
 def test_audit_of_unreadable_logs_says_which_and_exits_2(tmp_path) -> None:

@@ -99,3 +99,45 @@ def test_cartpole_features_switch_at_the_horizon() -> None:
     assert np.allclose(down[5:8], [-0.45, 0.5, 0.2])
     # angle error 3.0 and positive angular velocity: the "same sign" feature
     assert down[8] == pytest.approx(3.0) and down[9] == 0.0
+
+
+def test_signed_derivative_flips_with_the_pole_below_the_horizon() -> None:
+    cart = load_system("cartpole")
+    S = signed_derivative(cart, np.array([0.0, 0.0, np.pi, 0.0]), np.zeros(1))
+    np.testing.assert_array_equal(S[:, 0], [1.0, 1.0, 1.0, 1.0])
+
+
+def test_per_tick_signed_derivative_and_overridden_ticks() -> None:
+    """A constant per-tick S equals the fixed S; ticks where the supervisor applied u*
+    drop out of eq. 14b: the same gradient as leaving those features out."""
+    h = _rollout(np.array([-1.5, 0.2]))
+    args = (np.array([[Q]]), np.zeros((1, 1)), np.array([X_STAR]))
+    fixed = pgsd_gradient(h, np.array([[1.0]]), *args, gamma=GAMMA)
+    per_tick = pgsd_gradient(h, np.ones((H, 1, 1)), *args, gamma=GAMMA)
+    np.testing.assert_allclose(per_tick, fixed)
+    applied = np.arange(H) % 3 != 0
+    h.applied = applied
+    masked = pgsd_gradient(h, np.array([[1.0]]), *args, gamma=GAMMA)
+    h.applied, h.phi = None, h.phi * applied[:, None]
+    np.testing.assert_allclose(masked, pgsd_gradient(h, np.array([[1.0]]), *args, gamma=GAMMA))
+
+
+def test_barrier_gradient_moves_the_policy_away_from_the_boundary() -> None:
+    """Near the upper edge of K = {|x| < 1} the barrier term makes the step of eq. 14a
+    lower the control there, so the state turns back inside (V rises)."""
+    h = _rollout(np.array([0.0, 2.0]))  # drives x from -0.4 up to 1.2: past the edge
+    h.x, h.V = h.x[:14], h.V[:14]  # x reaches 0.9: V - V_L still > 0
+    h.u, h.phi, h.grad_v = h.u[:13], h.phi[:13], h.grad_v[:14]
+    args = (np.array([[1.0]]), np.array([[1.0]]), np.zeros((1, 1)), np.array([0.0]))
+    plain = pgsd_gradient(h, *args, gamma=0.0)[0]
+    safe = pgsd_gradient(h, *args, gamma=GAMMA)[0]
+    # the bias feature (always 1): a larger gradient means a lower control after the step
+    assert safe[1] > plain[1] > 0
+
+
+def test_a_state_past_the_critical_level_needs_a_floor() -> None:
+    h = _rollout(np.array([0.0, 2.0]))  # x leaves K: V - V_L < 0 at the end
+    args = (np.array([[1.0]]), np.array([[Q]]), np.zeros((1, 1)), np.array([X_STAR]))
+    with pytest.raises(ValueError, match="barrier is infinite"):
+        pgsd_gradient(h, *args, gamma=GAMMA)
+    assert np.isfinite(pgsd_gradient(h, *args, gamma=GAMMA, gap_floor=1e-3)).all()
