@@ -34,7 +34,7 @@ BAG1_MAGIC = b"#ROSBAG V2.0\n"
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
-class LogError(Exception):
+class LogError(ValueError):
     """A log that cannot be read: names the file, the topic and the offset where known."""
 
     def __init__(

@@ -20,6 +20,10 @@ from typing import Any
 import polars as pl
 
 from .. import __version__
+from ..cache import Cache
+from ..cache import digest as cache_digest
+from ..executors import Executor, SerialExecutor
+from ..progress import Reporter
 from ..systems import System
 from .batches import make_batches
 from .containers import LogError, read_log
@@ -121,6 +125,39 @@ def ingest_one(
     return tables, contents.metadata, info
 
 
+def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
+    """Worker: one log's tables, metadata, report fields and hash (from the cache when a
+    ``cache`` is given and holds them). Raises :class:`LogError` for a bad log."""
+    system, profile, path, root = task
+    sha = file_digest(path)
+    if root is None:
+        tables, metadata, info = ingest_one(system, profile, path)
+        return {"tables": tables, "metadata": metadata, "info": info, "sha256": sha,
+                "built": True}  # fmt: skip
+    profile_sha = hashlib.sha256(profile.text.encode()).hexdigest()
+    key = cache_digest("ingest", system.digest, profile_sha, sha)
+
+    def build(folder: Path) -> None:
+        tables, metadata, info = ingest_one(system, profile, path)
+        tables.signals.write_parquet(folder / "signals.parquet")
+        if tables.residuals is not None:
+            tables.residuals.write_parquet(folder / "residuals.parquet")
+        doc = {"metadata": metadata, "info": info, "report": tables.report}
+        (folder / "read.json").write_text(json.dumps(doc, default=str))
+
+    cache = Cache(root)
+    folder = cache.get_or_build("ingest", key, build)
+    doc = json.loads((folder / "read.json").read_text())
+    residuals = folder / "residuals.parquet"
+    tables = FlightTables(
+        pl.read_parquet(folder / "signals.parquet"),
+        pl.read_parquet(residuals) if residuals.exists() else None,
+        doc["report"],
+    )
+    return {"tables": tables, "metadata": doc["metadata"], "info": doc["info"], "sha256": sha,
+            "built": bool(cache.built)}  # fmt: skip
+
+
 def ingest_logs(
     paths: Sequence[Path],
     system: System,
@@ -131,35 +168,55 @@ def ingest_logs(
     batch_window: int = 3,
     max_samples: int = 4000,
     seed: int = 0,
+    executor: Executor | None = None,
+    cache: Cache | None = None,
+    reporter: Reporter | None = None,
 ) -> IngestResult:
     """Ingest every log into ``out``; failures are listed, never fatal to the others.
 
     Flights are ordered by their first timestamp; GP training batches (see
-    :mod:`reachaudit.pipeline.batches`) go to ``out/batches/batch_<k>.parquet``.
+    :mod:`reachaudit.pipeline.batches`) go to ``out/batches/batch_<k>.parquet``. The logs
+    are read on ``executor`` (default: here, in order); with a ``cache`` a log already
+    read with the same profile and system is not read again. ``progress`` hears each
+    log's path as it is done.
     """
     if profile.system != system.name:
         raise ProfileError(
             f"{profile.source}: profile is for system {profile.system!r}, not {system.name!r}"
         )
     out.mkdir(parents=True, exist_ok=True)
+    executor = executor or SerialExecutor()
+    reporter = reporter or Reporter()
     result = IngestResult()
     taken: set[str] = set()
-    for path in map(Path, paths):
+    paths = [Path(p) for p in paths]
+    reads: list[dict[str, Any] | str] = [""] * len(paths)
+    reporter.start("ingest", len(paths))
+    root = None if cache is None else cache.root
+    for done in executor.map(_read_task, [(system, profile, p, root) for p in paths]):
+        path = paths[done.index]
+        reads[done.index] = done.value if done.ok else str(done.error)
+        if done.ok and cache is not None:
+            cache.count("ingest", done.value["built"])
+        if not done.ok:
+            reporter.error("ingest", str(path), str(done.error))
+        reporter.advance("ingest", str(path), done.ok)
         if progress is not None:
             progress(str(path))
-        try:
-            tables, metadata, info = ingest_one(system, profile, path)
-        except (LogError, ProfileError) as exc:
-            result.failures.append({"log": str(path), "error": str(exc)})
+    reporter.finish("ingest")
+    for path, read in zip(paths, reads, strict=True):
+        if isinstance(read, str):
+            result.failures.append({"log": str(path), "error": read})
             continue
+        tables, metadata = read["tables"], read["metadata"]
         fid = _flight_id(path, metadata, taken)
         folder = _write_flight(out, fid, tables)
         report = {
             "flight_id": fid,
             "flight_name": flight_name(path, metadata),
             "log": str(path),
-            "sha256": file_digest(path),
-            **info,
+            "sha256": read["sha256"],
+            **read["info"],
             **tables.report,
             "residuals": tables.residuals is not None,
         }

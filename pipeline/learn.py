@@ -23,6 +23,7 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
+from ..executors import Executor, SerialExecutor
 from ..systems import System
 from .gp import DisturbanceGP, GPError
 from .ingest import write_json
@@ -94,6 +95,78 @@ def calibration(
     return out
 
 
+def _fit_batch(task: tuple[Any, ...]) -> BatchModel:
+    """Worker: fit one batch's GPs and write its folder ``out/batch_<k>``."""
+    system, entry, ingest_dir, out, flights, m, seed, restarts, fallback = task
+    channels = system.learned_channels
+    inputs = system.gp_inputs
+    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
+    grid = TableGrid.for_system(system)
+    points = grid.points()
+    order = [fid for fid, _ in flights]
+    k = entry["batch"]
+    table = pl.read_parquet(ingest_dir / entry["file"])
+    X = table.select(list(inputs)).to_numpy()
+    models: dict[str, DisturbanceGP] = {}
+    arrays: dict[str, np.ndarray] = {}
+    report: dict[str, Any] = {"batch": k, "flights": entry["flights"], "channels": {}}
+    for channel in channels:
+        start = time.perf_counter()
+        try:
+            gp = DisturbanceGP(periodic, restarts=restarts, seed=seed + k).fit(
+                X, table[f"d_{channel}"].to_numpy()
+            )
+        except GPError as exc:
+            report["channels"][channel] = {"error": str(exc)}
+            continue
+        models[channel] = gp
+        arrays |= gp.to_arrays(f"{channel}__")
+        mu = np.empty(len(points))
+        sd = np.empty(len(points))
+        latent = np.empty(len(points))
+        for s in range(0, len(points), CHUNK):
+            mu[s : s + CHUNK], sd[s : s + CHUNK] = gp.predict(points[s : s + CHUNK])
+            latent[s : s + CHUNK] = gp.predict(points[s : s + CHUNK], latent=True)[1]
+        unknown = np.zeros(len(points), dtype=bool)
+        if fallback is not None:
+            sigma_f = np.sqrt(gp.hyperparameters()["sigma_f2"])
+            unknown = latent >= fallback * sigma_f
+            c = system.channel_index(channel)
+            lo, hi = system.d_prior_lo[c], system.d_prior_hi[c]
+            mu[unknown], sd[unknown] = 0.5 * (lo + hi), 0.5 * (hi - lo) / m
+        arrays[f"{channel}__table_mu"] = mu.reshape(grid.shape)
+        arrays[f"{channel}__table_sigma"] = sd.reshape(grid.shape)
+        report["channels"][channel] = {
+            "samples": gp.n_samples_,
+            "method": gp.method_,
+            "hyperparameters": gp.hyperparameters(),
+            "hyperparameter_samples": gp.hyper_samples_,
+            "prior_fallback_fraction": float(unknown.mean()),
+            "seconds": round(time.perf_counter() - start, 3),
+        }
+    last = order.index(entry["flights"][-1])
+    if last + 1 < len(flights) and models:
+        held_out, held_table = flights[last + 1]
+        report["calibration"] = {
+            "flight": held_out,
+            "m": m,
+            "channels": calibration(models, inputs, held_table, m),
+        }
+    folder = out / f"batch_{k}"
+    folder.mkdir(exist_ok=True)
+    _save_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
+    table_arrays: dict[str, np.ndarray] = {
+        "grid_min": grid.lo, "grid_max": grid.hi, "shape": np.asarray(grid.shape),
+        "dim_names": np.asarray(grid.names), "m": np.asarray(m),
+    }  # fmt: skip
+    for channel in models:
+        table_arrays[f"mu_{channel}"] = arrays[f"{channel}__table_mu"]
+        table_arrays[f"sigma_{channel}"] = arrays[f"{channel}__table_sigma"]
+    meta = report | {"system": system.name, "reachaudit": __version__}
+    _save_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
+    return BatchModel(k, models, report)
+
+
 def learn_batches(
     system: System,
     batches: list[dict[str, Any]],
@@ -104,6 +177,7 @@ def learn_batches(
     seed: int = 0,
     restarts: int = 2,
     fallback: float | None = None,
+    executor: Executor | None = None,
 ) -> list[BatchModel]:
     """Fit every batch listed in ``ingest.json`` and write its files into ``out``.
 
@@ -111,78 +185,27 @@ def learn_batches(
     ``fallback``: where the GP's latent standard deviation exceeds this fraction of
     ``sigma_f`` (it knows nothing there), the table holds the prior D0 instead (as
     ``mu`` = its centre, ``sigma`` = its half-width / m); None keeps the paper's plain
-    ``mu +/- m sigma`` everywhere.
+    ``mu +/- m sigma`` everywhere. The batches are fitted on ``executor`` (default: here,
+    in order); a batch that fails raises after the others are done.
     """
     out.mkdir(parents=True, exist_ok=True)
-    channels = system.learned_channels
     inputs = system.gp_inputs
-    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
-    grid = TableGrid.for_system(system)
-    points = grid.points()
     order = [fid for fid, _ in flights]
-    results = []
+    tasks = []
     for entry in batches:
-        k = entry["batch"]
-        table = pl.read_parquet(ingest_dir / entry["file"])
-        X = table.select(list(inputs)).to_numpy()
-        models: dict[str, DisturbanceGP] = {}
-        arrays: dict[str, np.ndarray] = {}
-        report: dict[str, Any] = {"batch": k, "flights": entry["flights"], "channels": {}}
-        for channel in channels:
-            start = time.perf_counter()
-            try:
-                gp = DisturbanceGP(periodic, restarts=restarts, seed=seed + k).fit(
-                    X, table[f"d_{channel}"].to_numpy()
-                )
-            except GPError as exc:
-                report["channels"][channel] = {"error": str(exc)}
-                continue
-            models[channel] = gp
-            arrays |= gp.to_arrays(f"{channel}__")
-            mu = np.empty(len(points))
-            sd = np.empty(len(points))
-            latent = np.empty(len(points))
-            for s in range(0, len(points), CHUNK):
-                mu[s : s + CHUNK], sd[s : s + CHUNK] = gp.predict(points[s : s + CHUNK])
-                latent[s : s + CHUNK] = gp.predict(points[s : s + CHUNK], latent=True)[1]
-            unknown = np.zeros(len(points), dtype=bool)
-            if fallback is not None:
-                sigma_f = np.sqrt(gp.hyperparameters()["sigma_f2"])
-                unknown = latent >= fallback * sigma_f
-                c = system.channel_index(channel)
-                lo, hi = system.d_prior_lo[c], system.d_prior_hi[c]
-                mu[unknown], sd[unknown] = 0.5 * (lo + hi), 0.5 * (hi - lo) / m
-            arrays[f"{channel}__table_mu"] = mu.reshape(grid.shape)
-            arrays[f"{channel}__table_sigma"] = sd.reshape(grid.shape)
-            report["channels"][channel] = {
-                "samples": gp.n_samples_,
-                "method": gp.method_,
-                "hyperparameters": gp.hyperparameters(),
-                "hyperparameter_samples": gp.hyper_samples_,
-                "prior_fallback_fraction": float(unknown.mean()),
-                "seconds": round(time.perf_counter() - start, 3),
-            }
         last = order.index(entry["flights"][-1])
-        if last + 1 < len(flights) and models:
-            held_out, held_table = flights[last + 1]
-            report["calibration"] = {
-                "flight": held_out,
-                "m": m,
-                "channels": calibration(models, inputs, held_table, m),
-            }
-        folder = out / f"batch_{k}"
-        folder.mkdir(exist_ok=True)
-        _save_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
-        table_arrays: dict[str, np.ndarray] = {
-            "grid_min": grid.lo, "grid_max": grid.hi, "shape": np.asarray(grid.shape),
-            "dim_names": np.asarray(grid.names), "m": np.asarray(m),
-        }  # fmt: skip
-        for channel in models:
-            table_arrays[f"mu_{channel}"] = arrays[f"{channel}__table_mu"]
-            table_arrays[f"sigma_{channel}"] = arrays[f"{channel}__table_sigma"]
-        meta = report | {"system": system.name, "reachaudit": __version__}
-        _save_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
-        results.append(BatchModel(k, models, report))
+        needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
+        tasks.append((system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
+    fitted: list[BatchModel | None] = [None] * len(tasks)
+    errors = []
+    for done in (executor or SerialExecutor()).map(_fit_batch, tasks):
+        if done.ok:
+            fitted[done.index] = done.value
+        else:
+            errors.append(f"batch {batches[done.index]['batch']}: {done.error}")
+    if errors:
+        raise RuntimeError("; ".join(errors))
+    results = [r for r in fitted if r is not None]
     write_json(
         out / "learn.json",
         {

@@ -23,12 +23,14 @@ import polars as pl
 
 from . import __version__
 from .cache import Cache, digest, file_hash
+from .executors import Executor, SerialExecutor
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import learn_batches
 from .pipeline.profiles import Profile
+from .progress import Reporter
 from .replay.batch import finite, replay_one, write_json, write_parquet
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
 from .replay.supervisors import DisturbanceBound
@@ -147,20 +149,26 @@ def run_audit(
     profile: Profile,
     out: Path,
     settings: AuditSettings | None = None,
-    progress: Any = None,
+    progress: Reporter | None = None,
+    executor: Executor | None = None,
 ) -> AuditResult:
-    """The audit of ``logs`` into ``out`` (see the module doc); no report yet."""
+    """The audit of ``logs`` into ``out`` (see the module doc); no report yet.
+
+    The work of each stage (a log, a batch, a kernel, a flight) runs on ``executor``
+    (default: in this process) and ``progress`` hears of every item done.
+    """
     settings = settings or AuditSettings()
-    say = progress or (lambda _text: None)
+    reporter = progress or Reporter()
+    executor = executor or SerialExecutor()
     out = Path(out)
     cache = Cache(out / "cache")
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    say("ingesting")
     ingested = ingest_logs(
-        logs, system, profile, out / "ingest", seed=settings.seed, max_samples=settings.max_samples
-    )
+        logs, system, profile, out / "ingest", seed=settings.seed,
+        max_samples=settings.max_samples, executor=executor, cache=cache, reporter=reporter,
+    )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
     if not ingested.flights:
         raise ValueError(
@@ -168,18 +176,20 @@ def run_audit(
         )
 
     t = time.perf_counter()
-    tables, batch_reports = _learn(system, ingested, out, cache, settings, say)
+    tables, batch_reports = _learn(system, ingested, out, cache, settings, executor, reporter)
     timings["learn"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    kernels = _kernels(system, tables, out, cache, settings, say)
+    kernels = _kernels(system, tables, out, cache, settings, executor, reporter)
     timings["kernels"] = time.perf_counter() - t
 
     t = time.perf_counter()
     plant = (
         learned_plant(DisturbanceTable.load(tables[-1], system)) if tables else Plant("recorded")
     )
-    flights, failures = _replays(system, ingested, kernels, plant, out, cache, settings, say)
+    flights, failures = _replays(
+        system, ingested, kernels, plant, out, cache, settings, executor, reporter
+    )
     timings["replay"] = time.perf_counter() - t
 
     doc = {
@@ -208,6 +218,7 @@ def run_audit(
         "failures": ingested.failures + failures,
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
         "cache": {"built": cache.built, "reused": cache.reused},
+        "executor": {"kind": executor.name, "workers": executor.workers},
     }
     write_json(manifest, out / "manifest.json")
     return AuditResult(
@@ -222,13 +233,24 @@ def run_audit(
     )
 
 
+def _learn_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+    """Worker: one batch's GP, from the cache or fitted into it."""
+    system, entry, ingest_dir, flights, settings, root, key = task
+    cache = Cache(root)
+    folder = cache.get_or_build("learn", key, lambda f: learn_batches(
+        system, [entry], ingest_dir, f, flights, m=settings.m, seed=settings.seed,
+        restarts=settings.restarts))  # fmt: skip
+    return str(folder), bool(cache.built)
+
+
 def _learn(
     system: System,
     ingested: IngestResult,
     out: Path,
     cache: Cache,
     settings: AuditSettings,
-    say: Any,
+    executor: Executor,
+    reporter: Reporter,
 ) -> tuple[list[Path], list[dict[str, Any]]]:
     """One GP per cumulative batch, each cached by its data (and the next flight's, which
     calibrates it); the table paths and the batch reports, in order."""
@@ -240,44 +262,78 @@ def _learn(
         if f.residuals is not None
     }
     order = [fid for fid, _ in flights]
-    tables, reports = [], []
+    tasks = []
     for entry in doc["batches"]["list"]:
-        k = entry["batch"]
         last = order.index(entry["flights"][-1])
         following = order[last + 1] if last + 1 < len(order) else None
-        key = digest(
-            "learn",
-            system.digest,
-            file_hash(out / "ingest" / entry["file"]),
-            hashes.get(following),
-            following,
-            settings.m,
-            settings.seed,
-            settings.restarts,
-        )
-
-        def build(folder: Path, entry: dict[str, Any] = entry) -> None:
-            say(f"learning batch {entry['batch']} ({len(entry['flights'])} flights)")
-            learn_batches(
-                system,
-                [entry],
-                out / "ingest",
-                folder,
-                flights,
-                m=settings.m,
-                seed=settings.seed,
-                restarts=settings.restarts,
-            )
-
-        cached = cache.get_or_build("learn", key, build)
+        key = digest("learn", system.digest, file_hash(out / "ingest" / entry["file"]),
+                     hashes.get(following), following, settings.m, settings.seed,
+                     settings.restarts)  # fmt: skip
+        # the batch's last flight and the one that calibrates it: all the fit needs
+        needed = flights[last : last + 2]
+        tasks.append((system, entry, out / "ingest", needed, settings, cache.root, key))
+    folders = _run(executor, _learn_task, tasks, "learn", cache, reporter,
+                   [f"batch {t[1]['batch']}" for t in tasks])  # fmt: skip
+    tables, reports = [], []
+    for task, folder in zip(tasks, folders, strict=True):
+        if folder is None:
+            raise RuntimeError(f"GP batch {task[1]['batch']} failed; see the errors above")
+        k = task[1]["batch"]
         target = out / "learn" / f"batch_{k}"
         shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(cached / f"batch_{k}", target)
+        shutil.copytree(Path(folder) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
-        reports.append({"batch": k, "flights": entry["flights"], "table": str(target), **meta})
+        reports.append({"batch": k, "flights": task[1]["flights"], "table": str(target), **meta})
     return tables, reports
+
+
+#: The cache stage of each progress stage.
+CACHED_AS = {"learn": "learn", "kernels": "kernel", "replay": "replay"}
+
+
+def _run(
+    executor: Executor,
+    fn: Any,
+    tasks: list[Any],
+    stage: str,
+    cache: Cache,
+    reporter: Reporter,
+    labels: list[str],
+    errors: dict[int, str] | None = None,
+) -> list[str | None]:
+    """Run a stage's cached tasks (each returns its cache folder and whether it built it);
+    the folders in task order, None where a task failed (its error in ``errors``)."""
+    folders: list[str | None] = [None] * len(tasks)
+    reporter.start(stage, len(tasks))
+    for done in executor.map(fn, tasks):
+        if done.ok:
+            folders[done.index], built = done.value
+            cache.count(CACHED_AS[stage], built)
+        else:
+            if errors is None:
+                reporter.error(stage, labels[done.index], str(done.error))
+            else:
+                errors[done.index] = str(done.error)
+        reporter.advance(stage, labels[done.index], done.ok)
+    reporter.finish(stage)
+    return folders
+
+
+def _kernel_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+    """Worker: one safe set, from the cache or solved into it."""
+    system, shape, accuracy, table, root, key = task
+    cache = Cache(root)
+
+    def build(folder: Path) -> None:
+        grid = Grid.for_system(system, shape)
+        box = (DisturbanceBox.prior(system) if table is None
+               else DisturbanceBox.from_table(table, system, grid))  # fmt: skip
+        solution = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
+        SafeSet.from_solution(system, solution).save(folder / "safe_set.npz")
+
+    return str(cache.get_or_build("kernel", key, build)), bool(cache.built)
 
 
 def _kernels(
@@ -286,51 +342,52 @@ def _kernels(
     out: Path,
     cache: Cache,
     settings: AuditSettings,
-    say: Any,
+    executor: Executor,
+    reporter: Reporter,
 ) -> list[KernelInfo]:
     """Omega_0 from the prior and Omega_k from table k, cached by their inputs."""
     grid = Grid.for_system(system, settings.grid)
-    solver = SolverSettings.with_accuracy(settings.accuracy)
+    tasks = []
+    for table in [None, *tables]:
+        key = digest("kernel", system.digest, list(grid.shape), settings.accuracy,
+                     None if table is None else file_hash(table))  # fmt: skip
+        tasks.append((system, grid.shape, settings.accuracy, table, cache.root, key))
+    labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
+    folders = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
     infos = []
-    for k, table in enumerate([None, *tables]):
-        source = "prior D0" if table is None else f"GP batch {k}"
-        key = digest(
-            "kernel",
-            system.digest,
-            list(grid.shape),
-            settings.accuracy,
-            None if table is None else file_hash(table),
-        )
-
-        def build(folder: Path, table: Path | None = table, k: int = k) -> None:
-            say(f"kernel Omega_{k} ({'x'.join(map(str, grid.shape))})")
-            box = (
-                DisturbanceBox.prior(system)
-                if table is None
-                else DisturbanceBox.from_table(table, system, grid)
-            )
-            SafeSet.from_solution(system, solve(system, grid, box, solver)).save(
-                folder / "safe_set.npz"
-            )
-
-        cached = cache.get_or_build("kernel", key, build)
+    for k, (table, folder) in enumerate(zip([None, *tables], folders, strict=True)):
+        if folder is None:
+            raise RuntimeError(f"kernel Omega_{k} failed; see the errors above")
         target = out / "kernels" / f"omega_{k}.npz"
         target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(cached / "safe_set.npz", target)
+        shutil.copyfile(Path(folder) / "safe_set.npz", target)
         safe = SafeSet.load(target)
-        infos.append(
-            KernelInfo(
-                k,
-                source,
-                target,
-                safe.volume_fraction,
-                safe.converged,
-                safe.iterations,
-                float(safe.meta.get("seconds", 0.0)),
-                table,
-            )
-        )
+        source = "prior D0" if table is None else f"GP batch {k}"
+        infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,
+                                safe.iterations, float(safe.meta.get("seconds", 0.0)),
+                                table))  # fmt: skip
     return infos
+
+
+def _replay_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+    """Worker: one flight's replays under both supervisors, from the cache or run."""
+    system, folder_in, log, info, plant, settings, root, key = task
+    cache = Cache(root)
+
+    def build(folder: Path) -> None:
+        flight = RecordedFlight.load(system, folder_in, log)
+        safe = SafeSet.load(info.path)
+        bound = DisturbanceBound(
+            system, None if info.table is None else DisturbanceTable.load(info.table, system)
+        )
+        s = settings
+        metrics, replays = replay_one(system, flight, safe, bound, plant, SUPERVISORS,
+                                      s.desired, s.seed, s.threshold)  # fmt: skip
+        for kind, r in replays.items():
+            write_parquet(r.trace, folder / f"{kind}.parquet")
+        write_json(finite(metrics), folder / "metrics.json")
+
+    return str(cache.get_or_build("replay", key, build)), bool(cache.built)
 
 
 def _replays(
@@ -341,55 +398,29 @@ def _replays(
     out: Path,
     cache: Cache,
     settings: AuditSettings,
-    say: Any,
+    executor: Executor,
+    reporter: Reporter,
 ) -> tuple[list[FlightAudit], list[dict[str, str]]]:
     """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors."""
-    audits, failures = [], []
     plant_key = None if plant.table is None else file_hash(Path(plant.table.path))
+    tasks, infos = [], []
     for i, f in enumerate(ingested.flights):
         info = kernels[min(i, len(kernels) - 1)]
-        say(f"replaying {f.flight_id} under Omega_{info.index}")
-        key = digest(
-            "replay",
-            system.digest,
-            file_hash(f.folder / "signals.parquet"),
-            file_hash(info.path),
-            plant.name,
-            plant_key,
-            settings.desired,
-            settings.seed,
-            settings.threshold,
-        )
-        try:
-            flight = RecordedFlight.load(system, f.folder, str(f.log))
-
-            def build(
-                folder: Path, flight: RecordedFlight = flight, info: KernelInfo = info
-            ) -> None:
-                safe = SafeSet.load(info.path)
-                bound = DisturbanceBound(
-                    system,
-                    None if info.table is None else DisturbanceTable.load(info.table, system),
-                )
-                metrics, replays = replay_one(
-                    system,
-                    flight,
-                    safe,
-                    bound,
-                    plant,
-                    SUPERVISORS,
-                    settings.desired,
-                    settings.seed,
-                    settings.threshold,
-                )
-                for kind, r in replays.items():
-                    write_parquet(r.trace, folder / f"{kind}.parquet")
-                write_json(finite(metrics), folder / "metrics.json")
-
-            cached = cache.get_or_build("replay", key, build)
-        except (ValueError, KeyError, OSError) as exc:
-            failures.append({"flight": f.flight_id, "error": str(exc)})
+        key = digest("replay", system.digest, file_hash(f.folder / "signals.parquet"),
+                     file_hash(info.path), plant.name, plant_key, settings.desired,
+                     settings.seed, settings.threshold)  # fmt: skip
+        tasks.append((system, f.folder, str(f.log), info, plant, settings, cache.root, key))
+        infos.append(info)
+    labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in
+              zip(ingested.flights, infos, strict=True)]  # fmt: skip
+    errors: dict[int, str] = {}
+    folders = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels, errors)
+    audits, failures = [], []
+    for i, (f, info, cached) in enumerate(zip(ingested.flights, infos, folders, strict=True)):
+        if cached is None:
+            failures.append({"flight": f.flight_id, "error": errors[i]})
             continue
+        flight = RecordedFlight.load(system, f.folder, str(f.log))
         target = out / "replay" / f.flight_id
         shutil.rmtree(target, ignore_errors=True)
         shutil.copytree(cached, target)

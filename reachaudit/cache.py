@@ -45,7 +45,7 @@ class Cache:
         """The folder of ``stage/key``, built by ``build(tmp_folder)`` if missing."""
         final = self.root / stage / key
         if final.is_dir():
-            self.reused[stage] = self.reused.get(stage, 0) + 1
+            self.count(stage, built=False)
             return final
         tmp = final.with_name(f".{key}.{os.getpid()}.tmp")
         shutil.rmtree(tmp, ignore_errors=True)
@@ -53,8 +53,18 @@ class Cache:
         try:
             build(tmp)
             tmp.rename(final)
+        except OSError:
+            if not final.is_dir():
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # another worker finished it first
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        self.built[stage] = self.built.get(stage, 0) + 1
+        self.count(stage, built=True)
         return final
+
+    def count(self, stage: str, built: bool) -> None:
+        """Count one result of ``stage`` as built here (or in a worker) or reused."""
+        counts = self.built if built else self.reused
+        counts[stage] = counts.get(stage, 0) + 1

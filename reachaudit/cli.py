@@ -11,6 +11,8 @@ import json
 import sys
 import time
 import tomllib
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -132,6 +134,49 @@ ProfileOpt = Annotated[
     str | None,
     typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
 ]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option(
+        "--executor",
+        envvar="REACHAUDIT_EXECUTOR",
+        help="Where the per-log and per-grid work runs: processes, serial or dask.",
+    ),
+]
+JobsOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--jobs", "-j", min=1, envvar="REACHAUDIT_JOBS",
+        help="Worker processes (default: the usable cores).",
+    ),
+]  # fmt: skip
+SchedulerOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="A Dask scheduler, tcp://host:port (--executor dask; default: a LocalCluster)."
+    ),
+]
+
+
+@contextmanager
+def _workers(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Any]:
+    """The executor of a batch command, closed at the end (Ctrl-C included)."""
+    from .executors import make_executor
+
+    try:
+        executor = make_executor(kind, jobs, scheduler)
+    except (ValueError, RuntimeError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        yield executor
+    finally:
+        executor.close()
+
+
+def _reporter(as_json: bool) -> Any:
+    """Progress bars on stderr, or JSON lines there with ``--json``."""
+    from .progress import JsonReporter, RichReporter
+
+    return JsonReporter() if as_json else RichReporter(err)
 
 
 @app.command()
@@ -140,7 +185,7 @@ def simulate(
     system: SystemOpt = "quadrotor",
     flights: Annotated[int, typer.Option(min=1, help="Number of flights.")] = 1,
     duration: Annotated[
-        float | None, typer.Option(min=0.1, help="Flight length [s] (default: system file).")
+        float | None, typer.Option(min=0.1, help="Flight length in s (default: system file).")
     ] = None,
     effect: Annotated[
         list[str] | None,
@@ -163,7 +208,7 @@ def simulate(
     noise: Annotated[bool, typer.Option(help="Turbulence and estimation noise.")] = True,
     mocap_latency: Annotated[
         float | None,
-        typer.Option(min=0.0, help="Motion-capture latency [s] (quadrotor pose; e.g. 0.007)."),
+        typer.Option(min=0.0, help="Motion-capture latency in s (quadrotor pose; e.g. 0.007)."),
     ] = None,
     bag_compression: Annotated[
         str, typer.Option(help="Chunk compression of ROS 1 bags: none, lz4 or bz2.")
@@ -230,20 +275,23 @@ def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
 
 
 def _ingest(
-    logs: list[Path], system: str, profile: str | None, out: Path, **batching: Any
+    logs: list[Path],
+    system: str,
+    profile: str | None,
+    out: Path,
+    executor: Any = None,
+    as_json: bool = False,
+    **batching: Any,
 ) -> tuple[Any, Any]:
-    """Load the system and its profile and ingest ``logs`` into ``out`` with a status line;
-    failures are printed. Returns the system and the ingest result."""
+    """Load the system and its profile and ingest ``logs`` into ``out`` on ``executor``
+    with a progress bar (failures printed as they happen). Returns the system and the
+    ingest result."""
     from .pipeline.ingest import ingest_logs
 
     sys_model, prof = _system_and_profile(system, profile)
-    with err.status("ingesting") as status:
-        result = ingest_logs(
-            logs, sys_model, prof, out, progress=lambda p: status.update(f"ingesting {p}"),
-            **batching,
-        )  # fmt: skip
-    for fail in result.failures:
-        err.print(f"[red]failed[/] {escape(fail['error'])}")
+    with _reporter(as_json) as reporter:
+        result = ingest_logs(logs, sys_model, prof, out, executor=executor, reporter=reporter,
+                             **batching)  # fmt: skip
     return sys_model, result
 
 
@@ -259,7 +307,12 @@ def ingest(
         int, typer.Option(min=10, help="Samples per GP batch after grid thinning.")
     ] = 4000,
     seed: Annotated[int, typer.Option(help="Seed of the batch thinning.")] = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+    ] = False,
 ) -> None:
     """Read logs, align, differentiate, compute residuals and GP training batches.
 
@@ -271,10 +324,11 @@ def ingest(
     """
 
     def body() -> int:
-        _, result = _ingest(
-            logs, system, profile, out, batch_mode=batch_mode, batch_window=batch_window,
-            max_samples=max_samples, seed=seed,
-        )  # fmt: skip
+        with _workers(executor, jobs, scheduler) as workers:
+            _, result = _ingest(
+                logs, system, profile, out, workers, as_json, batch_mode=batch_mode,
+                batch_window=batch_window, max_samples=max_samples, seed=seed,
+            )  # fmt: skip
         for f in result.flights:
             rows = f.report["rows"]
             nwarn = len(f.report["warnings"])
@@ -313,7 +367,12 @@ def learn(
             "sigma_f (it knows nothing there), e.g. 0.9; default: the paper's plain rule."
         ),
     ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+    ] = False,
 ) -> None:
     """Fit GP disturbance models batch after batch and tabulate D(x) on the grid.
 
@@ -326,17 +385,19 @@ def learn(
     from .pipeline.learn import learn_batches
 
     def body() -> int:
-        sys_model, result = _ingest(
-            logs, system, profile, out / "ingest", batch_mode=batch_mode,
-            batch_window=batch_window, max_samples=max_samples, seed=seed,
-        )  # fmt: skip
-        doc = json.loads((out / "ingest" / "ingest.json").read_text())
-        flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
-        with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
-            models = learn_batches(
-                sys_model, doc["batches"]["list"], out / "ingest", out, flights,
-                m=m, seed=seed, restarts=restarts, fallback=fallback,
+        with _workers(executor, jobs, scheduler) as workers:
+            sys_model, result = _ingest(
+                logs, system, profile, out / "ingest", workers, as_json, batch_mode=batch_mode,
+                batch_window=batch_window, max_samples=max_samples, seed=seed,
             )  # fmt: skip
+            doc = json.loads((out / "ingest" / "ingest.json").read_text())
+            flights = [(f.flight_id, f.residuals) for f in result.flights
+                       if f.residuals is not None]  # fmt: skip
+            with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
+                models = learn_batches(
+                    sys_model, doc["batches"]["list"], out / "ingest", out, flights,
+                    m=m, seed=seed, restarts=restarts, fallback=fallback, executor=workers,
+                )  # fmt: skip
         for b in models:
             cal = b.report.get("calibration")
             text = ", ".join(
@@ -470,7 +531,12 @@ def replay(
     ] = 0.0,
     profile: ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+    ] = False,
 ) -> None:
     """Replay flights counterfactually under the standard and online-validated supervisors.
 
@@ -485,6 +551,10 @@ def replay(
     from .systems.tables import DisturbanceTable
 
     def body() -> int:
+        with ExitStack() as stack:
+            return replay_body(stack)
+
+    def replay_body(stack: ExitStack) -> int:
         kinds = SUPERVISORS if supervisor == "both" else (supervisor,)
         if any(k not in SUPERVISORS for k in kinds):
             raise UsageError(f"--supervisor {supervisor!r}: use standard, validated or both")
@@ -494,7 +564,8 @@ def replay(
             raise UsageError("--plant learned needs --plant-model (a disturbance.npz)")
         if policy is not None and desired != "controller":
             raise UsageError("--policy replaces the task controller: use --desired controller")
-        sys_model, result = _ingest(logs, system, profile, out / "ingest")
+        workers = stack.enter_context(_workers(executor, jobs, scheduler))
+        sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
         try:
             safe = SafeSet.load(safe_set)
             bound = DisturbanceBound(
@@ -517,10 +588,10 @@ def replay(
             return Plant("recorded")
 
         flights = [RecordedFlight.load(sys_model, f.folder, str(f.log)) for f in result.flights]
-        with err.status("replaying") as status:
+        with _reporter(as_json) as reporter:
             doc = replay_flights(
                 sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, threshold,
-                progress=lambda fid: status.update(f"replaying {fid}"), policy=learned,
+                policy=learned, executor=workers, reporter=reporter,
             )  # fmt: skip
         findings = unsafe(doc)
         for fail in doc["failures"]:
@@ -554,8 +625,14 @@ def paper(
     seed: Annotated[int | None, typer.Option(help="Seed of the flights (fig1: the first).")] = None,
     seeds: Annotated[int, typer.Option(min=1, help="fig1: number of seeds.")] = 5,
     duration: Annotated[
-        float | None, typer.Option(min=5.0, help="Flight length [s] (default 60; fig1: 100).")
+        float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
     ] = None,
+    threshold: Annotated[
+        float | None,
+        typer.Option(help="The supervisors switch at V <= threshold (default 0.02; fig1: 0.05)."),
+    ] = None,
+    alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
+    horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
 ) -> None:
     """Re-run the paper's experiments, simulated end to end: the cart-pole learning of
     section V-A (fig1) and the quadrotor flights of V-B (fig3-fig5).
@@ -576,15 +653,21 @@ def paper(
         with err.status(f"paper {figure}: flights, GPs and kernels"):
             if figure in ("fig3", "fig4"):
                 first = 3 if seed is None else seed
-                result = experiments.fig34(out, shape or (41, 41, 41), first, duration or 60.0)
+                result = experiments.fig34(out, shape or (41, 41, 41), first, duration or 60.0,
+                                           threshold=experiments.THRESHOLD
+                                           if threshold is None else threshold)  # fmt: skip
                 files = write_fig34(result, out)
             elif figure == "fig5":
                 first = 5 if seed is None else seed
-                result = experiments.fig5(out, shape or (41, 41, 41), first, duration or 60.0)
+                result = experiments.fig5(out, shape or (41, 41, 41), first, duration or 60.0,
+                                          threshold=experiments.THRESHOLD
+                                          if threshold is None else threshold)  # fmt: skip
                 files = write_fig5(result, out)
             elif figure == "fig1":
                 first = 0 if seed is None else seed
-                settings = LearningSettings(duration=duration or 100.0)
+                given = {"duration": duration, "threshold": threshold}
+                chosen = {k: v for k, v in given.items() if v is not None}
+                settings = LearningSettings(alpha=alpha, horizon=horizon, **chosen)
                 result = learning_fig1(out, list(range(first, first + seeds)), shape, settings)
                 files = write_fig1(result, out)
             else:
@@ -597,18 +680,23 @@ def paper(
 
 
 def _audit(
-    logs: list[Path], system: str, profile: str | None, out: Path, settings: Any
+    logs: list[Path],
+    system: str,
+    profile: str | None,
+    out: Path,
+    settings: Any,
+    executor: Any,
+    as_json: bool = False,
 ) -> tuple[Any, dict[str, Path]]:
-    """Run one audit with a status line and write its reports."""
+    """Run one audit on ``executor`` with a progress bar per stage; write its reports."""
     from .audit import run_audit
     from .reports.audit_report import write_reports
 
     sys_model, prof = _system_and_profile(system, profile)
     start = time.perf_counter()
-    with err.status(f"auditing {len(logs)} log(s)") as status:
-        result = run_audit(logs, sys_model, prof, out, settings, progress=status.update)
-        status.update("writing the reports")
-        files = write_reports(result)
+    with _reporter(as_json) as reporter:
+        result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
+        files = write_reports(result, executor, reporter)
     for fail in result.failures:
         where = str(fail.get("log", fail.get("flight")))
         err.print(f"[red]failed[/] {escape(where)}: {escape(fail['error'])}")
@@ -637,7 +725,12 @@ def audit(
     ] = "controller",
     threshold: Annotated[float, typer.Option(help="Apply u* once V <= threshold.")] = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+    ] = False,
 ) -> None:
     """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
 
@@ -652,7 +745,8 @@ def audit(
             raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
         settings = AuditSettings(accuracy=accuracy, grid=shape, seed=seed, desired=desired,
                                  threshold=threshold)  # fmt: skip
-        result, files = _audit(logs, system, profile, out, settings)
+        with _workers(executor, jobs, scheduler) as workers:
+            result, files = _audit(logs, system, profile, out, settings, workers, as_json)
         if as_json:
             typer.echo(
                 json.dumps({k: str(v) for k, v in files.items()} | {"unsafe": result.unsafe})
@@ -669,6 +763,8 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
         "reachaudit-demo"
     ),
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole runs).
 
@@ -683,7 +779,8 @@ def demo(
             logs = sorted((sample / system).glob(pattern))
             if not logs:
                 raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
-            result, _ = _audit(logs, system, None, out / system, AuditSettings())
+            with _workers(executor, jobs, None) as workers:
+                result, _ = _audit(logs, system, None, out / system, AuditSettings(), workers)
             with err.status(f"gap diagnosis of the {system} logs"):
                 doc = _gap_doc(result.system, out / system / "ingest", out / system)
             err.print(f"gap: {doc['verdict']}")
@@ -732,7 +829,9 @@ def gap(
     profile: ProfileOpt = None,
     seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
     flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
-    duration: Annotated[float, typer.Option(min=5.0, help="gap validate: flight [s].")] = 30.0,
+    duration: Annotated[
+        float, typer.Option(min=5.0, help="gap validate: flight length in s.")
+    ] = 30.0,
     safety: Annotated[
         bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
     ] = True,
@@ -742,7 +841,12 @@ def gap(
             help="gap validate: only these cases (an effect, none, pair, outside_library)."
         ),
     ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+    ] = False,
 ) -> None:
     """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
 
@@ -774,7 +878,8 @@ def gap(
     def body() -> int:
         if [str(p) for p in logs] == ["validate"]:
             return validation()
-        sys_model, result = _ingest(logs, system, profile, out / "ingest")
+        with _workers(executor, jobs, scheduler) as workers:
+            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
         if not result.flights:
             raise UsageError("no log could be read")
         with err.status("diagnosing"):

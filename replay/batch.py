@@ -15,7 +15,9 @@ from typing import Any
 
 import polars as pl
 
+from ..executors import Executor, SerialExecutor
 from ..kernels.safeset import SafeSet
+from ..progress import Reporter
 from ..systems import System
 from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
 from .pgsd import LinearPolicy
@@ -61,6 +63,14 @@ def replay_one(
     return metrics, replays
 
 
+def _replay_task(task: tuple[Any, ...]) -> tuple[dict[str, Any], dict[str, pl.DataFrame]]:
+    """Worker: one flight's metrics and per-supervisor traces."""
+    system, flight, safe_set, bound, plant, supervisors, desired, seed, threshold, policy = task
+    metrics, replays = replay_one(system, flight, safe_set, bound, plant, supervisors, desired,
+                                  seed, threshold, policy)  # fmt: skip
+    return metrics, {kind: r.trace for kind, r in replays.items()}
+
+
 def replay_flights(
     system: System,
     flights: list[RecordedFlight],
@@ -72,16 +82,19 @@ def replay_flights(
     desired: str = "controller",
     seed: int = 0,
     threshold: float = 0.0,
-    progress: Callable[[str], None] | None = None,
     policy: LinearPolicy | None = None,
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
 ) -> dict[str, Any]:
-    """Replay every flight; a flight that cannot be replayed is listed, the others go on.
-    ``policy``, when given, is the desired controller in place of the task's.
+    """Replay every flight on ``executor`` (default: here, in order); a flight that cannot
+    be replayed is listed, the others go on. ``policy``, when given, is the desired
+    controller in place of the task's.
 
     Returns (and writes as ``replay.json``) ``{"flights": {id: {supervisor: metrics}},
     "failures": [...], "settings": {...}}``.
     """
     out = Path(out)
+    reporter = reporter or Reporter()
     doc: dict[str, Any] = {
         "system": system.name,
         "safe_set": safe_set.meta.get("disturbance"),
@@ -92,30 +105,37 @@ def replay_flights(
         "flights": {},
         "failures": [],
     }  # fmt: skip
+    tasks, names = [], []
     for flight in flights:
-        if progress is not None:
-            progress(flight.flight_id)
         try:
             plant = plant_for(flight)
-            metrics, replays = replay_one(
-                system,
-                flight,
-                safe_set,
-                bound,
-                plant,
-                supervisors,
-                desired,
-                seed,
-                threshold,
-                policy,
-            )
         except (ValueError, KeyError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
             continue
-        for kind, r in replays.items():
-            write_parquet(r.trace, out / flight.flight_id / f"{kind}.parquet")
-        doc["flights"][flight.flight_id] = metrics
-        doc["plant"] = plant.name
+        tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed,
+                      threshold, policy))  # fmt: skip
+        names.append((flight.flight_id, plant.name))
+    results: list[Any] = [None] * len(tasks)
+    reporter.start("replay", len(tasks))
+    for done in (executor or SerialExecutor()).map(_replay_task, tasks):
+        fid = names[done.index][0]
+        if done.ok:
+            results[done.index] = done.value
+        else:
+            doc["failures"].append({"flight": fid, "error": str(done.error)})
+            reporter.error("replay", fid, str(done.error))
+        reporter.advance("replay", fid, done.ok)
+    reporter.finish("replay")
+    for (fid, plant_name), result in zip(names, results, strict=True):
+        if result is None:
+            continue
+        metrics, traces = result
+        for kind, trace in traces.items():
+            write_parquet(trace, out / fid / f"{kind}.parquet")
+        doc["flights"][fid] = metrics
+        doc["plant"] = plant_name
+    order = {f.flight_id: i for i, f in enumerate(flights)}
+    doc["failures"].sort(key=lambda fail: order[fail["flight"]])
     write_json(finite(doc), out / "replay.json")
     return doc
 

@@ -19,7 +19,9 @@ from typing import Any
 import jinja2
 from fpdf import FPDF
 
+from ..executors import Executor, SerialExecutor
 from ..kernels.safeset import SafeSet
+from ..progress import Reporter
 from ..systems.tables import DisturbanceTable
 from .figures import (
     disturbance_figure,
@@ -68,31 +70,40 @@ class Figure:
         return "data:image/png;base64," + base64.b64encode(self.png).decode()
 
 
-def _figures(result: Any) -> dict[str, Any]:
-    """Every figure of the report, rendered once for HTML and PDF."""
+def _flight_png(task: tuple[Any, ...]) -> bytes:
+    """Worker: one flight's trace figure as PNG bytes."""
+    system, traces, title = task
+    return png_bytes(trajectory_figure(system, traces, title, shade="validated"))
+
+
+def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, Any]:
+    """Every figure of the report, rendered once for HTML and PDF; the per-flight ones
+    on ``executor``."""
     system = result.system
-    flights = []
-    for f in result.flights:
-        fig = trajectory_figure(
-            system,
-            {
-                "recorded": f.traces["recorded"],
-                "standard": f.traces["standard"],
-                "validated": f.traces["validated"],
-            },
-            f"{f.flight_id}: under Omega_{f.omega}",
-            shade="validated",
+    tasks = [
+        (system, {k: f.traces[k] for k in ("recorded", "standard", "validated")},
+         f"{f.flight_id}: under Omega_{f.omega}")
+        for f in result.flights
+    ]  # fmt: skip
+    pngs: list[bytes] = [b""] * len(tasks)
+    reporter.start("figures", len(tasks))
+    for done in executor.map(_flight_png, tasks):
+        if not done.ok:
+            raise RuntimeError(f"figure of {result.flights[done.index].flight_id}: {done.error}")
+        pngs[done.index] = done.value
+        reporter.advance("figures", result.flights[done.index].flight_id, True)
+    reporter.finish("figures")
+    flights = [
+        Figure(
+            png,
+            f"{system.tracked or system.state_names[0]} along the flight",
+            "The recorded flight (grey) against K (dashed) and its counterfactual re-runs "
+            "under the standard (red) and the validated (blue) supervisor on the learned "
+            "plant; shading marks where the validated supervisor applied the safe control, "
+            "triangles its contractions.",
         )
-        flights.append(
-            Figure(
-                png_bytes(fig),
-                f"{system.tracked or system.state_names[0]} along the flight",
-                "The recorded flight (grey) against K (dashed) and its counterfactual re-runs "
-                "under the standard (red) and the validated (blue) supervisor on the learned "
-                "plant; shading marks where the validated supervisor applied the safe control, "
-                "triangles its contractions.",
-            )
-        )
+        for png in pngs
+    ]
     sets = {f"Omega_{k.index} ({k.source})": (SafeSet.load(k.path), 0.0) for k in result.kernels}
     first = next(iter(sets.values()))[0]
     fixed = section_point(system, first, (0, 1))
@@ -337,9 +348,12 @@ def _atomic_write(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
-def write_reports(result: Any) -> dict[str, Path]:
-    """All reports of an audit into its output folder."""
-    figures = _figures(result)
+def write_reports(
+    result: Any, executor: Executor | None = None, reporter: Reporter | None = None
+) -> dict[str, Path]:
+    """All reports of an audit into its output folder; the per-flight figures are drawn
+    on ``executor`` (default: here)."""
+    figures = _figures(result, executor or SerialExecutor(), reporter or Reporter())
     out = result.out
     summary, junit = write_summary(result, out)
     return {

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from types import ModuleType
@@ -97,6 +97,12 @@ class System:
     simulator: dict[str, Any]
     module: ModuleType = field(repr=False)
     variant: str | None = None
+    text: str = field(default="", repr=False)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickled as its file's text (and its simulator settings, which a study may
+        change): a worker process rebuilds and compiles it once."""
+        return _unpickle, (self.text, self.source, self.variant, self.simulator)
 
     # The compiled dynamics; Numba functions usable inside other @njit code.
     @property
@@ -247,6 +253,28 @@ def load_system(system: str | Path, variant: str | None = None) -> System:
     if variant is None and isinstance(system, str):
         system, variant = parse_system_spec(system)
     text, where = _file_text(system)
+    return system_from_text(text, where, variant)
+
+
+#: Systems built in this process, by (text, where, variant): a worker that receives many
+#: tasks of one system compiles it once.
+_BUILT: dict[tuple[str, str, str | None], System] = {}
+
+
+def system_from_text(text: str, where: str, variant: str | None = None) -> System:
+    """The system of a system file's ``text`` (``where`` names it in errors)."""
+    key = (text, where, variant)
+    if key not in _BUILT:
+        _BUILT[key] = _build(text, where, variant)
+    return _BUILT[key]
+
+
+def _unpickle(text: str, where: str, variant: str | None, simulator: dict[str, Any]) -> System:
+    system = system_from_text(text, where, variant)
+    return system if simulator == system.simulator else replace(system, simulator=simulator)
+
+
+def _build(text: str, where: str, variant: str | None) -> System:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -409,4 +437,5 @@ def load_system(system: str | Path, variant: str | None = None) -> System:
         simulator=dict(doc.get("simulator", {})),
         module=module,
         variant=variant,
+        text=text,
     )

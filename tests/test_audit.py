@@ -75,14 +75,15 @@ def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
     again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
     assert again.exit_code == first.exit_code
     cache = json.loads((out / "manifest.json").read_text())["cache"]
-    assert cache["built"] == {} and cache["reused"] == {"learn": 2, "kernel": 3, "replay": 2}
+    assert cache["built"] == {}
+    assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3, "replay": 2}
     more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out)])
     assert more.exit_code in (0, 1), more.output
     cache = json.loads((out / "manifest.json").read_text())["cache"]
-    # batch 2 is recalibrated on the new flight 3; batch 3, Omega_3 and every replay
-    # (the learned plant is now the GP of all three flights) are new
-    assert cache["built"] == {"learn": 2, "kernel": 2, "replay": 3}, cache
-    assert cache["reused"] == {"learn": 1, "kernel": 2}, cache
+    # the new log is read; batch 2 is recalibrated on the new flight 3; batch 3, Omega_3
+    # and every replay (the learned plant is now the GP of all three flights) are new
+    assert cache["built"] == {"ingest": 1, "learn": 2, "kernel": 2, "replay": 3}, cache
+    assert cache["reused"] == {"ingest": 2, "learn": 1, "kernel": 2}, cache
 
 
 def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:

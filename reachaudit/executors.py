@@ -1,0 +1,298 @@
+"""Where the per-log and per-grid work of a batch command runs.
+
+One small interface, :class:`Executor`: ``map(fn, items)`` yields a :class:`Done` per
+item as it finishes, with its value or the error it raised; a failing item never stops
+the others. Three implementations:
+
+* ``serial``: in this process, in order;
+* ``processes`` (the default): ``jobs`` local worker processes (``spawn``);
+* ``dask``: a Dask distributed cluster, an existing one (``scheduler`` address) or a
+  ``LocalCluster`` started for the run (the optional ``dask`` extra).
+
+Workers run one task at a time with their thread pools (BLAS, OpenMP, polars, Numba)
+capped at ``threads`` so that ``jobs`` workers do not oversubscribe the cores, and share
+one Numba cache directory, so each compiles the kernels once (later workers load them).
+A worker that dies mid-task (killed, out of memory) is replaced and the task retried, up
+to ``retries`` times. ``fn`` must be a module-level function and items picklable.
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Protocol
+
+EXECUTORS = ("serial", "processes", "dask")
+#: Environment variables that size a worker's thread pools.
+THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "POLARS_MAX_THREADS",
+    "NUMBA_NUM_THREADS",
+)
+
+
+@dataclass(frozen=True)
+class Done:
+    """One finished item: its position in the input, and its value or its error."""
+
+    index: int
+    value: Any = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        """Whether the task returned."""
+        return self.error is None
+
+
+def default_cache_dir() -> Path:
+    """The shared Numba cache: ``$NUMBA_CACHE_DIR`` or ``~/.cache/reachaudit/numba``."""
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    return Path(given) if given else Path.home() / ".cache" / "reachaudit" / "numba"
+
+
+def worker_env(threads: int, numba_cache: Path | None = None) -> dict[str, str]:
+    """The environment of a worker: thread caps and the shared Numba cache."""
+    env = {name: str(threads) for name in THREAD_VARS}
+    env["NUMBA_CACHE_DIR"] = str(numba_cache or default_cache_dir())
+    return env
+
+
+#: Errors of bad input (a corrupt log, a missing topic, an unreadable file): their
+#: message is for the user as it is. Any other exception is a bug, reported with its type
+#: and where it was raised.
+INPUT_ERRORS = (ValueError, LookupError, OSError)
+
+
+def run_task(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
+    """Call ``fn(item)`` in a worker: ``(True, value)``, or ``(False, message)`` if it
+    raised."""
+    try:
+        return True, fn(item)
+    except INPUT_ERRORS as exc:
+        return False, str(exc)
+    except Exception as exc:  # a bug: still reported, never fatal to the other items
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        return False, f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
+
+
+class Executor(Protocol):
+    """Runs independent tasks; see the module doc."""
+
+    name: str
+    workers: int
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
+        """A :class:`Done` per item, in the order they finish."""
+        ...
+
+    def close(self) -> None:
+        """Release the workers."""
+        ...
+
+
+class SerialExecutor:
+    """Everything in this process, in order (BLAS capped like a worker's, so the results
+    match the parallel executors' to the bit)."""
+
+    name = "serial"
+    workers = 1
+
+    def __init__(self, threads: int = 1) -> None:
+        self.threads = threads
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
+        """Run each item now."""
+        from threadpoolctl import threadpool_limits
+
+        for i, item in enumerate(items):
+            with threadpool_limits(self.threads):
+                ok, value = run_task(fn, item)
+            yield Done(i, value) if ok else Done(i, error=value)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def _init_worker(threads: int) -> None:
+    """Worker start: cap the BLAS/OpenMP pools already loaded (the environment caps the
+    rest before they load)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads)
+
+
+class ProcessExecutor:
+    """``jobs`` local worker processes started with ``spawn`` (no inherited threads)."""
+
+    name = "processes"
+
+    def __init__(
+        self,
+        jobs: int,
+        threads: int = 1,
+        retries: int = 2,
+        numba_cache: Path | None = None,
+    ) -> None:
+        self.workers, self.threads, self.retries = jobs, threads, retries
+        self.env = worker_env(threads, numba_cache)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _start(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"),
+                                   initializer=_init_worker, initargs=(self.threads,))  # fmt: skip
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
+        """Submit every item; a pool broken by a dead worker is restarted and the tasks
+        it lost are resubmitted (each at most ``retries`` more times). Workers are
+        spawned on demand and copy this process's environment, so it carries the
+        workers' settings while the map runs."""
+        saved = {k: os.environ.get(k) for k in self.env}
+        os.environ.update(self.env)
+        try:
+            yield from self._map(fn, list(items))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+    def _map(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Done]:
+        tries = [0] * len(items)
+        pending: dict[Future[Any], int] = {}
+        queue = list(range(len(items)))
+        while queue or pending:
+            if self._pool is None:
+                self._pool = self._start()
+            try:
+                for i in queue:
+                    pending[self._pool.submit(run_task, fn, items[i])] = i
+                queue = []
+            except BrokenProcessPool:
+                queue = sorted({*queue, *pending.values()})
+                pending.clear()
+                self._restart()
+                continue
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            broken = False
+            for future in finished:
+                i = pending.pop(future)
+                try:
+                    ok, value = future.result()
+                except BrokenProcessPool:
+                    broken = True
+                    tries[i] += 1
+                    if tries[i] > self.retries:
+                        yield Done(i, error=f"its worker died {tries[i]} times")
+                    else:
+                        queue.append(i)
+                    continue
+                yield Done(i, value) if ok else Done(i, error=value)
+            if broken:
+                # every other task of the broken pool is lost too: resubmit them
+                queue = sorted({*queue, *pending.values()})
+                pending.clear()
+                self._restart()
+
+    def _restart(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = None
+
+    def close(self) -> None:
+        """Stop the workers."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+class DaskExecutor:
+    """Tasks on a Dask distributed cluster: ``scheduler`` (``tcp://host:port``) or a
+    ``LocalCluster`` of ``jobs`` single-threaded worker processes started here.
+
+    The scheduler reruns a task whose worker died (up to ``retries`` + 1 deaths, Dask's
+    ``allowed-failures``). Workers of an existing cluster should be started with the
+    environment of :func:`worker_env` (``reachaudit`` sets it for its own cluster) and
+    have this package installed.
+    """
+
+    name = "dask"
+
+    def __init__(
+        self,
+        scheduler: str | None = None,
+        jobs: int = 2,
+        threads: int = 1,
+        retries: int = 2,
+        numba_cache: Path | None = None,
+    ) -> None:
+        try:
+            import dask
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise RuntimeError(
+                "--executor dask needs the dask extra: pip install 'reachaudit[distributed]'"
+            ) from None
+        env = worker_env(threads, numba_cache)
+        dask.config.set({"distributed.scheduler.allowed-failures": retries,
+                         "distributed.nanny.pre-spawn-environ": env})  # fmt: skip
+        self._cluster = None
+        if scheduler is None:
+            self._cluster = LocalCluster(n_workers=jobs, threads_per_worker=threads,
+                                         processes=True, dashboard_address=None)  # fmt: skip
+            self._client = Client(self._cluster)
+        else:
+            self._client = Client(scheduler)
+        self._client.run(_init_worker, threads)
+        self.workers = len(self._client.scheduler_info()["workers"])
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
+        """Submit every item; yield as they complete."""
+        from distributed import as_completed
+
+        items = list(items)
+        futures = {
+            self._client.submit(run_task, fn, item, pure=False): i for i, item in enumerate(items)
+        }
+        for future in as_completed(futures):
+            i = futures[future]
+            try:
+                ok, value = future.result()
+            except Exception as exc:  # KilledWorker: it died more than allowed
+                yield Done(i, error=f"{type(exc).__name__}: {exc}")
+                continue
+            yield Done(i, value) if ok else Done(i, error=value)
+
+    def close(self) -> None:
+        """Disconnect (and stop the local cluster)."""
+        self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(
+    kind: str = "processes",
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    retries: int = 2,
+) -> Executor:
+    """The executor ``kind`` with ``jobs`` workers (default: the usable cores)."""
+    if kind not in EXECUTORS:
+        raise ValueError(f"executor {kind!r}: use one of {', '.join(EXECUTORS)}")
+    if scheduler is not None and kind != "dask":
+        raise ValueError("--scheduler needs --executor dask")
+    jobs = jobs or len(os.sched_getaffinity(0))
+    if kind == "serial" or (kind == "processes" and jobs == 1):
+        return SerialExecutor()
+    if kind == "processes":
+        return ProcessExecutor(jobs, retries=retries)
+    return DaskExecutor(scheduler, jobs, retries=retries)
