@@ -10,8 +10,10 @@ the others. Three implementations:
   ``LocalCluster`` started for the run (the optional ``dask`` extra).
 
 Workers run one task at a time with their thread pools (BLAS, OpenMP, polars, Numba)
-capped at ``threads`` so that ``jobs`` workers do not oversubscribe the cores, and share
-one Numba cache directory, so each compiles the kernels once (later workers load them).
+capped at ``threads`` so that ``jobs`` workers do not oversubscribe the cores. They
+inherit this process's environment, so they share its Numba cache (numba's default
+places, or ``$NUMBA_CACHE_DIR``) and generated system modules (``$REACHAUDIT_CACHE``):
+a worker compiles a kernel only if no process on the machine has before, and then once.
 A worker that dies mid-task (killed, out of memory) is replaced and the task retried, up
 to ``retries`` times. ``fn`` must be a module-level function and items picklable.
 """
@@ -19,6 +21,8 @@ to ``retries`` times. ``fn`` must be a module-level function and items picklable
 from __future__ import annotations
 
 import os
+import threading
+import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -53,17 +57,9 @@ class Done:
         return self.error is None
 
 
-def default_cache_dir() -> Path:
-    """The shared Numba cache: ``$NUMBA_CACHE_DIR`` or ``~/.cache/reachaudit/numba``."""
-    given = os.environ.get("NUMBA_CACHE_DIR")
-    return Path(given) if given else Path.home() / ".cache" / "reachaudit" / "numba"
-
-
-def worker_env(threads: int, numba_cache: Path | None = None) -> dict[str, str]:
-    """The environment of a worker: thread caps and the shared Numba cache."""
-    env = {name: str(threads) for name in THREAD_VARS}
-    env["NUMBA_CACHE_DIR"] = str(numba_cache or default_cache_dir())
-    return env
+def worker_env(threads: int) -> dict[str, str]:
+    """The environment a worker adds to this one's: its thread caps."""
+    return {name: str(threads) for name in THREAD_VARS}
 
 
 #: Errors of bad input (a corrupt log, a missing topic, an unreadable file): their
@@ -130,6 +126,20 @@ def _init_worker(threads: int) -> None:
     threadpool_limits(threads)
 
 
+def _init_local_worker(threads: int) -> None:
+    """A local worker also exits when its parent is gone (killed with SIGKILL, which
+    leaves no chance to stop the pool), rather than idle on."""
+    _init_worker(threads)
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 class ProcessExecutor:
     """``jobs`` local worker processes started with ``spawn`` (no inherited threads)."""
 
@@ -140,15 +150,15 @@ class ProcessExecutor:
         jobs: int,
         threads: int = 1,
         retries: int = 2,
-        numba_cache: Path | None = None,
     ) -> None:
         self.workers, self.threads, self.retries = jobs, threads, retries
-        self.env = worker_env(threads, numba_cache)
+        self.env = worker_env(threads)
         self._pool: ProcessPoolExecutor | None = None
 
     def _start(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"),
-                                   initializer=_init_worker, initargs=(self.threads,))  # fmt: skip
+        return ProcessPoolExecutor(
+            self.workers, get_context("spawn"), _init_local_worker, (self.threads,)
+        )
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
         """Submit every item; a pool broken by a dead worker is restarted and the tasks
@@ -167,41 +177,49 @@ class ProcessExecutor:
                     os.environ[k] = v
 
     def _map(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Done]:
+        # A dead worker breaks the whole pool and every task in it is lost, with no word
+        # of which one killed it. The lost tasks are rerun one at a time: a death then is
+        # that task's own, and counts against its retries.
         tries = [0] * len(items)
-        pending: dict[Future[Any], int] = {}
-        queue = list(range(len(items)))
-        while queue or pending:
+        queue, suspects = list(range(len(items))), []
+        while queue or suspects:
             if self._pool is None:
                 self._pool = self._start()
+            isolated = bool(suspects)
+            batch = suspects[:1] if isolated else queue
+            pending: dict[Future[Any], int] = {}
             try:
-                for i in queue:
+                for i in batch:
                     pending[self._pool.submit(run_task, fn, items[i])] = i
-                queue = []
             except BrokenProcessPool:
-                queue = sorted({*queue, *pending.values()})
-                pending.clear()
                 self._restart()
                 continue
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            broken = False
-            for future in finished:
-                i = pending.pop(future)
-                try:
-                    ok, value = future.result()
-                except BrokenProcessPool:
-                    broken = True
-                    tries[i] += 1
-                    if tries[i] > self.retries:
-                        yield Done(i, error=f"its worker died {tries[i]} times")
-                    else:
-                        queue.append(i)
-                    continue
-                yield Done(i, value) if ok else Done(i, error=value)
-            if broken:
-                # every other task of the broken pool is lost too: resubmit them
-                queue = sorted({*queue, *pending.values()})
-                pending.clear()
-                self._restart()
+            if not isolated:
+                queue = []
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                broken = False
+                for future in finished:
+                    i = pending.pop(future)
+                    try:
+                        ok, value = future.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        if isolated:  # alone in the pool: it killed its worker
+                            tries[i] += 1
+                            if tries[i] > self.retries:
+                                suspects.remove(i)
+                                yield Done(i, error=f"its worker died {tries[i]} times")
+                        else:
+                            suspects.append(i)
+                        continue
+                    if i in suspects:
+                        suspects.remove(i)
+                    yield Done(i, value) if ok else Done(i, error=value)
+                if broken:
+                    suspects.extend(i for i in pending.values() if i not in suspects)
+                    pending.clear()
+                    self._restart()
 
     def _restart(self) -> None:
         if self._pool is not None:
@@ -233,7 +251,6 @@ class DaskExecutor:
         jobs: int = 2,
         threads: int = 1,
         retries: int = 2,
-        numba_cache: Path | None = None,
     ) -> None:
         try:
             import dask
@@ -242,7 +259,7 @@ class DaskExecutor:
             raise RuntimeError(
                 "--executor dask needs the dask extra: pip install 'reachaudit[distributed]'"
             ) from None
-        env = worker_env(threads, numba_cache)
+        env = worker_env(threads)
         dask.config.set({"distributed.scheduler.allowed-failures": retries,
                          "distributed.nanny.pre-spawn-environ": env})  # fmt: skip
         self._cluster = None

@@ -70,6 +70,18 @@ class Figure:
         return "data:image/png;base64," + base64.b64encode(self.png).decode()
 
 
+#: At most this many safe sets or GP batches are drawn in one figure (a campaign has one
+#: per flight): the first, the last and evenly spaced ones between.
+MOST_CURVES = 6
+
+
+def _spread(n: int, most: int = MOST_CURVES) -> list[int]:
+    """Indices of at most ``most`` of ``n`` items, first and last included."""
+    if n <= most:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (most - 1)) for i in range(most)})
+
+
 def _flight_png(task: tuple[Any, ...]) -> bytes:
     """Worker: one flight's trace figure as PNG bytes."""
     system, traces, title = task
@@ -104,13 +116,19 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
         )
         for png in pngs
     ]
-    sets = {f"Omega_{k.index} ({k.source})": (SafeSet.load(k.path), 0.0) for k in result.kernels}
+    shown = [result.kernels[i] for i in _spread(len(result.kernels))]
+    sets = {f"Omega_{k.index} ({k.source})": (SafeSet.load(k.path), 0.0) for k in shown}
     first = next(iter(sets.values()))[0]
     fixed = section_point(system, first, (0, 1))
     where = ", ".join(f"{first.grid.names[i]} = {v:g}" for i, v in fixed.items())
     kernels = Figure(
         png_bytes(slices_figure(sets, (0, 1), fixed, f"Safe sets at {where}")),
-        "The safe sets Omega_k on a 2-D section",
+        "The safe sets Omega_k on a 2-D section"
+        + (
+            ""
+            if len(shown) == len(result.kernels)
+            else f" ({len(shown)} of {len(result.kernels)}: first, last, evenly between)"
+        ),
         "Each curve is the boundary {V = 0} of one safe set: inside it the supervisor lets "
         "the task control act, on it the safe control takes over; sets learned from more "
         "flights should grow from the prior's and settle.",
@@ -118,7 +136,7 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
     gps = []
     tables = {
         f"batch {b['batch']}": DisturbanceTable.load(Path(b["table"]) / "disturbance.npz", system)
-        for b in result.batches
+        for b in (result.batches[i] for i in _spread(len(result.batches)))
     }
     for channel in system.learned_channels:
         if tables and all(channel in t.channels for t in tables.values()):

@@ -147,3 +147,10 @@ def test_report_in_a_headless_browser(audited: Path) -> None:
         browser.close()
     external = [u for u in requests if not u.startswith(("file:", "data:"))]
     assert external == [] and errors == []
+
+
+def test_figures_of_a_campaign_draw_a_spread_of_its_sets() -> None:
+    from reachaudit.reports.audit_report import _spread
+
+    assert _spread(4) == [0, 1, 2, 3]
+    assert _spread(41) == [0, 8, 16, 24, 32, 40]

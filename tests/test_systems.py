@@ -179,3 +179,18 @@ def test_unknown_system_and_variant_are_clear_errors(tmp_path) -> None:
         load_system("hexacopter")
     with pytest.raises(SystemFileError, match="no variant 'experiment9'"):
         load_system("quadrotor:experiment9")
+
+
+def test_a_system_pickles_as_its_text_and_keeps_changed_simulator_settings() -> None:
+    """Workers receive systems by pickle: the same model back (one compile per process),
+    with any simulator settings a study changed."""
+    import pickle
+
+    from reachaudit.replay.simulator import with_simulator_settings
+
+    base = load_system("quadrotor:experiment2")
+    assert pickle.loads(pickle.dumps(base)) is base
+    changed = with_simulator_settings(base, {"latency": {"pose": 0.007}})
+    back = pickle.loads(pickle.dumps(changed))
+    assert back.simulator["latency"]["pose"] == 0.007 and back.digest == base.digest
+    assert back.variant == "experiment2"

@@ -1,0 +1,216 @@
+"""Executors (serial, local processes, Dask): same results, failures isolated, dead
+workers retried, interrupted campaigns resumed without redoing finished work."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from reachaudit.executors import ProcessExecutor, SerialExecutor, make_executor
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def _square_or_fail(x: int) -> int:
+    if x == 3:
+        raise ValueError("item 3 is a corrupt log")
+    if x == 4:
+        raise TypeError("a bug")
+    return x * x
+
+
+def _die_once(task: tuple[str, int]) -> int:
+    """Kill this worker the first time the marker is missing (a worker lost mid-task)."""
+    marker, value = task
+    if not Path(marker).exists():
+        Path(marker).write_text("died")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return value
+
+
+def _always_die(_: int) -> int:
+    os.kill(os.getpid(), signal.SIGKILL)
+    return 0
+
+
+def _collect(executor, fn, items) -> dict[int, tuple[object, str | None]]:
+    return {d.index: (d.value, d.error) for d in executor.map(fn, items)}
+
+
+@pytest.mark.parametrize("kind", ["serial", "processes"])
+def test_every_item_comes_back_and_a_failing_one_does_not_stop_the_rest(kind: str) -> None:
+    executor = make_executor(kind, jobs=2)
+    try:
+        got = _collect(executor, _square_or_fail, range(6))
+    finally:
+        executor.close()
+    assert {i: v for i, (v, e) in got.items() if e is None} == {0: 0, 1: 1, 2: 4, 5: 25}
+    assert got[3][1] == "item 3 is a corrupt log"  # bad input: the message as it is
+    assert got[4][1].startswith("TypeError: a bug (test_executors.py:")  # a bug: where
+
+
+def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Path) -> None:
+    executor = ProcessExecutor(2, retries=2)
+    try:
+        items = [(str(tmp_path / f"m{i}"), i) for i in range(4)]
+        got = _collect(executor, _die_once, items)
+        assert got == {i: (i, None) for i in range(4)}
+        dead = _collect(executor, _always_die, [0])
+    finally:
+        executor.close()
+    assert dead[0][1] == "its worker died 3 times"
+
+
+def test_serial_is_the_fallback_for_one_job() -> None:
+    assert isinstance(make_executor("processes", jobs=1), SerialExecutor)
+    with pytest.raises(ValueError, match="--scheduler needs --executor dask"):
+        make_executor("processes", jobs=2, scheduler="tcp://localhost:8786")
+
+
+def test_dask_local_cluster_runs_and_retries_a_killed_worker(tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    executor = make_executor("dask", jobs=2)
+    try:
+        got = _collect(executor, _square_or_fail, range(6))
+        assert got[2] == (4, None) and got[3][1] == "item 3 is a corrupt log"
+        items = [(str(tmp_path / f"m{i}"), i) for i in range(3)]
+        assert _collect(executor, _die_once, items) == {i: (i, None) for i in range(3)}
+    finally:
+        executor.close()
+
+
+# ---- a small campaign through the CLI ---------------------------------------------------
+
+GRID = "21,21,15"
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Four short simulated quadrotor flights."""
+    out = tmp_path_factory.mktemp("campaign")
+    subprocess.run(
+        [sys.executable, "-m", "reachaudit", "simulate", "--system", "quadrotor", "--flights",
+         "4", "--duration", "12", "--seed", "11", "--out", str(out)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return sorted(out.glob("*.mcap"))
+
+
+def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "reachaudit", *args], capture_output=True,
+                          text=True, env={**os.environ, **(env or {})})  # fmt: skip
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _executor_args(kind: str) -> list[str]:
+    return ["--executor", kind] + ([] if kind == "serial" else ["--jobs", "2"])
+
+
+@pytest.fixture(scope="module")
+def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("serial")
+    done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+                *_executor_args("serial"))  # fmt: skip
+    assert done.returncode in (0, 1), done.stderr
+    return out
+
+
+@pytest.mark.parametrize("kind", ["processes", "dask"])
+def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
+    kind: str, campaign: list[Path], serial_audit: Path, tmp_path: Path
+) -> None:
+    if kind == "dask":
+        pytest.importorskip("distributed")
+    out = tmp_path / kind
+    done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+                *_executor_args(kind))  # fmt: skip
+    assert done.returncode in (0, 1), done.stderr
+    assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["executor"] == {"kind": kind, "workers": 2}
+    gaps = []
+    for k in ("serial", kind):
+        gap = _cli("gap", *map(str, campaign), "--no-safety", "--out", str(tmp_path / f"g{k}"),
+                   *_executor_args(k))  # fmt: skip
+        assert gap.returncode in (0, 1), gap.stderr  # 1: a gap no effect explains
+        gaps.append(_sha(tmp_path / f"g{k}" / "gap.json"))
+    assert gaps[0] == gaps[1]
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _run_until(args: list[str], stage: str, events: int) -> tuple[subprocess.Popen[str], list]:
+    """Start the CLI with JSON progress; return once ``stage`` has reported ``events``
+    finished items (the process still running)."""
+    command = [sys.executable, "-m", "reachaudit", *args, "--json"]
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    seen = []
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.startswith("{"):
+            seen.append(json.loads(line))
+            if sum(e["event"] == "item" and e["stage"] == stage for e in seen) >= events:
+                return proc, seen
+    raise AssertionError(f"the run ended before {events} {stage} item(s): {seen}")
+
+
+def test_killing_a_worker_mid_campaign_still_completes(
+    campaign: list[Path], serial_audit: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "killed"
+    args = ["audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+            *_executor_args("processes")]  # fmt: skip
+    proc, _ = _run_until(args, "ingest", 1)  # the workers are busy with the logs
+    workers = [p for p in _children(proc.pid) if "spawn" in Path(f"/proc/{p}/cmdline")
+               .read_text(errors="replace")]  # fmt: skip
+    assert workers, "no worker process found"
+    os.kill(workers[0], signal.SIGKILL)
+    assert proc.wait(timeout=600) in (0, 1), proc.stderr.read() if proc.stderr else ""
+    assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
+
+
+def test_an_interrupted_campaign_resumes_and_redoes_nothing_finished(
+    campaign: list[Path], serial_audit: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "resumed"
+    args = ["audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+            *_executor_args("serial")]  # fmt: skip
+    proc, seen = _run_until(args, "replay", 1)
+    proc.send_signal(signal.SIGINT)  # Ctrl-C during the replays
+    assert proc.wait(timeout=120) != 0
+    # nothing that looks finished: no report, no replay.json, no half-built cache entry
+    assert not (out / "replay.json").exists() and not (out / "report.html").exists()
+    assert not list((out / "cache").rglob(".*.tmp"))
+    done_before = sum(e["event"] == "item" and e["stage"] == "replay" for e in seen)
+    time.sleep(0.1)
+    again = _cli(*args)
+    assert again.returncode in (0, 1), again.stderr
+    cache = json.loads((out / "manifest.json").read_text())["cache"]
+    # every log, batch and kernel finished before the interrupt, and at least one replay
+    assert "ingest" not in cache["built"] and "learn" not in cache["built"]
+    assert "kernel" not in cache["built"]
+    assert cache["built"]["replay"] <= len(campaign) - done_before
+    assert cache["reused"]["replay"] >= done_before
+    assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
