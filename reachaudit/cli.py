@@ -149,6 +149,9 @@ JobsOpt = Annotated[
         help="Worker processes (default: the usable cores).",
     ),
 ]  # fmt: skip
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
+]
 SchedulerOpt = Annotated[
     str | None,
     typer.Option(
@@ -310,9 +313,7 @@ def ingest(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Read logs, align, differentiate, compute residuals and GP training batches.
 
@@ -370,9 +371,7 @@ def learn(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Fit GP disturbance models batch after batch and tabulate D(x) on the grid.
 
@@ -534,9 +533,7 @@ def replay(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Replay flights counterfactually under the standard and online-validated supervisors.
 
@@ -728,9 +725,7 @@ def audit(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
 
@@ -844,9 +839,7 @@ def gap(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
 
