@@ -22,7 +22,7 @@ import polars as pl
 from .. import __version__
 from ..cache import Cache
 from ..cache import digest as cache_digest
-from ..executors import Executor, SerialExecutor
+from ..executors import Done, Executor, SerialExecutor
 from ..progress import Reporter
 from ..systems import System
 from .batches import make_batches
@@ -125,17 +125,22 @@ def ingest_one(
     return tables, contents.metadata, info
 
 
+def _read_key(system: System, profile: Profile, sha: str) -> str:
+    """The cache key of a log read with ``profile`` for ``system``."""
+    profile_sha = hashlib.sha256(profile.text.encode()).hexdigest()
+    return cache_digest("ingest", system.digest, profile_sha, sha)
+
+
 def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
     """Worker: one log's tables, metadata, report fields and hash (from the cache when a
     ``cache`` is given and holds them). Raises :class:`LogError` for a bad log."""
-    system, profile, path, root = task
-    sha = file_digest(path)
+    system, profile, path, root, sha = task
+    sha = sha or file_digest(path)
     if root is None:
         tables, metadata, info = ingest_one(system, profile, path)
         return {"tables": tables, "metadata": metadata, "info": info, "sha256": sha,
                 "built": True}  # fmt: skip
-    profile_sha = hashlib.sha256(profile.text.encode()).hexdigest()
-    key = cache_digest("ingest", system.digest, profile_sha, sha)
+    key = _read_key(system, profile, sha)
 
     def build(folder: Path) -> None:
         tables, metadata, info = ingest_one(system, profile, path)
@@ -192,8 +197,30 @@ def ingest_logs(
     paths = [Path(p) for p in paths]
     reads: list[dict[str, Any] | str] = [""] * len(paths)
     reporter.start("ingest", len(paths))
-    root = None if cache is None else cache.root
-    for done in executor.map(_read_task, [(system, profile, p, root) for p in paths]):
+    tasks = [(system, profile, p, None, None) for p in paths]
+    todo = list(range(len(paths)))
+    if cache is not None:
+        # logs read before are taken from the cache here: no worker starts for them
+        todo = []
+        for i, p in enumerate(paths):
+            try:
+                sha = file_digest(p)
+            except OSError:  # missing or unreadable: the worker says so, as for any log
+                sha = None
+            tasks[i] = (system, profile, p, cache.root, sha)
+            if (
+                sha is not None
+                and (cache.root / "ingest" / _read_key(system, profile, sha)).is_dir()
+            ):
+                reads[i] = _read_task(tasks[i])
+                cache.count("ingest", built=False)
+                reporter.advance("ingest", str(p), True)
+                if progress is not None:
+                    progress(str(p))
+            else:
+                todo.append(i)
+    for ran in executor.map(_read_task, [tasks[i] for i in todo]):
+        done = Done(todo[ran.index], ran.value, ran.error)
         path = paths[done.index]
         reads[done.index] = done.value if done.ok else str(done.error)
         if done.ok and cache is not None:

@@ -3,9 +3,10 @@
 Ingest the logs; in flight order, learn the GP of each cumulative batch and compute the
 kernel of each (Omega_0 from the prior D0, Omega_k from batches 1..k); replay flight k+1
 under Omega_k with the standard and the validated supervisor on the learned plant (the
-GP mean of all flights); then write the reports. GP fits, kernels and replays are
-cached by content (:mod:`reachaudit.cache`): a rerun with one more log computes only
-what the new log changes. Ingestion is re-run every time (about a second a log).
+GP mean of all flights); then write the reports. Read logs, GP fits, kernels and
+replays are cached by content (:mod:`reachaudit.cache`): a rerun with one more log, or
+after an interruption, computes only what is new or unfinished. Each stage's items run
+on an executor (:mod:`reachaudit.executors`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import polars as pl
 
 from . import __version__
 from .cache import Cache, digest, file_hash
-from .executors import Executor, SerialExecutor
+from .executors import Done, Executor, SerialExecutor
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
@@ -303,11 +304,23 @@ def _run(
     labels: list[str],
     errors: dict[int, str] | None = None,
 ) -> list[str | None]:
-    """Run a stage's cached tasks (each returns its cache folder and whether it built it);
-    the folders in task order, None where a task failed (its error in ``errors``)."""
+    """Run a stage's cached tasks (each a tuple whose last item is its cache key, returning
+    its cache folder and whether it built it); the folders in task order, None where a
+    task failed (its error in ``errors``)."""
     folders: list[str | None] = [None] * len(tasks)
     reporter.start(stage, len(tasks))
-    for done in executor.map(fn, tasks):
+    # results already in the cache are taken here: no worker starts for them
+    todo = []
+    for i, task in enumerate(tasks):
+        folder = cache.root / CACHED_AS[stage] / task[-1]
+        if folder.is_dir():
+            folders[i] = str(folder)
+            cache.count(CACHED_AS[stage], built=False)
+            reporter.advance(stage, labels[i], True)
+        else:
+            todo.append(i)
+    for ran in executor.map(fn, [tasks[i] for i in todo]):
+        done = Done(todo[ran.index], ran.value, ran.error)
         if done.ok:
             folders[done.index], built = done.value
             cache.count(CACHED_AS[stage], built)
