@@ -127,8 +127,11 @@ def _init_worker(threads: int) -> None:
 
 
 def _init_local_worker(threads: int) -> None:
-    """A local worker also exits when its parent is gone (killed with SIGKILL, which
-    leaves no chance to stop the pool), rather than idle on."""
+    """Local worker start: its thread caps go into its own environment before polars
+    and Numba load (never into the parent's: Numba rereads ``NUMBA_*`` variables and
+    refuses a new thread count once its threads run). It also exits when its parent is
+    gone (killed with SIGKILL, which leaves no chance to stop the pool)."""
+    os.environ.update(worker_env(threads))
     _init_worker(threads)
     parent = os.getppid()
 
@@ -152,7 +155,6 @@ class ProcessExecutor:
         retries: int = 2,
     ) -> None:
         self.workers, self.threads, self.retries = jobs, threads, retries
-        self.env = worker_env(threads)
         self._pool: ProcessPoolExecutor | None = None
 
     def _start(self) -> ProcessPoolExecutor:
@@ -162,19 +164,8 @@ class ProcessExecutor:
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
         """Submit every item; a pool broken by a dead worker is restarted and the tasks
-        it lost are resubmitted (each at most ``retries`` more times). Workers are
-        spawned on demand and copy this process's environment, so it carries the
-        workers' settings while the map runs."""
-        saved = {k: os.environ.get(k) for k in self.env}
-        os.environ.update(self.env)
-        try:
-            yield from self._map(fn, list(items))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        it lost are resubmitted (each at most ``retries`` more times)."""
+        yield from self._map(fn, list(items))
 
     def _map(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Done]:
         # A dead worker breaks the whole pool and every task in it is lost, with no word
@@ -259,7 +250,9 @@ class DaskExecutor:
             raise RuntimeError(
                 "--executor dask needs the dask extra: pip install 'reachaudit[distributed]'"
             ) from None
-        env = worker_env(threads)
+        # Dask's own pre-spawn settings (malloc trimming, its thread caps) stay, ours added
+        env = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
+               **worker_env(threads)}  # fmt: skip
         dask.config.set({"distributed.scheduler.allowed-failures": retries,
                          "distributed.nanny.pre-spawn-environ": env})  # fmt: skip
         self._cluster = None
