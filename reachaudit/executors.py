@@ -126,6 +126,13 @@ def _init_worker(threads: int) -> None:
     threadpool_limits(threads)
 
 
+def _init_dask_worker(threads: int) -> None:
+    """Dask worker start: the thread caps into its environment before a task loads
+    polars or Numba, and the BLAS pools already loaded capped."""
+    os.environ.update(worker_env(threads))
+    _init_worker(threads)
+
+
 def _init_local_worker(threads: int) -> None:
     """Local worker start: its thread caps go into its own environment before polars
     and Numba load (never into the parent's: Numba rereads ``NUMBA_*`` variables and
@@ -229,9 +236,9 @@ class DaskExecutor:
     ``LocalCluster`` of ``jobs`` single-threaded worker processes started here.
 
     The scheduler reruns a task whose worker died (up to ``retries`` + 1 deaths, Dask's
-    ``allowed-failures``). Workers of an existing cluster should be started with the
-    environment of :func:`worker_env` (``reachaudit`` sets it for its own cluster) and
-    have this package installed.
+    ``allowed-failures``). Every worker gets the thread caps of :func:`worker_env` on
+    connection, which holds for polars and Numba if no task has loaded them yet; workers
+    of an existing cluster need this package installed.
     """
 
     name = "dask"
@@ -250,11 +257,9 @@ class DaskExecutor:
             raise RuntimeError(
                 "--executor dask needs the dask extra: pip install 'reachaudit[distributed]'"
             ) from None
-        # Dask's own pre-spawn settings (malloc trimming, its thread caps) stay, ours added
-        env = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
-               **worker_env(threads)}  # fmt: skip
-        dask.config.set({"distributed.scheduler.allowed-failures": retries,
-                         "distributed.nanny.pre-spawn-environ": env})  # fmt: skip
+        # The caps are not put in Dask's pre-spawn environment: a LocalCluster's nannies
+        # set that in this process, where Numba then refuses the changed thread count.
+        dask.config.set({"distributed.scheduler.allowed-failures": retries})
         self._cluster = None
         if scheduler is None:
             self._cluster = LocalCluster(n_workers=jobs, threads_per_worker=threads,
@@ -262,7 +267,7 @@ class DaskExecutor:
             self._client = Client(self._cluster)
         else:
             self._client = Client(scheduler)
-        self._client.run(_init_worker, threads)
+        self._client.run(_init_dask_worker, threads)
         self.workers = len(self._client.scheduler_info()["workers"])
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
