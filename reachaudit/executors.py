@@ -119,26 +119,19 @@ class SerialExecutor:
 
 
 def _init_worker(threads: int) -> None:
-    """Worker start: cap the BLAS/OpenMP pools already loaded (the environment caps the
-    rest before they load)."""
+    """Worker start: its thread caps go into its own environment before a task loads
+    polars or Numba (never into the parent's: Numba rereads ``NUMBA_*`` variables and
+    refuses a new thread count once its threads run), and the BLAS/OpenMP pools already
+    loaded are capped."""
     from threadpoolctl import threadpool_limits
 
+    os.environ.update(worker_env(threads))
     threadpool_limits(threads)
 
 
-def _init_dask_worker(threads: int) -> None:
-    """Dask worker start: the thread caps into its environment before a task loads
-    polars or Numba, and the BLAS pools already loaded capped."""
-    os.environ.update(worker_env(threads))
-    _init_worker(threads)
-
-
 def _init_local_worker(threads: int) -> None:
-    """Local worker start: its thread caps go into its own environment before polars
-    and Numba load (never into the parent's: Numba rereads ``NUMBA_*`` variables and
-    refuses a new thread count once its threads run). It also exits when its parent is
-    gone (killed with SIGKILL, which leaves no chance to stop the pool)."""
-    os.environ.update(worker_env(threads))
+    """Local worker start (:func:`_init_worker`); it also exits when its parent is gone
+    (killed with SIGKILL, which leaves no chance to stop the pool)."""
     _init_worker(threads)
     parent = os.getppid()
 
@@ -172,9 +165,7 @@ class ProcessExecutor:
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
         """Submit every item; a pool broken by a dead worker is restarted and the tasks
         it lost are resubmitted (each at most ``retries`` more times)."""
-        yield from self._map(fn, list(items))
-
-    def _map(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Done]:
+        items = list(items)
         # A dead worker breaks the whole pool and every task in it is lost, with no word
         # of which one killed it. The lost tasks are rerun one at a time: a death then is
         # that task's own, and counts against its retries.
@@ -267,7 +258,7 @@ class DaskExecutor:
             self._client = Client(self._cluster)
         else:
             self._client = Client(scheduler)
-        self._client.run(_init_dask_worker, threads)
+        self._client.run(_init_worker, threads)
         self.workers = len(self._client.scheduler_info()["workers"])
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Done]:
