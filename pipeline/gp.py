@@ -187,6 +187,8 @@ class DisturbanceGP:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Mean and standard deviation (N,) at states X (N, d), in residual units."""
         X = np.asarray(X, dtype=np.float64)
+        if not np.isfinite(X).all():
+            raise GPError("GP prediction asked at states with NaN or inf")
         mean = np.empty(len(X))
         std = np.empty(len(X))
         for s in range(0, len(X), chunk):
@@ -194,11 +196,13 @@ class DisturbanceGP:
             Ks = self._k(Z, self.basis_)
             mu = Ks @ self.alpha_
             if self.method_ == "exact":
-                v = scipy.linalg.solve_triangular(self.chol_, Ks.T, lower=True)
+                v = scipy.linalg.solve_triangular(self.chol_, Ks.T, lower=True, check_finite=False)
                 var = self.signal_var_ - (v * v).sum(0)
             else:
-                vu = scipy.linalg.solve_triangular(self.chol_uu_, Ks.T, lower=True)
-                vs = scipy.linalg.solve_triangular(self.chol_, Ks.T, lower=True)
+                vu = scipy.linalg.solve_triangular(
+                    self.chol_uu_, Ks.T, lower=True, check_finite=False
+                )
+                vs = scipy.linalg.solve_triangular(self.chol_, Ks.T, lower=True, check_finite=False)
                 var = self.signal_var_ - (vu * vu).sum(0) + (vs * vs).sum(0)
             var = np.maximum(var, 0.0) + (0.0 if latent else self.noise_var_)
             mean[s : s + chunk] = self.y_mean_ + self.y_scale_ * mu
