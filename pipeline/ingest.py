@@ -12,7 +12,7 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ import polars as pl
 from .. import __version__
 from ..cache import Cache
 from ..cache import digest as cache_digest
-from ..executors import Done, Executor, SerialExecutor
+from ..executors import Executor, SerialExecutor, run_stage
 from ..progress import Reporter
 from ..systems import System
 from .batches import make_batches
@@ -168,7 +168,6 @@ def ingest_logs(
     system: System,
     profile: Profile,
     out: Path,
-    progress: Callable[[str], None] | None = None,
     batch_mode: str = "cumulative",
     batch_window: int = 3,
     max_samples: int = 4000,
@@ -182,8 +181,8 @@ def ingest_logs(
     Flights are ordered by their first timestamp; GP training batches (see
     :mod:`reachaudit.pipeline.batches`) go to ``out/batches/batch_<k>.parquet``. The logs
     are read on ``executor`` (default: here, in order); with a ``cache`` a log already
-    read with the same profile and system is not read again. ``progress`` hears each
-    log's path as it is done.
+    read with the same profile and system is not read again; ``reporter`` hears of each
+    log as it is done.
     """
     if profile.system != system.name:
         raise ProfileError(
@@ -191,46 +190,31 @@ def ingest_logs(
         )
     out.mkdir(parents=True, exist_ok=True)
     executor = executor or SerialExecutor()
-    reporter = reporter or Reporter()
     result = IngestResult()
     taken: set[str] = set()
     paths = [Path(p) for p in paths]
-    reads: list[dict[str, Any] | str] = [""] * len(paths)
-    reporter.start("ingest", len(paths))
     tasks = [(system, profile, p, None, None) for p in paths]
-    todo = list(range(len(paths)))
     if cache is not None:
-        # logs read before are taken from the cache here: no worker starts for them
-        todo = []
         for i, p in enumerate(paths):
             try:
                 sha = file_digest(p)
             except OSError:  # missing or unreadable: the worker says so, as for any log
                 sha = None
             tasks[i] = (system, profile, p, cache.root, sha)
-            if (
-                sha is not None
-                and (cache.root / "ingest" / _read_key(system, profile, sha)).is_dir()
-            ):
-                reads[i] = _read_task(tasks[i])
-                cache.count("ingest", built=False)
-                reporter.advance("ingest", str(p), True)
-                if progress is not None:
-                    progress(str(p))
-            else:
-                todo.append(i)
-    for ran in executor.map(_read_task, [tasks[i] for i in todo]):
-        done = Done(todo[ran.index], ran.value, ran.error)
-        path = paths[done.index]
-        reads[done.index] = done.value if done.ok else str(done.error)
-        if done.ok and cache is not None:
-            cache.count("ingest", done.value["built"])
-        if not done.ok:
-            reporter.error("ingest", str(path), str(done.error))
-        reporter.advance("ingest", str(path), done.ok)
-        if progress is not None:
-            progress(str(path))
-    reporter.finish("ingest")
+
+    def cached(i: int) -> dict[str, Any] | None:
+        sha = tasks[i][-1]
+        if sha is None or not (cache.root / "ingest" / _read_key(system, profile, sha)).is_dir():
+            return None
+        return _read_task(tasks[i])
+
+    done = run_stage(executor, _read_task, tasks, "ingest", [str(p) for p in paths], reporter,
+                     None if cache is None else cached)  # fmt: skip
+    reads: list[dict[str, Any] | str] = []
+    for d in done:
+        reads.append(d.value if d.ok else str(d.error))
+        if d.ok and cache is not None:
+            cache.count("ingest", d.value["built"])
     for path, read in zip(paths, reads, strict=True):
         if isinstance(read, str):
             result.failures.append({"log": str(path), "error": read})

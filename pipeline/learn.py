@@ -23,7 +23,8 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
-from ..executors import Executor, SerialExecutor
+from ..executors import Executor, SerialExecutor, run_stage
+from ..progress import Reporter
 from ..systems import System
 from .gp import DisturbanceGP, GPError
 from .ingest import write_json
@@ -178,6 +179,7 @@ def learn_batches(
     restarts: int = 2,
     fallback: float | None = None,
     executor: Executor | None = None,
+    reporter: Reporter | None = None,
 ) -> list[BatchModel]:
     """Fit every batch listed in ``ingest.json`` and write its files into ``out``.
 
@@ -196,16 +198,12 @@ def learn_batches(
         last = order.index(entry["flights"][-1])
         needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
         tasks.append((system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
-    fitted: list[BatchModel | None] = [None] * len(tasks)
-    errors = []
-    for done in (executor or SerialExecutor()).map(_fit_batch, tasks):
-        if done.ok:
-            fitted[done.index] = done.value
-        else:
-            errors.append(f"batch {batches[done.index]['batch']}: {done.error}")
+    labels = [f"batch {entry['batch']}" for entry in batches]
+    done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
+    errors = [f"{label}: {d.error}" for label, d in zip(labels, done, strict=True) if not d.ok]
     if errors:
         raise RuntimeError("; ".join(errors))
-    results = [r for r in fitted if r is not None]
+    results = [d.value for d in done]
     write_json(
         out / "learn.json",
         {

@@ -24,7 +24,7 @@ import polars as pl
 
 from . import __version__
 from .cache import Cache, digest, file_hash
-from .executors import Done, Executor, SerialExecutor
+from .executors import Done, Executor, SerialExecutor, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
@@ -273,16 +273,16 @@ def _learn(
         # the batch's last flight and the one that calibrates it: all the fit needs
         needed = flights[last : last + 2]
         tasks.append((system, entry, out / "ingest", needed, settings, cache.root, key))
-    folders = _run(executor, _learn_task, tasks, "learn", cache, reporter,
-                   [f"batch {t[1]['batch']}" for t in tasks])  # fmt: skip
+    done = _run(executor, _learn_task, tasks, "learn", cache, reporter,
+                [f"batch {t[1]['batch']}" for t in tasks])  # fmt: skip
     tables, reports = [], []
-    for task, folder in zip(tasks, folders, strict=True):
-        if folder is None:
-            raise RuntimeError(f"GP batch {task[1]['batch']} failed; see the errors above")
+    for task, d in zip(tasks, done, strict=True):
+        if not d.ok:
+            raise RuntimeError(f"GP batch {task[1]['batch']} failed: {d.error}")
         k = task[1]["batch"]
         target = out / "learn" / f"batch_{k}"
         shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(Path(folder) / f"batch_{k}", target)
+        shutil.copytree(Path(d.value) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
@@ -302,36 +302,20 @@ def _run(
     cache: Cache,
     reporter: Reporter,
     labels: list[str],
-    errors: dict[int, str] | None = None,
-) -> list[str | None]:
+) -> list[Done]:
     """Run a stage's cached tasks (each a tuple whose last item is its cache key, returning
-    its cache folder and whether it built it); the folders in task order, None where a
-    task failed (its error in ``errors``)."""
-    folders: list[str | None] = [None] * len(tasks)
-    reporter.start(stage, len(tasks))
-    # results already in the cache are taken here: no worker starts for them
-    todo = []
-    for i, task in enumerate(tasks):
-        folder = cache.root / CACHED_AS[stage] / task[-1]
-        if folder.is_dir():
-            folders[i] = str(folder)
-            cache.count(CACHED_AS[stage], built=False)
-            reporter.advance(stage, labels[i], True)
-        else:
-            todo.append(i)
-    for ran in executor.map(fn, [tasks[i] for i in todo]):
-        done = Done(todo[ran.index], ran.value, ran.error)
-        if done.ok:
-            folders[done.index], built = done.value
-            cache.count(CACHED_AS[stage], built)
-        else:
-            if errors is None:
-                reporter.error(stage, labels[done.index], str(done.error))
-            else:
-                errors[done.index] = str(done.error)
-        reporter.advance(stage, labels[done.index], done.ok)
-    reporter.finish(stage)
-    return folders
+    its cache folder and whether it built it); a :class:`Done` per task, in task order,
+    with the folder as its value. Folders already in the cache are taken here."""
+
+    def cached(i: int) -> tuple[str, bool] | None:
+        folder = cache.root / CACHED_AS[stage] / tasks[i][-1]
+        return (str(folder), False) if folder.is_dir() else None
+
+    done = run_stage(executor, fn, tasks, stage, labels, reporter, cached)
+    for d in done:
+        if d.ok:
+            cache.count(CACHED_AS[stage], d.value[1])
+    return [Done(d.index, d.value[0]) if d.ok else d for d in done]
 
 
 def _kernel_task(task: tuple[Any, ...]) -> tuple[str, bool]:
@@ -366,14 +350,14 @@ def _kernels(
                      None if table is None else file_hash(table))  # fmt: skip
         tasks.append((system, grid.shape, settings.accuracy, table, cache.root, key))
     labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
-    folders = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
+    done = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
     infos = []
-    for k, (table, folder) in enumerate(zip([None, *tables], folders, strict=True)):
-        if folder is None:
-            raise RuntimeError(f"kernel Omega_{k} failed; see the errors above")
+    for k, (table, d) in enumerate(zip([None, *tables], done, strict=True)):
+        if not d.ok:
+            raise RuntimeError(f"kernel Omega_{k} failed: {d.error}")
         target = out / "kernels" / f"omega_{k}.npz"
         target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(Path(folder) / "safe_set.npz", target)
+        shutil.copyfile(Path(d.value) / "safe_set.npz", target)
         safe = SafeSet.load(target)
         source = "prior D0" if table is None else f"GP batch {k}"
         infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,
@@ -426,17 +410,16 @@ def _replays(
         infos.append(info)
     labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in
               zip(ingested.flights, infos, strict=True)]  # fmt: skip
-    errors: dict[int, str] = {}
-    folders = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels, errors)
+    done = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels)
     audits, failures = [], []
-    for i, (f, info, cached) in enumerate(zip(ingested.flights, infos, folders, strict=True)):
-        if cached is None:
-            failures.append({"flight": f.flight_id, "error": errors[i]})
+    for f, info, d in zip(ingested.flights, infos, done, strict=True):
+        if not d.ok:
+            failures.append({"flight": f.flight_id, "error": str(d.error)})
             continue
         flight = RecordedFlight.load(system, f.folder, str(f.log))
         target = out / "replay" / f.flight_id
         shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(cached, target)
+        shutil.copytree(d.value, target)
         metrics = json.loads((target / "metrics.json").read_text())
         traces = {k: pl.read_parquet(target / f"{k}.parquet") for k in SUPERVISORS}
         traces["recorded"] = pl.DataFrame(

@@ -392,10 +392,11 @@ def learn(
             doc = json.loads((out / "ingest" / "ingest.json").read_text())
             flights = [(f.flight_id, f.residuals) for f in result.flights
                        if f.residuals is not None]  # fmt: skip
-            with err.status(f"learning {len(doc['batches']['list'])} batch(es)"):
+            with _reporter(as_json) as reporter:
                 models = learn_batches(
                     sys_model, doc["batches"]["list"], out / "ingest", out, flights,
                     m=m, seed=seed, restarts=restarts, fallback=fallback, executor=workers,
+                    reporter=reporter,
                 )  # fmt: skip
         for b in models:
             cal = b.report.get("calibration")

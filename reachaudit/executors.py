@@ -24,13 +24,15 @@ import os
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
+
+from .progress import Reporter
 
 EXECUTORS = ("serial", "processes", "dask")
 #: Environment variables that size a worker's thread pools.
@@ -283,6 +285,42 @@ class DaskExecutor:
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+def run_stage(
+    executor: Executor,
+    fn: Callable[[Any], Any],
+    tasks: Sequence[Any],
+    stage: str,
+    labels: Sequence[str],
+    reporter: Reporter | None = None,
+    cached: Callable[[int], Any] | None = None,
+) -> list[Done]:
+    """Run ``fn`` on every task as the stage ``stage`` of ``reporter`` (each task named by
+    its label; failures reported as they happen): a :class:`Done` per task, in task order.
+
+    ``cached(i)`` gives task ``i``'s value when it exists already (a cache hit), else
+    None; those are taken here, and no worker starts for them.
+    """
+    reporter = reporter or Reporter()
+    results: list[Done | None] = [None] * len(tasks)
+    reporter.start(stage, len(tasks))
+    todo = []
+    for i in range(len(tasks)):
+        value = None if cached is None else cached(i)
+        if value is None:
+            todo.append(i)
+        else:
+            results[i] = Done(i, value)
+            reporter.advance(stage, labels[i], True)
+    for ran in executor.map(fn, [tasks[i] for i in todo]):
+        done = Done(todo[ran.index], ran.value, ran.error)
+        results[done.index] = done
+        if not done.ok:
+            reporter.error(stage, labels[done.index], str(done.error))
+        reporter.advance(stage, labels[done.index], done.ok)
+    reporter.finish(stage)
+    return [d for d in results if d is not None]
 
 
 def make_executor(

@@ -15,7 +15,7 @@ from typing import Any
 
 import polars as pl
 
-from ..executors import Executor, SerialExecutor
+from ..executors import Executor, SerialExecutor, run_stage
 from ..kernels.safeset import SafeSet
 from ..progress import Reporter
 from ..systems import System
@@ -94,7 +94,6 @@ def replay_flights(
     "failures": [...], "settings": {...}}``.
     """
     out = Path(out)
-    reporter = reporter or Reporter()
     doc: dict[str, Any] = {
         "system": system.name,
         "safe_set": safe_set.meta.get("disturbance"),
@@ -115,17 +114,13 @@ def replay_flights(
         tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed,
                       threshold, policy))  # fmt: skip
         names.append((flight.flight_id, plant.name))
-    results: list[Any] = [None] * len(tasks)
-    reporter.start("replay", len(tasks))
-    for done in (executor or SerialExecutor()).map(_replay_task, tasks):
-        fid = names[done.index][0]
-        if done.ok:
-            results[done.index] = done.value
-        else:
-            doc["failures"].append({"flight": fid, "error": str(done.error)})
-            reporter.error("replay", fid, str(done.error))
-        reporter.advance("replay", fid, done.ok)
-    reporter.finish("replay")
+    done = run_stage(executor or SerialExecutor(), _replay_task, tasks, "replay",
+                     [fid for fid, _ in names], reporter)  # fmt: skip
+    results = []
+    for (fid, _), d in zip(names, done, strict=True):
+        if not d.ok:
+            doc["failures"].append({"flight": fid, "error": str(d.error)})
+        results.append(d.value if d.ok else None)
     for (fid, plant_name), result in zip(names, results, strict=True):
         if result is None:
             continue

@@ -19,7 +19,7 @@ from typing import Any
 import jinja2
 from fpdf import FPDF
 
-from ..executors import Executor, SerialExecutor
+from ..executors import Executor, SerialExecutor, run_stage
 from ..kernels.safeset import SafeSet
 from ..progress import Reporter
 from ..systems.tables import DisturbanceTable
@@ -97,14 +97,12 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
          f"{f.flight_id}: under Omega_{f.omega}")
         for f in result.flights
     ]  # fmt: skip
-    pngs: list[bytes] = [b""] * len(tasks)
-    reporter.start("figures", len(tasks))
-    for done in executor.map(_flight_png, tasks):
-        if not done.ok:
-            raise RuntimeError(f"figure of {result.flights[done.index].flight_id}: {done.error}")
-        pngs[done.index] = done.value
-        reporter.advance("figures", result.flights[done.index].flight_id, True)
-    reporter.finish("figures")
+    labels = [f.flight_id for f in result.flights]
+    pngs = []
+    for d in run_stage(executor, _flight_png, tasks, "figures", labels, reporter):
+        if not d.ok:
+            raise RuntimeError(f"figure of {labels[d.index]}: {d.error}")
+        pngs.append(d.value)
     flights = [
         Figure(
             png,

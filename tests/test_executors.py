@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from reachaudit.executors import ProcessExecutor, SerialExecutor, make_executor
+from reachaudit.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
+from reachaudit.progress import Reporter
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -55,6 +56,52 @@ def test_every_item_comes_back_and_a_failing_one_does_not_stop_the_rest(kind: st
     assert {i: v for i, (v, e) in got.items() if e is None} == {0: 0, 1: 1, 2: 4, 5: 25}
     assert got[3][1] == "item 3 is a corrupt log"  # bad input: the message as it is
     assert got[4][1].startswith("TypeError: a bug (test_executors.py:")  # a bug: where
+
+
+class _Heard(Reporter):
+    def __init__(self) -> None:
+        self.events: list[tuple[str, ...]] = []
+
+    def start(self, stage: str, total: int) -> None:
+        self.events.append(("start", stage, str(total)))
+
+    def advance(self, stage: str, item: str, ok: bool) -> None:
+        self.events.append(("advance", item, str(ok)))
+
+    def error(self, stage: str, item: str, message: str) -> None:
+        self.events.append(("error", item, message))
+
+    def finish(self, stage: str) -> None:
+        self.events.append(("finish", stage))
+
+
+class _Counting(SerialExecutor):
+    def __init__(self) -> None:
+        super().__init__()
+        self.ran: list[int] = []
+
+    def map(self, fn, items):
+        items = list(items)
+        self.ran.extend(items)
+        return super().map(fn, items)
+
+
+def test_a_stage_takes_cache_hits_itself_and_returns_every_task_in_order() -> None:
+    executor, heard = _Counting(), _Heard()
+    hits = {1: -1, 5: -25}
+    done = run_stage(executor, _square_or_fail, list(range(6)), "learn",
+                     [f"item {i}" for i in range(6)], heard, hits.get)  # fmt: skip
+    assert executor.ran == [0, 2, 3, 4]  # the hits never reach a worker
+    assert [d.index for d in done] == list(range(6))
+    assert [d.value for d in done if d.ok] == [0, -1, 4, -25]
+    assert [d.error for d in done if not d.ok] == ["item 3 is a corrupt log", done[4].error]
+    assert heard.events[0] == ("start", "learn", "6") and heard.events[-1] == ("finish", "learn")
+    advanced = [e[1] for e in heard.events if e[0] == "advance"]
+    assert sorted(advanced) == [f"item {i}" for i in range(6)]
+    assert [e[1:] for e in heard.events if e[0] == "error"][0] == (
+        "item 3",
+        "item 3 is a corrupt log",
+    )
 
 
 def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Path) -> None:
