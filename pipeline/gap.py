@@ -33,6 +33,8 @@ import polars as pl
 import scipy.optimize
 import scipy.stats
 
+from ..executors import Executor, SerialExecutor, every_value, run_stage
+from ..progress import Reporter
 from ..systems import System
 from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates
@@ -387,17 +389,31 @@ def diagnose_channel(
     }
 
 
-def diagnose(system: System, flights: list[FlightData]) -> dict[str, Any]:
-    """The whole diagnosis as ``gap.json`` (CLI.md), every channel with residuals."""
+def _channel_task(task: tuple[System, list[FlightData], str]) -> dict[str, Any]:
+    """Worker: :func:`diagnose_channel` on one channel, over the whole library."""
+    system, flights, channel = task
+    return diagnose_channel(system, flights, channel, candidates(system))
+
+
+def diagnose(
+    system: System,
+    flights: list[FlightData],
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
+) -> dict[str, Any]:
+    """The whole diagnosis as ``gap.json`` (CLI.md), every channel with residuals; one
+    task per channel on ``executor`` (default: here, in order)."""
     if not flights:
         raise ValueError("no flight with residuals to diagnose")
-    library = candidates(system)
     measured = [
         c
         for k, c in enumerate(system.channel_names)
         if any(np.any(f.D[f.valid, k] != 0) for f in flights)
     ]
-    channels = {ch: diagnose_channel(system, flights, ch, library) for ch in measured}
+    tasks = [(system, flights, ch) for ch in measured]
+    done = run_stage(executor or SerialExecutor(), _channel_task, tasks, "diagnose", measured,
+                     reporter)  # fmt: skip
+    channels = dict(zip(measured, every_value(done, measured, "the diagnosis"), strict=True))
     effects = []
     for ch, rep in channels.items():
         base = rep["heldout_rms_nominal"]

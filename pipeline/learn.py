@@ -23,7 +23,7 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
-from ..executors import Executor, SerialExecutor, run_stage
+from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..progress import Reporter
 from ..systems import System
 from .gp import DisturbanceGP, GPError
@@ -200,10 +200,7 @@ def learn_batches(
         tasks.append((system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
     labels = [f"batch {entry['batch']}" for entry in batches]
     done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
-    errors = [f"{label}: {d.error}" for label, d in zip(labels, done, strict=True) if not d.ok]
-    if errors:
-        raise RuntimeError("; ".join(errors))
-    results = [d.value for d in done]
+    results = every_value(done, labels, "GP fitting")
     write_json(
         out / "learn.json",
         {

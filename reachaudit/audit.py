@@ -24,7 +24,7 @@ import polars as pl
 
 from . import __version__
 from .cache import Cache, digest, file_hash
-from .executors import Done, Executor, SerialExecutor, run_stage
+from .executors import Done, Executor, SerialExecutor, every_value, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
@@ -273,16 +273,14 @@ def _learn(
         # the batch's last flight and the one that calibrates it: all the fit needs
         needed = flights[last : last + 2]
         tasks.append((system, entry, out / "ingest", needed, settings, cache.root, key))
-    done = _run(executor, _learn_task, tasks, "learn", cache, reporter,
-                [f"batch {t[1]['batch']}" for t in tasks])  # fmt: skip
+    labels = [f"GP batch {t[1]['batch']}" for t in tasks]
+    done = _run(executor, _learn_task, tasks, "learn", cache, reporter, labels)
     tables, reports = [], []
-    for task, d in zip(tasks, done, strict=True):
-        if not d.ok:
-            raise RuntimeError(f"GP batch {task[1]['batch']} failed: {d.error}")
+    for task, folder in zip(tasks, every_value(done, labels, "GP fitting"), strict=True):
         k = task[1]["batch"]
         target = out / "learn" / f"batch_{k}"
         shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(Path(d.value) / f"batch_{k}", target)
+        shutil.copytree(Path(folder) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
@@ -352,12 +350,11 @@ def _kernels(
     labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
     done = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
     infos = []
-    for k, (table, d) in enumerate(zip([None, *tables], done, strict=True)):
-        if not d.ok:
-            raise RuntimeError(f"kernel Omega_{k} failed: {d.error}")
+    folders = every_value(done, labels, "the kernel solve")
+    for k, (table, folder) in enumerate(zip([None, *tables], folders, strict=True)):
         target = out / "kernels" / f"omega_{k}.npz"
         target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(Path(d.value) / "safe_set.npz", target)
+        shutil.copyfile(Path(folder) / "safe_set.npz", target)
         safe = SafeSet.load(target)
         source = "prior D0" if table is None else f"GP batch {k}"
         infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,

@@ -777,8 +777,9 @@ def demo(
                 raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
             with _workers(executor, jobs, None) as workers:
                 result, _ = _audit(logs, system, None, out / system, AuditSettings(), workers)
-            with err.status(f"gap diagnosis of the {system} logs"):
-                doc = _gap_doc(result.system, out / system / "ingest", out / system)
+                with _reporter(False) as reporter:
+                    doc = _gap_doc(result.system, out / system / "ingest", out / system,
+                                   workers, reporter)  # fmt: skip
             err.print(f"gap: {doc['verdict']}")
         err.print(
             f"demo reports: {out / 'quadrotor' / 'report.html'}, "
@@ -789,12 +790,15 @@ def demo(
     raise typer.Exit(_run(body))
 
 
-def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path, safety: bool = True) -> dict[str, Any]:
+def _gap_doc(
+    sys_model: Any, ingest_dir: Path, out: Path, workers: Any, reporter: Any, safety: bool = True
+) -> dict[str, Any]:
     """The gap diagnosis of an ingest folder, with the trajectory-level check of the
     selected effects (open loop over 0.5, 1 and 5 s windows, closed loop; for a system
     file with a ``[simulator]`` section, which flies the task) and, with ``safety``, the
     D(x) width and kernel volume with and without them, written as
-    ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``."""
+    ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``. Each stage runs on the
+    executor ``workers`` (one task per channel, flight, or side of the safety check)."""
     from .pipeline.gap import diagnose, load_flights
     from .replay.batch import finite, write_json
     from .replay.counterfactual import RecordedFlight
@@ -802,15 +806,17 @@ def _gap_doc(sys_model: Any, ingest_dir: Path, out: Path, safety: bool = True) -
     from .reports.gap_report import write_gap_reports
 
     flights = load_flights(sys_model, ingest_dir)
-    doc = diagnose(sys_model, flights)
+    doc = diagnose(sys_model, flights, workers, reporter)
     effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
     recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
     if sys_model.simulator:
-        doc["trajectory"] = divergence(sys_model, recorded, effects)
+        doc["trajectory"] = divergence(sys_model, recorded, effects, executor=workers,
+                                       reporter=reporter)  # fmt: skip
     if safety:
         from .gap_safety import safety_check
 
-        doc["safety"] = safety_check(sys_model, flights, doc, recorded=recorded)
+        doc["safety"] = safety_check(sys_model, flights, doc, recorded=recorded,
+                                     executor=workers, reporter=reporter)  # fmt: skip
     doc = finite(doc)
     write_json(doc, out / "gap.json")
     write_gap_reports(sys_model, flights, doc, out)
@@ -856,10 +862,8 @@ def gap(
         from .gap_validate import validate
         from .systems import load_system
 
-        with err.status("validating the diagnosis") as status:
-            doc = validate(
-                load_system(system), seeds, flights, duration, only=case, progress=status.update
-            )
+        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+            doc = validate(load_system(system), seeds, flights, duration, case, workers, reporter)
         from .reports.gap_report import write_validation_html
 
         write_json(finite(doc), out / "validation.json")
@@ -874,10 +878,10 @@ def gap(
             return validation()
         with _workers(executor, jobs, scheduler) as workers:
             sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
-        if not result.flights:
-            raise UsageError("no log could be read")
-        with err.status("diagnosing"):
-            doc = _gap_doc(sys_model, out / "ingest", out, safety)
+            if not result.flights:
+                raise UsageError("no log could be read")
+            with _reporter(as_json) as reporter:
+                doc = _gap_doc(sys_model, out / "ingest", out, workers, reporter, safety)
         err.print(doc["verdict"])
         err.print(f"wrote {out / 'gap.json'}, {out / 'gap.html'}, {out / 'gap.pdf'}")
         for fail in result.failures:

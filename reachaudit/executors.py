@@ -323,6 +323,19 @@ def run_stage(
     return [d for d in results if d is not None]
 
 
+class StageError(ValueError):
+    """Tasks of a stage that needs every one of them failed (the message lists them)."""
+
+
+def every_value(done: Sequence[Done], labels: Sequence[str], what: str) -> list[Any]:
+    """The values of a stage whose every task must succeed, in task order; a
+    :class:`StageError` naming each failed task (by its label) and its error otherwise."""
+    failed = [f"{labels[d.index]}: {d.error}" for d in done if not d.ok]
+    if failed:
+        raise StageError(f"{what} failed for " + "; ".join(failed))
+    return [d.value for d in done]
+
+
 def make_executor(
     kind: str = "processes",
     jobs: int | None = None,

@@ -14,12 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from .executors import Executor, SerialExecutor, every_value, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.effects import Candidate, FlightData, candidates
 from .pipeline.gp import DisturbanceGP
 from .pipeline.learn import TableGrid
+from .progress import Reporter
 from .replay.counterfactual import Plant, replay_flight
 from .replay.supervisors import Supervisor
 from .systems import System
@@ -84,6 +86,52 @@ def _state_only(cand: Candidate, system: System, p: np.ndarray) -> bool:
     return bool(np.allclose(a, b))
 
 
+def table_index(system: System, grid: Grid) -> np.ndarray:
+    """For each node of ``grid`` (the system's, C order), the index of the table node at
+    its GP inputs (a node of :meth:`TableGrid.for_system`'s points)."""
+    dims = [system.state_index(n) for n in system.gp_inputs]
+    idx = np.indices(grid.shape).reshape(grid.ndim, -1)[dims]
+    return np.ravel_multi_index(idx, TableGrid.for_system(system).shape)
+
+
+def _label_task(task: tuple[Any, ...]) -> dict[str, Any]:
+    """Worker: one channel's GP ``before`` or ``after`` the effects: its mean D(x) width
+    over the table grid and, with ``kernel``, the kernel under its box and the validated
+    supervisor's contractions on the ``recorded`` flights."""
+    system, c, label, X, y, chosen, kernel, recorded, m, seed = task
+    gp = _fit(system, X, y, seed)
+    mu_table, sd_table = gp.predict(TableGrid.for_system(system).points())
+    out: dict[str, Any] = {f"mean_width_{label}": round(float(np.mean(2 * m * sd_table)), 5)}
+    if not kernel:
+        return out
+    grid = Grid.for_system(system)
+    nodes = grid.points()
+    at = table_index(system, grid)
+    mu, sd = mu_table[at], sd_table[at]
+    centre = mu.copy()
+    zeros = np.zeros((len(nodes), system.nu))
+    sig = np.zeros((len(nodes), len(system.signal_names)))
+    for cd, p in chosen:
+        centre += cd.effect.batch(nodes, zeros, zeros, sig, p)
+    lo = np.repeat(system.d_prior_lo[None, :], len(nodes), axis=0)
+    hi = np.repeat(system.d_prior_hi[None, :], len(nodes), axis=0)
+    lo[:, c], hi[:, c] = centre - m * sd, centre + m * sd
+    sol = solve(system, grid, DisturbanceBox(lo, hi, f"gap {label}"),
+                SolverSettings.with_accuracy("fast"))  # fmt: skip
+    out[f"kernel_volume_{label}"] = round(sol.volume_fraction, 4)
+    out[f"kernel_converged_{label}"] = sol.converged
+    if recorded:
+        safe = SafeSet.from_solution(system, sol)
+        bound = _GPBound(system, c, gp, m, chosen)
+        count = 0
+        for flight in recorded:
+            sup = Supervisor("validated", system, safe, bound)  # type: ignore[arg-type]
+            r = replay_flight(system, flight, Plant("recorded"), sup, "recorded")
+            count += int(r.metrics["contractions"])
+        out[f"contractions_{label}"] = count
+    return out
+
+
 def safety_check(
     system: System,
     flights: list[FlightData],
@@ -91,17 +139,17 @@ def safety_check(
     m: float = 2.0,
     seed: int = 0,
     recorded: list[Any] | None = None,
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
 ) -> dict[str, Any]:
     """Per channel with selected effects: mean D(x) width over the table grid before and
     after, the kernel volumes under both (when the effects depend on the state only),
     and, given the ``recorded`` flights, the validated supervisor's contractions when
-    they are replayed on their recorded residual under each kernel and bound."""
+    they are replayed on their recorded residual under each kernel and bound. One task
+    per channel and side (before, after) on ``executor`` (default: here, in order)."""
     by_name = {c.name: c for c in candidates(system)}
     dims = [system.state_index(n) for n in system.gp_inputs]
-    table = TableGrid.for_system(system).points()
-    grid = Grid.for_system(system)
-    nodes = grid.points()
-    out: dict[str, Any] = {}
+    tasks, labels, channels, kernel = [], [], [], {}
     for channel, rep in doc["channels"].items():
         if not rep["selected"] or channel not in system.learned_channels:
             continue
@@ -111,51 +159,27 @@ def safety_check(
             for n in rep["selected"]
             if rep["params"].get(n)
         ]
+        kernel[channel] = all(_state_only(cd, system, p) for cd, p in chosen)
         raw = [f.D[:, c] for f in flights]
         rest = [
             f.D[:, c] - sum((cd.feature(f, p) for cd, p in chosen), np.zeros(len(f.t)))
             for f in flights
         ]
-        before = _fit(system, *_samples(flights, raw, dims, seed), seed)
-        after = _fit(system, *_samples(flights, rest, dims, seed), seed)
-        _, sd_b = before.predict(table)
-        _, sd_a = after.predict(table)
-        entry: dict[str, Any] = {
-            "mean_width_before": round(float(np.mean(2 * m * sd_b)), 5),
-            "mean_width_after": round(float(np.mean(2 * m * sd_a)), 5),
-        }
-        if all(_state_only(cd, system, p) for cd, p in chosen):
-            boxes = {}
-            for label, gp, extra in (("before", before, None), ("after", after, chosen)):
-                mu, sd = gp.predict(nodes[:, dims])
-                centre = mu.copy()
-                if extra:
-                    zeros = np.zeros((len(nodes), system.nu))
-                    sig = np.zeros((len(nodes), len(system.signal_names)))
-                    for cd, p in extra:
-                        centre += cd.effect.batch(nodes, zeros, zeros, sig, p)
-                lo = np.repeat(system.d_prior_lo[None, :], len(nodes), axis=0)
-                hi = np.repeat(system.d_prior_hi[None, :], len(nodes), axis=0)
-                lo[:, c], hi[:, c] = centre - m * sd, centre + m * sd
-                boxes[label] = DisturbanceBox(lo, hi, f"gap {label}")
-            settings = SolverSettings.with_accuracy("fast")
-            bounds = {
-                "before": _GPBound(system, c, before, m, []),
-                "after": _GPBound(system, c, after, m, chosen),
-            }
-            for label, box in boxes.items():
-                sol = solve(system, grid, box, settings)
-                entry[f"kernel_volume_{label}"] = round(sol.volume_fraction, 4)
-                entry[f"kernel_converged_{label}"] = sol.converged
-                if recorded:
-                    safe = SafeSet.from_solution(system, sol)
-                    count = 0
-                    for flight in recorded:
-                        sup = Supervisor("validated", system, safe, bounds[label])  # type: ignore[arg-type]
-                        r = replay_flight(system, flight, Plant("recorded"), sup, "recorded")
-                        count += int(r.metrics["contractions"])
-                    entry[f"contractions_{label}"] = count
-        else:
-            entry["kernel"] = "not compared: a selected effect depends on the control"
-        out[channel] = entry
+        for label, resid, extra in (("before", raw, []), ("after", rest, chosen)):
+            X, y = _samples(flights, resid, dims, seed)
+            tasks.append((system, c, label, X, y, extra, kernel[channel], recorded, m, seed))
+            labels.append(f"{channel} {label} the effects")
+            channels.append(channel)
+    done = run_stage(executor or SerialExecutor(), _label_task, tasks, "safety", labels,
+                     reporter)  # fmt: skip
+    sides = every_value(done, labels, "the safety check")
+    out: dict[str, Any] = {}
+    order = ("mean_width_before", "mean_width_after", "kernel_volume_before",
+             "kernel_converged_before", "contractions_before", "kernel_volume_after",
+             "kernel_converged_after", "contractions_after")  # fmt: skip
+    for channel, before, after in zip(channels[::2], sides[::2], sides[1::2], strict=True):
+        both = {**before, **after}
+        out[channel] = {key: both[key] for key in order if key in both}
+        if not kernel[channel]:
+            out[channel]["kernel"] = "not compared: a selected effect depends on the control"
     return out

@@ -17,12 +17,14 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
+from .executors import Executor, SerialExecutor, every_value, run_stage
 from .pipeline.gap import diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
+from .progress import Reporter
 from .replay.campaign import simulate_campaign
-from .systems import System, load_system
-from .systems.model import BUILTIN, _file_text
+from .systems import System
+from .systems.model import BUILTIN, _file_text, system_from_text
 
 #: The effect outside every library: a smooth altitude-periodic force (quadrotor) or a
 #: position-dependent one (cart-pole) that no vocabulary effect has the shape of.
@@ -36,7 +38,7 @@ PAIRS = {
 }
 
 
-def _outside_system(system: System, folder: Path) -> System:
+def _outside_system(system: System) -> System:
     """The system file plus one effect the diagnoser's library does not hold."""
     channel, expr, param, value = OUTSIDE[system.name]
     text, _ = _file_text(system.name if system.name in BUILTIN else system.source)
@@ -45,9 +47,7 @@ def _outside_system(system: System, folder: Path) -> System:
         f'\n[effects.outside_library]\nchannel = "{channel}"\nexpr = "{expr}"\n'
         f"params = {{ {param} = {{ {bounds} }} }}\n"
     )
-    path = folder / f"{system.name}_outside.toml"
-    path.write_text(text)
-    return load_system(path)
+    return system_from_text(text, f"{system.name}_outside.toml")
 
 
 def cases(system: System) -> list[tuple[str, list[str]]]:
@@ -110,76 +110,74 @@ def _magnitudes(
     return out
 
 
+def _run(task: tuple[Any, ...]) -> dict[str, Any]:
+    """Worker: one case and seed, simulated, ingested and diagnosed in a folder of its
+    own; its row of the validation."""
+    system, plant, case, names, seed, flights, duration = task
+    rng = np.random.default_rng([seed, zlib.crc32(case.encode())])
+    effects = _magnitudes(plant, names, rng)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        simulate_campaign(plant, folder / "logs", flights, duration, effects, seed=1000 + seed)
+        logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
+        ingest_logs(logs, system, load_profile(system.name), folder / "ingest", seed=seed)
+        doc = diagnose(system, load_flights(system, folder / "ingest"))
+    truth = set(names) - {"outside_library"}
+    selected = set(doc["selected"])
+    groups = [set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]]
+    named = selected == truth or any(
+        truth <= g | selected and selected <= g | truth for g in groups
+    )
+    # the channel where the plant's effects act (all channels for "none")
+    acting = {plant.effect(n).channel_name for n in names} or set(doc["channels"])
+    unexplained = any(
+        ch["unexplained_significant"] or (ch["significant_gap"] and not ch["selected"])
+        for name, ch in doc["channels"].items()
+        if name in acting
+    )
+    errors = {}
+    for name in truth & selected:
+        fitted = next(e["params"] for e in doc["effects"] if e["name"] == name)
+        errors[name] = {k: round(fitted[k] - v, 5) for k, v in effects[name].items() if k in fitted}
+    return {
+        "case": case,
+        "seed": seed,
+        "effects": effects,
+        "selected": sorted(selected),
+        "correct": named if case != "outside_library" else (unexplained and not _claims_most(doc)),
+        "unexplained": unexplained,
+        "param_errors": errors,
+        "rms": {
+            ch: [r["heldout_rms_nominal"], r["heldout_rms_final"], r["noise_level"]]
+            for ch, r in doc["channels"].items()
+        },
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
 def validate(
     system: System,
     seeds: int = 5,
     flights: int = 3,
     duration: float = 30.0,
     only: list[str] | None = None,
-    progress: Any = None,
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
 ) -> dict[str, Any]:
-    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case."""
-    say = progress or (lambda _t: None)
-    profile = load_profile(system.name)
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        outside = _outside_system(system, root) if system.name in OUTSIDE else None
-        for case, names in cases(system):
-            if only and case not in only:
-                continue
-            for seed in range(seeds):
-                rng = np.random.default_rng([seed, zlib.crc32(case.encode())])
-                plant = outside if case == "outside_library" else system
-                effects = _magnitudes(plant, names, rng)
-                say(f"{case} seed {seed}")
-                start = time.perf_counter()
-                folder = root / f"{case}_{seed}"
-                simulate_campaign(
-                    plant, folder / "logs", flights, duration, effects, seed=1000 + seed
-                )
-                logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
-                ingest_logs(logs, system, profile, folder / "ingest", seed=seed)
-                doc = diagnose(system, load_flights(system, folder / "ingest"))
-                truth = set(names) - {"outside_library"}
-                selected = set(doc["selected"])
-                groups = [
-                    set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]
-                ]
-                named = selected == truth or any(
-                    truth <= g | selected and selected <= g | truth for g in groups
-                )
-                # the channel where the plant's effects act (all channels for "none")
-                acting = {plant.effect(n).channel_name for n in names} or set(doc["channels"])
-                unexplained = any(
-                    ch["unexplained_significant"] or (ch["significant_gap"] and not ch["selected"])
-                    for name, ch in doc["channels"].items()
-                    if name in acting
-                )
-                errors = {}
-                for name in truth & selected:
-                    fitted = next(e["params"] for e in doc["effects"] if e["name"] == name)
-                    errors[name] = {
-                        k: round(fitted[k] - v, 5) for k, v in effects[name].items() if k in fitted
-                    }
-                rows.append(
-                    {
-                        "case": case,
-                        "seed": seed,
-                        "effects": effects,
-                        "selected": sorted(selected),
-                        "correct": named
-                        if case != "outside_library"
-                        else (unexplained and not _claims_most(doc)),
-                        "unexplained": unexplained,
-                        "param_errors": errors,
-                        "rms": {
-                            ch: [r["heldout_rms_nominal"], r["heldout_rms_final"], r["noise_level"]]
-                            for ch, r in doc["channels"].items()
-                        },
-                        "seconds": round(time.perf_counter() - start, 1),
-                    }
-                )
+    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case;
+    one task per case and seed on ``executor`` (default: here, in order)."""
+    outside = _outside_system(system) if system.name in OUTSIDE else None
+    tasks = [
+        (system, outside if case == "outside_library" else system, case, names, seed, flights,
+         duration)
+        for case, names in cases(system)
+        if not only or case in only
+        for seed in range(seeds)
+    ]  # fmt: skip
+    labels = [f"{t[2]} seed {t[4]}" for t in tasks]
+    done = run_stage(executor or SerialExecutor(), _run, tasks, "validate", labels, reporter)
+    rows = every_value(done, labels, "the validation")
     table: dict[str, dict[str, int]] = {}
     for r in rows:
         verdict = ", ".join(r["selected"]) or "none"

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from ..executors import Executor, SerialExecutor, every_value, run_stage
+from ..progress import Reporter
 from ..systems import System
 from .counterfactual import Plant, RecordedFlight, _Recorded, replay_flight
 from .simulator import simulate_flight
@@ -47,30 +49,49 @@ def open_loop(
     return np.asarray(errors)
 
 
+def _flight_errors(task: tuple[Any, ...]) -> dict[str, Any]:
+    """Worker: one flight's open-loop end errors per horizon and closed-loop tracked-state
+    errors, under the nominal model and with the effects."""
+    system, flight, effects, horizons = task
+    i = system.state_index(system.tracked or system.state_names[0])
+    out: dict[str, Any] = {"open": {}, "closed": {}}
+    for h in horizons:
+        out["open"][h] = (open_loop(system, flight, {}, h), open_loop(system, flight, effects, h))
+    for label, eff in (("rms_nominal", {}), ("rms_with_effects", dict(effects))):
+        r = replay_flight(system, flight, Plant("learned", eff), None, desired="controller")
+        z = np.interp(flight.t, r.trace["t"].to_numpy(), r.trace[system.state_names[i]].to_numpy())
+        out["closed"][label] = z - flight.x[:, i]
+    return out
+
+
+def _rms(errors: np.ndarray) -> float | None:
+    return round(float(np.sqrt(np.mean(errors**2))), 5) if errors.size else None
+
+
 def divergence(
     system: System,
     flights: list[RecordedFlight],
     effects: Mapping[str, Any],
     horizons: tuple[float, ...] = (0.5, 1.0, 5.0),
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
 ) -> dict[str, Any]:
     """Per horizon, the RMS open-loop end error under the nominal model and under the
-    nominal model plus ``effects``; and the closed-loop RMS tracked-state error."""
+    nominal model plus ``effects``; and the closed-loop RMS tracked-state error. One task
+    per flight on ``executor`` (default: here, in order)."""
+    tasks = [(system, f, dict(effects), horizons) for f in flights]
+    done = run_stage(executor or SerialExecutor(), _flight_errors, tasks, "trajectories",
+                     [f.flight_id for f in flights], reporter)  # fmt: skip
+    per = every_value(done, [f.flight_id for f in flights], "the trajectory check")
     out: dict[str, Any] = {"state": system.tracked, "open_loop": {}, "closed_loop": {}}
     for h in horizons:
-        before = np.concatenate([open_loop(system, f, {}, h) for f in flights])
-        after = np.concatenate([open_loop(system, f, effects, h) for f in flights])
+        before = np.concatenate([p["open"][h][0] for p in per])
+        after = np.concatenate([p["open"][h][1] for p in per])
         out["open_loop"][f"{h:g}s"] = {
             "windows": int(before.size),
-            "rms_nominal": round(float(np.sqrt(np.mean(before**2))), 5) if before.size else None,
-            "rms_with_effects": round(float(np.sqrt(np.mean(after**2))), 5) if after.size else None,
+            "rms_nominal": _rms(before),
+            "rms_with_effects": _rms(after),
         }
-    i = system.state_index(system.tracked or system.state_names[0])
-    for label, eff in (("rms_nominal", {}), ("rms_with_effects", dict(effects))):
-        errs = []
-        for f in flights:
-            r = replay_flight(system, f, Plant("learned", eff), None, desired="controller")
-            z = np.interp(f.t, r.trace["t"].to_numpy(), r.trace[system.state_names[i]].to_numpy())
-            errs.append(z - f.x[:, i])
-        e = np.concatenate(errs)
-        out["closed_loop"][label] = round(float(np.sqrt(np.mean(e**2))), 5)
+    for label in ("rms_nominal", "rms_with_effects"):
+        out["closed_loop"][label] = _rms(np.concatenate([p["closed"][label] for p in per]))
     return out

@@ -19,7 +19,7 @@ from typing import Any
 import jinja2
 from fpdf import FPDF
 
-from ..executors import Executor, SerialExecutor, run_stage
+from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..kernels.safeset import SafeSet
 from ..progress import Reporter
 from ..systems.tables import DisturbanceTable
@@ -98,11 +98,8 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
         for f in result.flights
     ]  # fmt: skip
     labels = [f.flight_id for f in result.flights]
-    pngs = []
-    for d in run_stage(executor, _flight_png, tasks, "figures", labels, reporter):
-        if not d.ok:
-            raise RuntimeError(f"figure of {labels[d.index]}: {d.error}")
-        pngs.append(d.value)
+    done = run_stage(executor, _flight_png, tasks, "figures", labels, reporter)
+    pngs = every_value(done, labels, "drawing the figures")
     flights = [
         Figure(
             png,

@@ -98,10 +98,8 @@ def test_a_stage_takes_cache_hits_itself_and_returns_every_task_in_order() -> No
     assert heard.events[0] == ("start", "learn", "6") and heard.events[-1] == ("finish", "learn")
     advanced = [e[1] for e in heard.events if e[0] == "advance"]
     assert sorted(advanced) == [f"item {i}" for i in range(6)]
-    assert [e[1:] for e in heard.events if e[0] == "error"][0] == (
-        "item 3",
-        "item 3 is a corrupt log",
-    )
+    errors = [e[1:] for e in heard.events if e[0] == "error"]
+    assert errors[0] == ("item 3", "item 3 is a corrupt log") and len(errors) == 2
 
 
 def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Path) -> None:
