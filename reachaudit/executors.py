@@ -7,7 +7,7 @@ the others. Three implementations:
 * ``serial``: in this process, in order;
 * ``processes`` (the default): ``jobs`` local worker processes (``spawn``);
 * ``dask``: a Dask distributed cluster, an existing one (``scheduler`` address) or a
-  ``LocalCluster`` started for the run (the optional ``dask`` extra).
+  ``LocalCluster`` started for the run (the optional ``distributed`` extra).
 
 Workers run one task at a time with their thread pools (BLAS, OpenMP, polars, Numba)
 capped at ``threads`` so that ``jobs`` workers do not oversubscribe the cores. They
@@ -80,6 +80,10 @@ def run_task(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
     except Exception as exc:  # a bug: still reported, never fatal to the other items
         where = traceback.extract_tb(exc.__traceback__)[-1]
         return False, f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
+
+
+class ExecutorError(ValueError):
+    """An executor that cannot start (no scheduler, no worker, a missing extra)."""
 
 
 class Executor(Protocol):
@@ -228,8 +232,9 @@ class DaskExecutor:
     """Tasks on a Dask distributed cluster: ``scheduler`` (``tcp://host:port``) or a
     ``LocalCluster`` of ``jobs`` single-threaded worker processes started here.
 
-    The scheduler reruns a task whose worker died (up to ``retries`` + 1 deaths, Dask's
-    ``allowed-failures``). Every worker gets the thread caps of :func:`worker_env` on
+    An existing scheduler must be reachable within ``connect_s`` seconds and have a
+    worker by then. The scheduler reruns a task whose worker died (up to ``retries`` + 1
+    deaths, Dask's ``allowed-failures``). Every worker gets the thread caps of :func:`worker_env` on
     connection, which holds for polars and Numba if no task has loaded them yet; workers
     of an existing cluster need this package installed.
     """
@@ -242,13 +247,14 @@ class DaskExecutor:
         jobs: int = 2,
         threads: int = 1,
         retries: int = 2,
+        connect_s: float = 30.0,
     ) -> None:
         try:
             import dask
             from distributed import Client, LocalCluster
         except ImportError:
-            raise RuntimeError(
-                "--executor dask needs the dask extra: pip install 'reachaudit[distributed]'"
+            raise ExecutorError(
+                "--executor dask needs the distributed extra: pip install 'reachaudit[distributed]'"
             ) from None
         # The caps are not put in Dask's pre-spawn environment: a LocalCluster's nannies
         # set that in this process, where Numba then refuses the changed thread count.
@@ -259,7 +265,21 @@ class DaskExecutor:
                                          processes=True, dashboard_address=None)  # fmt: skip
             self._client = Client(self._cluster)
         else:
-            self._client = Client(scheduler)
+            try:
+                self._client = Client(scheduler, timeout=connect_s)
+            except (OSError, TimeoutError) as exc:
+                raise ExecutorError(
+                    f"cannot reach the Dask scheduler at {scheduler} ({exc}); is it running, "
+                    "and is the address the one it printed?"
+                ) from None
+            try:
+                self._client.wait_for_workers(1, timeout=connect_s)
+            except (OSError, TimeoutError):
+                self._client.close()
+                raise ExecutorError(
+                    f"the Dask scheduler at {scheduler} has no worker after {connect_s:g} s; "
+                    "start some with: dask worker " + scheduler
+                ) from None
         self._client.run(_init_worker, threads)
         self.workers = len(self._client.scheduler_info()["workers"])
 

@@ -141,11 +141,13 @@ GRID = "21,21,15"
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    """Four short simulated quadrotor flights."""
+    """Four short simulated quadrotor flights with drag, which the gap diagnosis names
+    (so that its safety check has work)."""
     out = tmp_path_factory.mktemp("campaign")
     subprocess.run(
         [sys.executable, "-m", "reachaudit", "simulate", "--system", "quadrotor", "--flights",
-         "4", "--duration", "12", "--seed", "11", "--out", str(out)],
+         "4", "--duration", "12", "--seed", "11", "--effect", "linear_drag=0.5",
+         "--out", str(out)],
         check=True, capture_output=True,
     )  # fmt: skip
     return sorted(out.glob("*.mcap"))
@@ -173,9 +175,19 @@ def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory)
     return out
 
 
+@pytest.fixture(scope="module")
+def serial_gap(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("serial_gap")
+    done = _cli("gap", *map(str, campaign), "--out", str(out), *_executor_args("serial"))
+    assert done.returncode in (0, 1), done.stderr
+    doc = json.loads((out / "gap.json").read_text())
+    assert "linear_drag" in doc["selected"] and doc["safety"]["accel"]["kernel_volume_after"]
+    return out
+
+
 @pytest.mark.parametrize("kind", ["processes", "dask"])
 def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
-    kind: str, campaign: list[Path], serial_audit: Path, tmp_path: Path
+    kind: str, campaign: list[Path], serial_audit: Path, serial_gap: Path, tmp_path: Path
 ) -> None:
     if kind == "dask":
         pytest.importorskip("distributed")
@@ -186,13 +198,67 @@ def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["executor"] == {"kind": kind, "workers": 2}
-    gaps = []
-    for k in ("serial", kind):
-        gap = _cli("gap", *map(str, campaign), "--no-safety", "--out", str(tmp_path / f"g{k}"),
-                   *_executor_args(k))  # fmt: skip
-        assert gap.returncode in (0, 1), gap.stderr  # 1: a gap no effect explains
-        gaps.append(_sha(tmp_path / f"g{k}" / "gap.json"))
-    assert gaps[0] == gaps[1]
+    gap = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"), *_executor_args(kind))
+    assert gap.returncode in (0, 1), gap.stderr  # 1: a gap no effect explains
+    assert _sha(tmp_path / "gap" / "gap.json") == _sha(serial_gap / "gap.json")
+
+
+@pytest.fixture
+def dask_cluster(tmp_path: Path):
+    """An external Dask scheduler and two single-threaded workers, as separate processes
+    (``dask scheduler``, ``dask worker``); yields the scheduler's address."""
+    pytest.importorskip("distributed")
+    from distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--port", "0",
+         "--no-dashboard", "--scheduler-file", str(info)], **quiet,
+    )  # fmt: skip
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(info),
+         "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], **quiet,
+    )  # fmt: skip
+    try:
+        with Client(scheduler_file=str(info), timeout="60s") as client:
+            client.wait_for_workers(2, timeout=60)
+            address = client.scheduler.address
+        yield address
+    finally:
+        for proc in (worker, scheduler):
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def test_campaign_on_an_external_dask_scheduler_matches_serial(
+    campaign: list[Path], serial_audit: Path, dask_cluster: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "external"
+    done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+                "--executor", "dask", "--scheduler", dask_cluster)  # fmt: skip
+    assert done.returncode in (0, 1), done.stderr
+    assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["executor"] == {"kind": "dask", "workers": 2}
+
+
+def test_an_unreachable_scheduler_or_one_without_workers_is_a_clear_error() -> None:
+    pytest.importorskip("distributed")
+    from distributed import LocalCluster
+
+    from reachaudit.executors import DaskExecutor, ExecutorError
+
+    with pytest.raises(ExecutorError, match=r"cannot reach the Dask scheduler at tcp://127\."):
+        DaskExecutor("tcp://127.0.0.1:9", connect_s=2)
+    with (
+        LocalCluster(n_workers=0, processes=False, dashboard_address=None) as empty,
+        pytest.raises(ExecutorError, match="has no worker after 2 s; start some with"),
+    ):
+        DaskExecutor(empty.scheduler_address, connect_s=2)
 
 
 def _children(pid: int) -> list[int]:
