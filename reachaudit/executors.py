@@ -234,9 +234,9 @@ class DaskExecutor:
 
     An existing scheduler must be reachable within ``connect_s`` seconds and have a
     worker by then. The scheduler reruns a task whose worker died (up to ``retries`` + 1
-    deaths, Dask's ``allowed-failures``). Every worker gets the thread caps of :func:`worker_env` on
-    connection, which holds for polars and Numba if no task has loaded them yet; workers
-    of an existing cluster need this package installed.
+    deaths, Dask's ``allowed-failures``). Every worker gets the thread caps of
+    :func:`worker_env` on connection, which holds for polars and Numba if no task has
+    loaded them yet; workers of an existing cluster need this package installed.
     """
 
     name = "dask"

@@ -94,14 +94,14 @@ def table_index(system: System, grid: Grid) -> np.ndarray:
     return np.ravel_multi_index(idx, TableGrid.for_system(system).shape)
 
 
-def _label_task(task: tuple[Any, ...]) -> dict[str, Any]:
+def _side_task(task: tuple[Any, ...]) -> dict[str, Any]:
     """Worker: one channel's GP ``before`` or ``after`` the effects: its mean D(x) width
     over the table grid and, with ``kernel``, the kernel under its box and the validated
     supervisor's contractions on the ``recorded`` flights."""
-    system, c, label, X, y, chosen, kernel, recorded, m, seed = task
+    system, c, side, X, y, chosen, kernel, recorded, m, seed = task
     gp = _fit(system, X, y, seed)
     mu_table, sd_table = gp.predict(TableGrid.for_system(system).points())
-    out: dict[str, Any] = {f"mean_width_{label}": round(float(np.mean(2 * m * sd_table)), 5)}
+    out: dict[str, Any] = {f"mean_width_{side}": round(float(np.mean(2 * m * sd_table)), 5)}
     if not kernel:
         return out
     grid = Grid.for_system(system)
@@ -116,10 +116,10 @@ def _label_task(task: tuple[Any, ...]) -> dict[str, Any]:
     lo = np.repeat(system.d_prior_lo[None, :], len(nodes), axis=0)
     hi = np.repeat(system.d_prior_hi[None, :], len(nodes), axis=0)
     lo[:, c], hi[:, c] = centre - m * sd, centre + m * sd
-    sol = solve(system, grid, DisturbanceBox(lo, hi, f"gap {label}"),
+    sol = solve(system, grid, DisturbanceBox(lo, hi, f"gap {side}"),
                 SolverSettings.with_accuracy("fast"))  # fmt: skip
-    out[f"kernel_volume_{label}"] = round(sol.volume_fraction, 4)
-    out[f"kernel_converged_{label}"] = sol.converged
+    out[f"kernel_volume_{side}"] = round(sol.volume_fraction, 4)
+    out[f"kernel_converged_{side}"] = sol.converged
     if recorded:
         safe = SafeSet.from_solution(system, sol)
         bound = _GPBound(system, c, gp, m, chosen)
@@ -128,7 +128,7 @@ def _label_task(task: tuple[Any, ...]) -> dict[str, Any]:
             sup = Supervisor("validated", system, safe, bound)  # type: ignore[arg-type]
             r = replay_flight(system, flight, Plant("recorded"), sup, "recorded")
             count += int(r.metrics["contractions"])
-        out[f"contractions_{label}"] = count
+        out[f"contractions_{side}"] = count
     return out
 
 
@@ -165,12 +165,12 @@ def safety_check(
             f.D[:, c] - sum((cd.feature(f, p) for cd, p in chosen), np.zeros(len(f.t)))
             for f in flights
         ]
-        for label, resid, extra in (("before", raw, []), ("after", rest, chosen)):
+        for side, resid, extra in (("before", raw, []), ("after", rest, chosen)):
             X, y = _samples(flights, resid, dims, seed)
-            tasks.append((system, c, label, X, y, extra, kernel[channel], recorded, m, seed))
-            labels.append(f"{channel} {label} the effects")
+            tasks.append((system, c, side, X, y, extra, kernel[channel], recorded, m, seed))
+            labels.append(f"{channel} {side} the effects")
             channels.append(channel)
-    done = run_stage(executor or SerialExecutor(), _label_task, tasks, "safety", labels,
+    done = run_stage(executor or SerialExecutor(), _side_task, tasks, "safety", labels,
                      reporter)  # fmt: skip
     sides = every_value(done, labels, "the safety check")
     out: dict[str, Any] = {}
