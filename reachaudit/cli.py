@@ -171,8 +171,10 @@ def _workers(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Any
         raise UsageError(str(exc)) from None
     try:
         yield executor
-    finally:
-        executor.close()
+    except BaseException:  # Ctrl-C or a failure: the running tasks are not waited for
+        executor.close(abandon=True)
+        raise
+    executor.close()
 
 
 def _reporter(as_json: bool) -> Any:

@@ -21,6 +21,7 @@ to ``retries`` times. ``fn`` must be a module-level function and items picklable
 from __future__ import annotations
 
 import os
+import signal
 import threading
 import time
 import traceback
@@ -96,8 +97,9 @@ class Executor(Protocol):
         """A :class:`Done` per item, in the order they finish."""
         ...
 
-    def close(self) -> None:
-        """Release the workers."""
+    def close(self, abandon: bool = False) -> None:
+        """Release the workers; with ``abandon`` (an interrupted run) stop the tasks still
+        running instead of waiting for them."""
         ...
 
 
@@ -120,7 +122,7 @@ class SerialExecutor:
                 ok, value = run_task(fn, item)
             yield Done(i, value) if ok else Done(i, error=value)
 
-    def close(self) -> None:
+    def close(self, abandon: bool = False) -> None:
         """Nothing to release."""
 
 
@@ -136,9 +138,11 @@ def _init_worker(threads: int) -> None:
 
 
 def _init_local_worker(threads: int) -> None:
-    """Local worker start (:func:`_init_worker`); it also exits when its parent is gone
-    (killed with SIGKILL, which leaves no chance to stop the pool)."""
+    """Local worker start (:func:`_init_worker`). Ctrl-C is left to the parent, which
+    stops the workers itself; a worker also exits when its parent is gone (killed with
+    SIGKILL, which leaves no chance to stop the pool)."""
     _init_worker(threads)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     parent = os.getppid()
 
     def watch() -> None:
@@ -192,7 +196,9 @@ class ProcessExecutor:
             if not isolated:
                 queue = []
             while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                # short waits: with polars loaded, a blocked wait held Ctrl-C back until a
+                # task ended
+                finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
                 broken = False
                 for future in finished:
                     i = pending.pop(future)
@@ -221,9 +227,24 @@ class ProcessExecutor:
             self._pool.shutdown(wait=False, cancel_futures=True)
         self._pool = None
 
-    def close(self) -> None:
-        """Stop the workers."""
-        if self._pool is not None:
+    def _terminate(self) -> None:
+        """Stop the pool and kill its workers mid-task."""
+        if self._pool is None:
+            return
+        # the pool offers no public way to stop a running task before Python 3.14
+        workers = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers:
+            proc.terminate()
+        for proc in workers:
+            proc.join(timeout=10)
+        self._pool = None
+
+    def close(self, abandon: bool = False) -> None:
+        """Stop the workers, after their running tasks unless ``abandon``."""
+        if abandon:
+            self._terminate()
+        elif self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
@@ -300,8 +321,9 @@ class DaskExecutor:
                 continue
             yield Done(i, value) if ok else Done(i, error=value)
 
-    def close(self) -> None:
-        """Disconnect (and stop the local cluster)."""
+    def close(self, abandon: bool = False) -> None:
+        """Disconnect (and stop the local cluster, whose workers stop mid-task); the
+        scheduler drops the tasks of a disconnected client, so ``abandon`` needs no more."""
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()

@@ -114,6 +114,47 @@ def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Pat
     assert dead[0][1] == "its worker died 3 times"
 
 
+_SLOW_CAMPAIGN = """
+import sys, os, time
+from pathlib import Path
+from reachaudit.executors import ProcessExecutor
+import polars as pl
+
+pl.DataFrame({"a": [1.0]}).sum()  # polars' threads running: a blocked wait misses Ctrl-C
+
+def slow(marker):
+    Path(marker).write_text(str(os.getpid()))
+    time.sleep(300)
+
+if __name__ == "__main__":
+    executor = ProcessExecutor(2)
+    try:
+        for _ in executor.map(slow, sys.argv[1:]):
+            pass
+    except KeyboardInterrupt:
+        executor.close(abandon=True)
+        sys.exit(130)
+"""
+
+
+def test_ctrl_c_stops_running_tasks_at_once_and_leaves_no_worker(tmp_path: Path) -> None:
+    script = tmp_path / "slow_campaign.py"
+    script.write_text(_SLOW_CAMPAIGN)
+    markers = [tmp_path / f"started{i}" for i in range(2)]
+    proc = subprocess.Popen([sys.executable, str(script), *map(str, markers)])
+    deadline = time.monotonic() + 60
+    while not all(m.exists() and m.read_text() for m in markers):
+        assert time.monotonic() < deadline and proc.poll() is None, "the tasks never started"
+        time.sleep(0.1)
+    workers = [int(m.read_text()) for m in markers]
+    start = time.monotonic()
+    proc.send_signal(signal.SIGINT)  # the tasks would run for 5 more minutes
+    assert proc.wait(timeout=30) == 130
+    assert time.monotonic() - start < 10
+    time.sleep(0.5)
+    assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+
+
 def test_serial_is_the_fallback_for_one_job() -> None:
     assert isinstance(make_executor("processes", jobs=1), SerialExecutor)
     with pytest.raises(ValueError, match="--scheduler needs --executor dask"):
