@@ -217,18 +217,29 @@ def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory)
 
 
 @pytest.fixture(scope="module")
-def serial_gap(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("serial_gap")
-    done = _cli("gap", *map(str, campaign), "--out", str(out), *_executor_args("serial"))
-    assert done.returncode in (0, 1), done.stderr
-    doc = json.loads((out / "gap.json").read_text())
+def serial_gaps(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The serial gap diagnosis of the campaign, with its safety check and without."""
+    outs = {}
+    for safety in (True, False):
+        out = tmp_path_factory.mktemp("serial_gap")
+        done = _cli("gap", *map(str, campaign), "--out", str(out), *_executor_args("serial"),
+                    *([] if safety else ["--no-safety"]))  # fmt: skip
+        assert done.returncode in (0, 1), done.stderr
+        outs[safety] = out
+    doc = json.loads((outs[True] / "gap.json").read_text())
     assert "linear_drag" in doc["selected"] and doc["safety"]["accel"]["kernel_volume_after"]
-    return out
+    return outs
 
 
-@pytest.mark.parametrize("kind", ["processes", "dask"])
+# the safety check (two GP fits and kernels, about a minute) on one parallel executor only
+@pytest.mark.parametrize(("kind", "safety"), [("processes", True), ("dask", False)])
 def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
-    kind: str, campaign: list[Path], serial_audit: Path, serial_gap: Path, tmp_path: Path
+    kind: str,
+    safety: bool,
+    campaign: list[Path],
+    serial_audit: Path,
+    serial_gaps: dict,
+    tmp_path: Path,
 ) -> None:
     if kind == "dask":
         pytest.importorskip("distributed")
@@ -239,9 +250,10 @@ def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["executor"] == {"kind": kind, "workers": 2}
-    gap = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"), *_executor_args(kind))
+    gap = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"), *_executor_args(kind),
+               *([] if safety else ["--no-safety"]))  # fmt: skip
     assert gap.returncode in (0, 1), gap.stderr  # 1: a gap no effect explains
-    assert _sha(tmp_path / "gap" / "gap.json") == _sha(serial_gap / "gap.json")
+    assert _sha(tmp_path / "gap" / "gap.json") == _sha(serial_gaps[safety] / "gap.json")
 
 
 @pytest.fixture
