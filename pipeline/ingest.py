@@ -204,7 +204,7 @@ def ingest_logs(
 
     def cached(i: int) -> dict[str, Any] | None:
         sha = tasks[i][-1]
-        if sha is None or not (cache.root / "ingest" / _read_key(system, profile, sha)).is_dir():
+        if sha is None or cache.find("ingest", _read_key(system, profile, sha)) is None:
             return None
         return _read_task(tasks[i])
 

@@ -306,8 +306,8 @@ def _run(
     with the folder as its value. Folders already in the cache are taken here."""
 
     def cached(i: int) -> tuple[str, bool] | None:
-        folder = cache.root / CACHED_AS[stage] / tasks[i][-1]
-        return (str(folder), False) if folder.is_dir() else None
+        folder = cache.find(CACHED_AS[stage], tasks[i][-1])
+        return None if folder is None else (str(folder), False)
 
     done = run_stage(executor, fn, tasks, stage, labels, reporter, cached)
     for d in done:

@@ -41,12 +41,18 @@ class Cache:
         self.built: dict[str, int] = {}
         self.reused: dict[str, int] = {}
 
+    def find(self, stage: str, key: str) -> Path | None:
+        """The finished folder of ``stage/key``, or None if it is not built (yet)."""
+        final = self.root / stage / key
+        return final if final.is_dir() else None
+
     def get_or_build(self, stage: str, key: str, build: Callable[[Path], None]) -> Path:
         """The folder of ``stage/key``, built by ``build(tmp_folder)`` if missing."""
-        final = self.root / stage / key
-        if final.is_dir():
+        found = self.find(stage, key)
+        if found is not None:
             self.count(stage, built=False)
-            return final
+            return found
+        final = self.root / stage / key
         tmp = final.with_name(f".{key}.{os.getpid()}.tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)

@@ -110,7 +110,7 @@ def _magnitudes(
     return out
 
 
-def _run(task: tuple[Any, ...]) -> dict[str, Any]:
+def _case_task(task: tuple[Any, ...]) -> dict[str, Any]:
     """Worker: one case and seed, simulated, ingested and diagnosed in a folder of its
     own; its row of the validation."""
     system, plant, case, names, seed, flights, duration = task
@@ -176,7 +176,7 @@ def validate(
         for seed in range(seeds)
     ]  # fmt: skip
     labels = [f"{t[2]} seed {t[4]}" for t in tasks]
-    done = run_stage(executor or SerialExecutor(), _run, tasks, "validate", labels, reporter)
+    done = run_stage(executor or SerialExecutor(), _case_task, tasks, "validate", labels, reporter)
     rows = every_value(done, labels, "the validation")
     table: dict[str, dict[str, int]] = {}
     for r in rows:

@@ -116,15 +116,11 @@ def replay_flights(
         names.append((flight.flight_id, plant.name))
     done = run_stage(executor or SerialExecutor(), _replay_task, tasks, "replay",
                      [fid for fid, _ in names], reporter)  # fmt: skip
-    results = []
-    for (fid, _), d in zip(names, done, strict=True):
+    for (fid, plant_name), d in zip(names, done, strict=True):
         if not d.ok:
             doc["failures"].append({"flight": fid, "error": str(d.error)})
-        results.append(d.value if d.ok else None)
-    for (fid, plant_name), result in zip(names, results, strict=True):
-        if result is None:
             continue
-        metrics, traces = result
+        metrics, traces = d.value
         for kind, trace in traces.items():
             write_parquet(trace, out / fid / f"{kind}.parquet")
         doc["flights"][fid] = metrics
