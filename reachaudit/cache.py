@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,16 @@ def file_hash(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def _remove(folder: Path, tries: int = 50) -> None:
+    """Remove a build folder, retrying while a file is still being written into it (an
+    interrupted build can leave a library's writer thread finishing one)."""
+    for _ in range(tries):
+        shutil.rmtree(folder, ignore_errors=True)
+        if not folder.exists():
+            return
+        time.sleep(0.05)
 
 
 class Cache:
@@ -54,18 +65,18 @@ class Cache:
             return found
         final = self.root / stage / key
         tmp = final.with_name(f".{key}.{os.getpid()}.tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        try:
+        try:  # the folder is made inside: an interrupt right after mkdir still removes it
+            _remove(tmp)
+            tmp.mkdir(parents=True)
             build(tmp)
             tmp.rename(final)
         except OSError:
+            _remove(tmp)
             if not final.is_dir():
-                shutil.rmtree(tmp, ignore_errors=True)
                 raise
-            shutil.rmtree(tmp, ignore_errors=True)  # another worker finished it first
+            # another worker finished it first
         except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
+            _remove(tmp)
             raise
         self.count(stage, built=True)
         return final
