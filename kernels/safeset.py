@@ -2,8 +2,10 @@
 
 The file is an ``.npz`` without pickles: ``V`` (grid shape), ``grid_min``, ``grid_max``,
 ``periodic``, ``dim_names``, ``converged``, ``iterations``, ``meta`` (JSON), and
-``dV`` (n, *grid) and ``u_star`` (m, *grid). It is written to a temporary name and
-renamed when complete.
+``dV`` (n, *grid) and ``u_star`` (m, *grid); with a sampled-data kernel
+(:mod:`reachaudit.kernels.sampled`) also ``V_sampled`` (grid shape), its settings and
+iteration in ``meta["sampled"]``. It is written to a temporary name and renamed when
+complete.
 """
 
 from __future__ import annotations
@@ -21,13 +23,22 @@ from ..systems import System
 from ..systems.tables import interpolate, interpolate_many
 from .grid import Grid
 from .hamiltonian import optimal_control
-from .solver import Solution
+from .sampled import SampledKernel, SampledSettings, sampled_kernel, worst_per_control
+from .solver import DisturbanceBox, Solution
 from .stencils import gradients
+
+
+def _mean_gradient(V: np.ndarray, grid: Grid, scheme: str) -> np.ndarray:
+    """The mean of the upwind derivatives (n, *grid)."""
+    left, right = gradients(V, grid.dx, grid.periodic, scheme)
+    return np.stack([0.5 * (a + b) for a, b in zip(left, right, strict=True)])
 
 
 @dataclass
 class SafeSet:
-    """A discriminating kernel ``{V >= 0}`` with gradient ``dV`` and safe control ``u_star``."""
+    """A discriminating kernel ``{V >= 0}`` with gradient ``dV`` and safe control ``u_star``;
+    optionally the sampled-data decision function ``W`` (``meta["sampled"]`` its
+    settings), whose gradient is ``dW``."""
 
     grid: Grid
     V: np.ndarray
@@ -36,13 +47,17 @@ class SafeSet:
     converged: bool
     iterations: int
     meta: dict[str, Any]
+    W: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        fields = np.concatenate(
-            [self.V.reshape(1, -1), self.dV.reshape(self.grid.ndim, -1),
-             self.u_star.reshape(self.u_star.shape[0], -1)]
-        )  # fmt: skip
-        self._fields = np.ascontiguousarray(fields, dtype=np.float64)
+        parts = [self.V.reshape(1, -1), self.dV.reshape(self.grid.ndim, -1),
+                 self.u_star.reshape(self.u_star.shape[0], -1)]  # fmt: skip
+        self.dW: np.ndarray | None = None
+        if self.W is not None:
+            self.dW = _mean_gradient(self.W, self.grid, str(self.meta.get("scheme", "eno2")))
+            parts += [self.W.reshape(1, -1), self.dW.reshape(self.grid.ndim, -1)]
+        self._fields = np.ascontiguousarray(np.concatenate(parts), dtype=np.float64)
+        self._w_row = 1 + self.grid.ndim + self.u_star.shape[0]
         self._args = (
             np.asarray(self.grid.lo, dtype=np.float64),
             np.asarray(self.grid.dx, dtype=np.float64),
@@ -52,13 +67,18 @@ class SafeSet:
 
     @classmethod
     def from_solution(
-        cls, system: System, solution: Solution, scheme: str | None = None
+        cls,
+        system: System,
+        solution: Solution,
+        scheme: str | None = None,
+        sampled: SampledSettings | None = None,
     ) -> SafeSet:
-        """Gradient (mean of the upwind derivatives) and maximising control of a solution."""
+        """Gradient (mean of the upwind derivatives) and maximising control of a solution;
+        with ``sampled``, also the sampled-data kernel ``W`` under the solution's own
+        disturbance box."""
         grid = solution.grid
         V = solution.V.astype(np.float64)
-        left, right = gradients(V, grid.dx, grid.periodic, scheme or solution.settings.scheme)
-        dV = np.stack([0.5 * (a + b) for a, b in zip(left, right, strict=True)])
+        dV = _mean_gradient(V, grid, scheme or solution.settings.scheme)
         _, g, _ = system.dynamics_batch(grid.points())
         um = 0.5 * (system.u_min + system.u_max)
         uh = 0.5 * (system.u_max - system.u_min)
@@ -82,19 +102,89 @@ class SafeSet:
             "control_names": list(system.control_names),
             "reachaudit": __version__,
         }
-        return cls(
+        safe = cls(
             grid, V, dV, u.T.reshape((system.nu, *grid.shape)), solution.converged,
             solution.iterations, meta,
         )  # fmt: skip
+        if sampled is None:
+            return safe
+        box = solution.box or DisturbanceBox.prior(system)
+        return safe.with_sampled(system, box.lo, box.hi, sampled)
+
+    def with_sampled(
+        self, system: System, lo: np.ndarray, hi: np.ndarray, settings: SampledSettings
+    ) -> SafeSet:
+        """This safe set with the sampled-data kernel ``W`` for the disturbance box ``lo``,
+        ``hi`` (N or 1, k) and ``settings`` (:mod:`reachaudit.kernels.sampled`)."""
+        scheme = str(self.meta.get("scheme", "eno2"))
+        kernel: SampledKernel = sampled_kernel(system, self.grid, self.V, lo, hi, scheme, settings)
+        meta = {**self.meta, "sampled": kernel.meta()}
+        return SafeSet(self.grid, self.V, self.dV, self.u_star, self.converged, self.iterations,
+                       meta, kernel.W)  # fmt: skip
 
     @property
     def volume_fraction(self) -> float:
         """Fraction of grid nodes inside the kernel."""
         return float(np.mean(self.V >= 0))
 
+    @property
+    def sampled(self) -> SampledSettings | None:
+        """The settings of the sampled-data kernel ``W``, None without one."""
+        doc = self.meta.get("sampled")
+        if self.W is None or doc is None:
+            return None
+        keys = SampledSettings.__dataclass_fields__
+        return SampledSettings(**{k: v for k, v in doc.items() if k in keys})
+
+    def sampled_at(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """``W`` and ``dW/dx`` (n,) at a state ``x`` (n,), interpolated."""
+        if self.W is None:
+            raise ValueError("this safe set has no sampled-data kernel")
+        rows = self._fields[self._w_row :]
+        out = interpolate(rows, *self._args, np.asarray(x, dtype=np.float64))
+        return float(out[0]), out[1:]
+
+    def sampled_values(self, X: np.ndarray) -> np.ndarray:
+        """``W`` at states ``X`` (M, n)."""
+        if self.W is None:
+            raise ValueError("this safe set has no sampled-data kernel")
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        rows = self._fields[self._w_row : self._w_row + 1]
+        return interpolate_many(rows, *self._args, X)[:, 0]
+
+    def values_and_gradients(
+        self, X: np.ndarray, sampled: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``V`` (M,) and ``dV/dx`` (M, n) at states ``X`` (M, n); ``W`` and ``dW/dx`` with
+        ``sampled``."""
+        n = self.grid.ndim
+        if sampled:
+            if self.W is None:
+                raise ValueError("this safe set has no sampled-data kernel")
+            rows = self._fields[self._w_row :]
+        else:
+            rows = self._fields[: 1 + n]
+        out = interpolate_many(rows, *self._args, np.ascontiguousarray(X, dtype=np.float64))
+        return out[:, 0], out[:, 1:]
+
+    def worst_after(
+        self, system: System, x: np.ndarray, U: np.ndarray, corners: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per held control of ``U`` (c, m), over the held disturbances ``corners`` (q, k):
+        the least of ``W`` one control period after ``x`` (n,) and ``l`` on the way, and the
+        least ``l`` on the way alone."""
+        settings = self.sampled
+        if settings is None:
+            raise ValueError("this safe set has no sampled-data kernel")
+        steps = settings.steps
+        Y, L = system.module.successors(
+            np.asarray(x, dtype=np.float64), U, corners, settings.period / steps, steps
+        )
+        return worst_per_control(self._fields[self._w_row], *self._args, Y, L, corners.shape[0])
+
     def at(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``V``, ``dV/dx`` (n,) and ``u*`` (m,) at a state ``x`` (n,), interpolated."""
-        out = interpolate(self._fields, *self._args, np.asarray(x, dtype=np.float64))
+        out = interpolate(self._fields[: self._w_row], *self._args, np.asarray(x, dtype=np.float64))
         n = self.grid.ndim
         return float(out[0]), out[1 : 1 + n], out[1 + n :]
 
@@ -137,6 +227,7 @@ class SafeSet:
             meta=np.asarray(json.dumps(self.meta)),
             dV=self.dV,
             u_star=self.u_star,
+            **({} if self.W is None else {"V_sampled": self.W}),
         )
         tmp.replace(path)
         return path
@@ -152,7 +243,8 @@ class SafeSet:
             )  # fmt: skip
             dV = f["dV"] if "dV" in f else np.zeros((grid.ndim, *V.shape))
             u = f["u_star"] if "u_star" in f else np.zeros((1, *V.shape))
+            W = f.get("V_sampled")
             return cls(
                 grid, V, dV, u, bool(f["converged"]), int(f["iterations"]),
-                json.loads(str(f["meta"])),
+                json.loads(str(f["meta"])), W,
             )  # fmt: skip

@@ -128,6 +128,7 @@ class Solution:
     settings: SolverSettings
     disturbance: str
     dt: float
+    box: DisturbanceBox | None = None  # the D(x) it was computed under
 
     @property
     def volume_fraction(self) -> float:
@@ -283,5 +284,5 @@ def solve(
     return Solution(
         grid, V.reshape(grid.shape), converged, iterations, tau, residual,
         time.perf_counter() - start,
-        settings, disturbance.source, dt,
+        settings, disturbance.source, dt, disturbance,
     )  # fmt: skip

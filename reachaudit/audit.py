@@ -3,7 +3,8 @@
 Ingest the logs; in flight order, learn the GP of each cumulative batch and compute the
 kernel of each (Omega_0 from the prior D0, Omega_k from batches 1..k); replay flight k+1
 under Omega_k with the standard and the validated supervisor on the learned plant (the
-GP mean of all flights); then write the reports. Read logs, GP fits, kernels and
+GP mean of all flights at the counterfactual state plus each flight's own innovation);
+then write the reports. Read logs, GP fits, kernels and
 replays are cached by content (:mod:`reachaudit.cache`): a rerun with one more log, or
 after an interruption, computes only what is new or unfinished. Each stage's items run
 on an executor (:mod:`reachaudit.executors`).
@@ -27,6 +28,7 @@ from .cache import Cache, digest, file_hash
 from .executors import Done, Executor, SerialExecutor, every_value, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
+from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import learn_batches
@@ -51,6 +53,7 @@ class AuditSettings:
     restarts: int = 1
     seed: int = 0
     desired: str = "controller"
+    rule: str = "sampled"
     threshold: float = 0.0
     max_samples: int = 4000
 
@@ -106,12 +109,21 @@ class AuditResult:
         return any(f.verdicts.get(s) == "FAIL" for f in self.flights for s in SUPERVISORS)
 
 
+def causes(metrics: dict[str, Any]) -> str:
+    """The events of a replay with their causes, as one line."""
+    return "; ".join(
+        f"{e['kind']} at {e['t']:.2f} s ({e['depth']:.3f} deep): {e['cause']}: {e['detail']}"
+        for e in metrics.get("events", [])
+    )
+
+
 def verdict(metrics: dict[str, Any], converged: bool = True) -> tuple[str, str]:
-    """PASS / WARN / FAIL of one replay and why."""
+    """PASS / WARN / FAIL of one replay and why (each exit and collision with its cause)."""
     if metrics["collisions"] > 0 or metrics["violations"] > 0:
         return "FAIL", (
             f"{metrics['violations']} exit(s) from K ({metrics['time_outside_K']:.2f} s, "
-            f"{metrics['worst_depth']:.3f} deep), {metrics['collisions']} collision(s)"
+            f"{metrics['worst_depth']:.3f} deep), {metrics['collisions']} collision(s): "
+            + causes(metrics)
         )
     notes = []
     if not converged:
@@ -185,9 +197,7 @@ def run_audit(
     timings["kernels"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    plant = (
-        learned_plant(DisturbanceTable.load(tables[-1], system)) if tables else Plant("recorded")
-    )
+    plant = learned_plant(DisturbanceTable.load(tables[-1], system) if tables else None)
     flights, failures = _replays(
         system, ingested, kernels, plant, out, cache, settings, executor, reporter
     )
@@ -326,7 +336,8 @@ def _kernel_task(task: tuple[Any, ...]) -> tuple[str, bool]:
         box = (DisturbanceBox.prior(system) if table is None
                else DisturbanceBox.from_table(table, system, grid))  # fmt: skip
         solution = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
-        SafeSet.from_solution(system, solution).save(folder / "safe_set.npz")
+        sampled = SampledSettings.for_system(system)
+        SafeSet.from_solution(system, solution, sampled=sampled).save(folder / "safe_set.npz")
 
     return str(cache.get_or_build("kernel", key, build)), bool(cache.built)
 
@@ -345,7 +356,8 @@ def _kernels(
     tasks = []
     for table in [None, *tables]:
         key = digest("kernel", system.digest, list(grid.shape), settings.accuracy,
-                     None if table is None else file_hash(table))  # fmt: skip
+                     None if table is None else file_hash(table),
+                     SampledSettings.for_system(system).as_dict())  # fmt: skip
         tasks.append((system, grid.shape, settings.accuracy, table, cache.root, key))
     labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
     done = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
@@ -376,7 +388,7 @@ def _replay_task(task: tuple[Any, ...]) -> tuple[str, bool]:
         )
         s = settings
         metrics, replays = replay_one(system, flight, safe, bound, plant, SUPERVISORS,
-                                      s.desired, s.seed, s.threshold)  # fmt: skip
+                                      s.desired, s.seed, s.rule, s.threshold)  # fmt: skip
         for kind, r in replays.items():
             write_parquet(r.trace, folder / f"{kind}.parquet")
         write_json(finite(metrics), folder / "metrics.json")
@@ -402,7 +414,7 @@ def _replays(
         info = kernels[min(i, len(kernels) - 1)]
         key = digest("replay", system.digest, file_hash(f.folder / "signals.parquet"),
                      file_hash(info.path), plant.name, plant_key, settings.desired,
-                     settings.seed, settings.threshold)  # fmt: skip
+                     settings.seed, settings.rule, settings.threshold)  # fmt: skip
         tasks.append((system, f.folder, str(f.log), info, plant, settings, cache.root, key))
         infos.append(info)
     labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in

@@ -279,6 +279,16 @@ def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
         raise UsageError(str(exc)) from None
 
 
+def _check_rule(rule: str, threshold: float) -> None:
+    """``--rule`` and ``--threshold`` of the supervisors, checked."""
+    from .replay.supervisors import RULES
+
+    if rule not in RULES:
+        raise UsageError(f"--rule {rule!r}: use one of {', '.join(RULES)}")
+    if rule == "sampled" and threshold != 0:
+        raise UsageError("--threshold is for --rule paper: the sampled rule needs none")
+
+
 def _ingest(
     logs: list[Path],
     system: str,
@@ -433,9 +443,18 @@ def kernel(
     ] = "accurate",
     tol: Annotated[float, typer.Option(help="Convergence: max |dV| per 0.1 s of tau.")] = 1e-4,
     dtype: Annotated[str, typer.Option(help="float64 or float32.")] = "float64",
+    period: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            help="Control period [s] of the sampled-data kernel the supervisors decide with "
+            "(default: the system's command rate; 0: none).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
 ) -> None:
-    """Compute a discriminating kernel (HJI safe set) and write the safe-set file.
+    """Compute a discriminating kernel (HJI safe set) and write the safe-set file, with the
+    sampled-data kernel for the system's control period.
 
     Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
     """
@@ -443,6 +462,7 @@ def kernel(
 
     from .kernels.grid import Grid
     from .kernels.safeset import SafeSet
+    from .kernels.sampled import SampledSettings
     from .kernels.solver import DisturbanceBox, SolverSettings, solve
     from .systems import load_system
 
@@ -452,6 +472,10 @@ def kernel(
             shape = tuple(int(v) for v in grid.split(",")) if grid else None
         except ValueError:
             raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
+        if period is None and "cmd" not in sys_model.rates:
+            raise UsageError(f"{sys_model.name} has no command rate: give --period (0: none)")
+        sampled = (SampledSettings.for_system(sys_model) if period is None
+                   else SampledSettings(period) if period > 0 else None)  # fmt: skip
         g = Grid.for_system(sys_model, shape)
         settings = SolverSettings.with_accuracy(accuracy, tol=tol, dtype=dtype)
         if disturbance is not None:
@@ -475,7 +499,8 @@ def kernel(
                 bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
 
             solution = solve(sys_model, g, box, settings, progress)
-        safe = SafeSet.from_solution(sys_model, solution)
+        with err.status("sampled-data kernel"):
+            safe = SafeSet.from_solution(sys_model, solution, sampled=sampled)
         safe.save(out)
         state = "converged" if solution.converged else "[yellow]NOT converged[/]"
         err.print(
@@ -483,13 +508,23 @@ def kernel(
             f"{solution.residual:.2e}) in {solution.seconds:.1f} s; kernel volume "
             f"{safe.volume_fraction:.3f} of the grid; wrote {out}"
         )
+        summary = {
+            "safe_set": str(out), "converged": solution.converged,
+            "iterations": solution.iterations, "residual": solution.residual,
+            "volume_fraction": safe.volume_fraction, "seconds": solution.seconds,
+            "disturbance": box.source,
+        }  # fmt: skip
+        if sampled is not None:
+            info = safe.meta["sampled"]
+            err.print(
+                f"sampled-data kernel for a {sampled.period:.4g} s control period: volume "
+                f"{info['volume_fraction']:.3f} of the grid (the eroded margin left out "
+                f"{info['eroded_fraction']:.1%} of the kernel, the one-period game "
+                f"{info['lowered_fraction']:.2%} more) in {info['seconds']:.1f} s"
+            )
+            summary["sampled"] = info
         if as_json:
-            typer.echo(json.dumps({
-                "safe_set": str(out), "converged": solution.converged,
-                "iterations": solution.iterations, "residual": solution.residual,
-                "volume_fraction": safe.volume_fraction, "seconds": solution.seconds,
-                "disturbance": box.source,
-            }, indent=2))  # fmt: skip
+            typer.echo(json.dumps(summary, indent=2))
 
     _run(body)
 
@@ -502,11 +537,18 @@ def replay(
     system: SystemOpt = "quadrotor",
     supervisor: Annotated[str, typer.Option(help="standard, validated or both.")] = "both",
     plant: Annotated[
-        str, typer.Option(help="What moves the counterfactual state: learned, recorded or truth.")
-    ] = "recorded",
+        str,
+        typer.Option(
+            help="What moves the counterfactual state: learned (GP mean + the flight's "
+            "innovation; without a model the recorded residual), learned-mean, recorded or "
+            "truth."
+        ),
+    ] = "learned",
     plant_model: Annotated[
         Path | None,
-        typer.Option(help="The learned plant's disturbance table (its GP mean); --plant learned."),
+        typer.Option(
+            help="The learned plant's disturbance table (its GP mean; default: --disturbance's)."
+        ),
     ] = None,
     disturbance: Annotated[
         Path | None,
@@ -528,8 +570,15 @@ def replay(
             "controller, in place of the task controller."
         ),
     ] = None,
+    rule: Annotated[
+        str,
+        typer.Option(
+            help="sampled (decide for the control period, the default) or paper (the "
+            "continuous-time rule of eqs. 4, 10-11)."
+        ),
+    ] = "sampled",
     threshold: Annotated[
-        float, typer.Option(help="Apply u* once V <= threshold (0: the paper's rule).")
+        float, typer.Option(help="--rule paper: apply u* once V <= threshold (0: as written).")
     ] = 0.0,
     profile: ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
@@ -544,6 +593,7 @@ def replay(
     --safe-set omega0.npz --plant truth --out replay/
     """
     from .kernels.safeset import SafeSet
+    from .kernels.sampled import SampledSettings
     from .replay.batch import replay_flights, unsafe
     from .replay.counterfactual import PLANTS, Plant, RecordedFlight, learned_plant, truth_plant
     from .replay.pgsd import LinearPolicy
@@ -560,8 +610,9 @@ def replay(
             raise UsageError(f"--supervisor {supervisor!r}: use standard, validated or both")
         if plant not in PLANTS:
             raise UsageError(f"--plant {plant!r}: use one of {', '.join(PLANTS)}")
-        if plant == "learned" and plant_model is None:
-            raise UsageError("--plant learned needs --plant-model (a disturbance.npz)")
+        _check_rule(rule, threshold)
+        if plant == "learned-mean" and plant_model is None and disturbance is None:
+            raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
         if policy is not None and desired != "controller":
             raise UsageError("--policy replaces the task controller: use --desired controller")
         workers = stack.enter_context(_workers(executor, jobs, scheduler))
@@ -572,16 +623,20 @@ def replay(
                 sys_model,
                 None if disturbance is None else DisturbanceTable.load(disturbance, sys_model),
             )
-            model = None if plant_model is None else DisturbanceTable.load(plant_model, sys_model)
+            model_path = plant_model or disturbance
+            model = None if model_path is None else DisturbanceTable.load(model_path, sys_model)
             learned = None if policy is None else LinearPolicy.load(policy, sys_model)
         except (OSError, ValueError, KeyError) as exc:
             raise UsageError(f"cannot read an input: {exc}") from None
+        if rule == "sampled" and safe.sampled is None:
+            with err.status("the safe set has no sampled-data kernel: computing it"):
+                lo, hi = bound.at_many(safe.grid.points())
+                safe = safe.with_sampled(sys_model, lo, hi, SampledSettings.for_system(sys_model))
         logs_of = {f.flight_id: f.log for f in result.flights}
 
         def plant_for(flight: RecordedFlight) -> Plant:
-            if plant == "learned":
-                assert model is not None
-                return learned_plant(model)
+            if plant in ("learned", "learned-mean"):
+                return learned_plant(model, innovation=plant == "learned")
             if plant == "truth":
                 return truth_plant(truth or Path(logs_of[flight.flight_id]).parent / "truth.json",
                                    flight.flight_id)  # fmt: skip
@@ -590,8 +645,8 @@ def replay(
         flights = [RecordedFlight.load(sys_model, f.folder, str(f.log)) for f in result.flights]
         with _reporter(as_json) as reporter:
             doc = replay_flights(
-                sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, threshold,
-                policy=learned, executor=workers, reporter=reporter,
+                sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, rule,
+                threshold, policy=learned, executor=workers, reporter=reporter,
             )  # fmt: skip
         findings = unsafe(doc)
         for fail in doc["failures"]:
@@ -601,8 +656,12 @@ def replay(
                 f"{k}: {m['violations']} violations, {m['collisions']} collisions"
                 for k, m in per.items()
             )
-            err.print(f"{fid}  {line}")
-        err.print(f"wrote {out / 'replay.json'} (plant {plant})")
+            err.print(f"{escape(fid)}  {line}")
+            for kind, m in per.items():
+                for e in m["events"] if kind != "recorded" else []:
+                    err.print(f"  {kind} {e['kind']} at {e['t']:.2f} s: {e['cause']}: "
+                              f"{escape(e['detail'])}")  # fmt: skip
+        err.print(f"wrote {out / 'replay.json'} (plant {doc.get('plant', plant)})")
         if as_json:
             typer.echo(json.dumps({"replay": str(out / "replay.json"), "unsafe": findings,
                                    "failures": doc["failures"] + result.failures}))  # fmt: skip
@@ -627,10 +686,12 @@ def paper(
     duration: Annotated[
         float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
     ] = None,
+    rule: Annotated[
+        str, typer.Option(help="Supervisors: sampled (the default) or paper (continuous time).")
+    ] = "sampled",
     threshold: Annotated[
-        float | None,
-        typer.Option(help="The supervisors switch at V <= threshold (default 0.02; fig1: 0.05)."),
-    ] = None,
+        float, typer.Option(help="--rule paper: the supervisors switch at V <= threshold.")
+    ] = 0.0,
     alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
     horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
 ) -> None:
@@ -649,25 +710,24 @@ def paper(
             shape = None if grid is None else tuple(int(v) for v in grid.split(","))
         except ValueError:
             raise UsageError(f"--grid {grid!r}: write N,N,...") from None
+        _check_rule(rule, threshold)
         start = time.perf_counter()
         with err.status(f"paper {figure}: flights, GPs and kernels"):
             if figure in ("fig3", "fig4"):
                 first = 3 if seed is None else seed
                 result = experiments.fig34(out, shape or (41, 41, 41), first, duration or 60.0,
-                                           threshold=experiments.THRESHOLD
-                                           if threshold is None else threshold)  # fmt: skip
+                                           rule=rule, threshold=threshold)  # fmt: skip
                 files = write_fig34(result, out)
             elif figure == "fig5":
                 first = 5 if seed is None else seed
                 result = experiments.fig5(out, shape or (41, 41, 41), first, duration or 60.0,
-                                          threshold=experiments.THRESHOLD
-                                          if threshold is None else threshold)  # fmt: skip
+                                          rule=rule, threshold=threshold)  # fmt: skip
                 files = write_fig5(result, out)
             elif figure == "fig1":
                 first = 0 if seed is None else seed
-                given = {"duration": duration, "threshold": threshold}
-                chosen = {k: v for k, v in given.items() if v is not None}
-                settings = LearningSettings(alpha=alpha, horizon=horizon, **chosen)
+                chosen = {} if duration is None else {"duration": duration}
+                settings = LearningSettings(alpha=alpha, horizon=horizon, rule=rule,
+                                            threshold=threshold, **chosen)  # fmt: skip
                 result = learning_fig1(out, list(range(first, first + seeds)), shape, settings)
                 files = write_fig1(result, out)
             else:
@@ -723,7 +783,12 @@ def audit(
     desired: Annotated[
         str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
     ] = "controller",
-    threshold: Annotated[float, typer.Option(help="Apply u* once V <= threshold.")] = 0.0,
+    rule: Annotated[
+        str, typer.Option(help="Supervisors: sampled (the default) or paper (continuous time).")
+    ] = "sampled",
+    threshold: Annotated[
+        float, typer.Option(help="--rule paper: apply u* once V <= threshold.")
+    ] = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
@@ -741,8 +806,9 @@ def audit(
             shape = tuple(int(v) for v in grid.split(",")) if grid else None
         except ValueError:
             raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
+        _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=shape, seed=seed, desired=desired,
-                                 threshold=threshold)  # fmt: skip
+                                 rule=rule, threshold=threshold)  # fmt: skip
         with _workers(executor, jobs, scheduler) as workers:
             result, files = _audit(logs, system, profile, out, settings, workers, as_json)
         if as_json:

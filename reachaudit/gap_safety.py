@@ -17,6 +17,7 @@ import numpy as np
 from .executors import Executor, SerialExecutor, every_value, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
+from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.effects import Candidate, FlightData, candidates
 from .pipeline.gp import DisturbanceGP
@@ -60,15 +61,20 @@ class _GPBound:
         self.source = "gap GP bound"
 
     def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        mu, sd = self.gp.predict(x[self.dims][None, :])
-        centre = float(mu[0])
-        zeros = np.zeros(self.system.nu)
-        sig = np.zeros(len(self.system.signal_names))
+        lo, hi = self.at_many(np.asarray(x, dtype=np.float64)[None, :])
+        return lo[0], hi[0]
+
+    def at_many(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mu, sd = self.gp.predict(X[:, self.dims])
+        centre = np.asarray(mu, dtype=np.float64).copy()
+        zeros = np.zeros((len(X), self.system.nu))
+        sig = np.zeros((len(X), len(self.system.signal_names)))
         for cand, p in self.effects:
-            centre += float(cand.effect.value(x, zeros, zeros, sig, p))
-        lo, hi = self.system.d_prior_lo.copy(), self.system.d_prior_hi.copy()
-        lo[self.channel] = centre - self.m * float(sd[0])
-        hi[self.channel] = centre + self.m * float(sd[0])
+            centre += cand.effect.batch(X, zeros, zeros, sig, p)
+        lo = np.repeat(self.system.d_prior_lo[None, :], len(X), axis=0)
+        hi = np.repeat(self.system.d_prior_hi[None, :], len(X), axis=0)
+        lo[:, self.channel] = centre - self.m * np.asarray(sd)
+        hi[:, self.channel] = centre + self.m * np.asarray(sd)
         return lo, hi
 
 
@@ -121,7 +127,7 @@ def _side_task(task: tuple[Any, ...]) -> dict[str, Any]:
     out[f"kernel_volume_{side}"] = round(sol.volume_fraction, 4)
     out[f"kernel_converged_{side}"] = sol.converged
     if recorded:
-        safe = SafeSet.from_solution(system, sol)
+        safe = SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
         bound = _GPBound(system, c, gp, m, chosen)
         count = 0
         for flight in recorded:

@@ -49,6 +49,7 @@ def replay_one(
     supervisors: tuple[str, ...] = ("standard", "validated"),
     desired: str = "controller",
     seed: int = 0,
+    rule: str = "sampled",
     threshold: float = 0.0,
     policy: LinearPolicy | None = None,
 ) -> tuple[dict[str, Any], dict[str, Replay]]:
@@ -56,7 +57,7 @@ def replay_one(
     metrics: dict[str, Any] = {"recorded": recorded_metrics(system, flight, safe_set)}
     replays: dict[str, Replay] = {}
     for kind in supervisors:
-        sup = Supervisor(kind, system, safe_set, bound, threshold)
+        sup = Supervisor(kind, system, safe_set, bound, rule, threshold)
         r = replay_flight(system, flight, plant, sup, desired, seed, policy)
         metrics[kind] = r.metrics
         replays[kind] = r
@@ -65,9 +66,11 @@ def replay_one(
 
 def _replay_task(task: tuple[Any, ...]) -> tuple[dict[str, Any], dict[str, pl.DataFrame]]:
     """Worker: one flight's metrics and per-supervisor traces."""
-    system, flight, safe_set, bound, plant, supervisors, desired, seed, threshold, policy = task
+    system, flight, safe_set, bound, plant, supervisors, desired, seed, rule, threshold, policy = (
+        task
+    )
     metrics, replays = replay_one(system, flight, safe_set, bound, plant, supervisors, desired,
-                                  seed, threshold, policy)  # fmt: skip
+                                  seed, rule, threshold, policy)  # fmt: skip
     return metrics, {kind: r.trace for kind, r in replays.items()}
 
 
@@ -81,6 +84,7 @@ def replay_flights(
     supervisors: tuple[str, ...] = ("standard", "validated"),
     desired: str = "controller",
     seed: int = 0,
+    rule: str = "sampled",
     threshold: float = 0.0,
     policy: LinearPolicy | None = None,
     executor: Executor | None = None,
@@ -98,7 +102,7 @@ def replay_flights(
         "system": system.name,
         "safe_set": safe_set.meta.get("disturbance"),
         "bound": bound.source,
-        "settings": {"desired": desired, "seed": seed, "threshold": threshold,
+        "settings": {"desired": desired, "seed": seed, "rule": rule, "threshold": threshold,
                      "lambda_L": system.lambda_L, "supervisors": list(supervisors),
                      "policy": None if policy is None else policy.to_dict()},
         "flights": {},
@@ -111,7 +115,7 @@ def replay_flights(
         except (ValueError, KeyError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
             continue
-        tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed,
+        tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed, rule,
                       threshold, policy))  # fmt: skip
         names.append((flight.flight_id, plant.name))
     done = run_stage(executor or SerialExecutor(), _replay_task, tasks, "replay",

@@ -35,7 +35,9 @@ class AltitudeTracking:
     """PD tracking of a reference altitude with hover feed-forward (quadrotor).
 
     ``a = z_ref'' + kz (z_ref - z) + kv (z_ref' - vz)``, ``u = sqrt((a - g) / kT)``. The
-    reference is drawn from ``rng`` (a new flight) or given (a logged one, replayed).
+    reference is drawn from ``rng`` (a new flight; its dives and dashes go to the ranges
+    ``dive_min``-``dive_max`` and ``dash_min``-``dash_max`` [m] of ``gains``) or given (a
+    logged one, replayed).
     """
 
     needs_reference = True
@@ -50,7 +52,9 @@ class AltitudeTracking:
     ) -> None:
         self.kz, self.kv = float(gains["kz"]), float(gains["kv"])
         self.g, self.kT = system.constants["g"], system.constants["kT"]
-        drawn = altitude_reference(duration, rng)
+        lows = (float(gains.get("dive_min", 0.25)), float(gains.get("dive_max", 0.4)))
+        highs = (float(gains.get("dash_min", 2.85)), float(gains.get("dash_max", 3.05)))
+        drawn = altitude_reference(duration, rng, lows=lows, highs=highs)
         self.path: MinJerkPath | SampledPath = (
             drawn if reference is None else SampledPath(*reference)
         )

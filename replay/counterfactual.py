@@ -4,16 +4,24 @@ From a recorded flight take its initial state, its task (the logged reference) a
 commands, and fly the closed loop again under a supervisor. The plant that moves the
 counterfactual state is explicit and named in every output:
 
-* ``learned``: the nominal model plus the GP mean ``mu(x)`` of a disturbance table
-  (the best model from all data), plus vocabulary effects if the gap diagnosis found
-  any;
+* ``learned`` (the default for recorded logs): the nominal model plus the GP mean
+  ``mu(x)`` of a disturbance table at the counterfactual state, plus the flight's own
+  innovation along time, ``r(t) - mu(x_rec(t))`` (the recorded residual less the mean at
+  the recorded state), plus vocabulary effects if the gap diagnosis found any. Where the
+  counterfactual state is the recorded one this is the recorded residual; elsewhere the
+  mean follows the state and the flight's turbulence, noise and unmodelled remainder
+  stay. The realised disturbance of the flight, not an idealised mean, meets the
+  supervisor. With no table (``mu = 0``) it is the ``recorded`` plant;
+* ``learned-mean``: the GP mean alone (the model's idealised flight: it never leaves its
+  own ``mu +/- m sigma``, so a validated supervisor has nothing to detect);
 * ``recorded``: the nominal model plus the residual measured along the log, indexed by
   time (what the real plant did at that moment, wherever the state now is);
-* ``truth``: the simulator's true plant of a simulated log (``truth.json``), to
-  validate the replay itself.
+* ``truth``: the simulator's true plant of a simulated log (``truth.json``), with the
+  noise setting it was simulated with, to validate the replay itself.
 
-The validated supervisor sees the disturbance the plant produced plus measurement
-noise at the level of the log's own residuals, never a model's prediction.
+The supervisor estimates the disturbance causally from the states it is given
+(:mod:`reachaudit.replay.loop`); on the truth plant those carry the simulator's state
+estimation noise, on the others they are exact.
 """
 
 from __future__ import annotations
@@ -30,11 +38,13 @@ import polars as pl
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
+from .events import episodes, events, outside_K, recorded_events
+from .loop import SupervisedLoop, state_noise
 from .pgsd import LinearPolicy
-from .simulator import Truth, simulate_flight
+from .simulator import Adversary, Extra, Truth, simulate_flight
 from .supervisors import Decision, Supervisor
 
-PLANTS = ("learned", "recorded", "truth")
+PLANTS = ("learned", "learned-mean", "recorded", "truth")
 DESIRED = ("controller", "recorded")
 
 
@@ -112,11 +122,28 @@ class RecordedFlight:
     def residual_at(self, t: np.ndarray) -> np.ndarray:
         """The recorded residual (len(t), k) at times ``t``, linear between valid samples
         (0 on a channel that has none)."""
-        out = np.zeros((len(t), self.d_res.shape[1]))
-        if self.valid.sum() >= 2:
-            for k in range(self.d_res.shape[1]):
-                out[:, k] = np.interp(t, self.t_res[self.valid], self.d_res[self.valid, k])
-        return out
+        return _along_time(t, self.t_res[self.valid], self.d_res[self.valid])
+
+    def innovation(self, system: System, table: DisturbanceTable) -> Extra:
+        """The flight's innovation against ``table``'s mean as a function of time:
+        ``r(t) - mu(x_rec(t))`` (len(t), k) on the table's channels, ``r(t)`` elsewhere."""
+        t = self.t_res[self.valid]
+        X = np.column_stack([np.interp(t, self.t, self.x[:, i]) for i in range(system.nx)])
+        e = self.d_res[self.valid].copy()
+        if len(t):
+            mu, _ = table.at_many(X)
+            e[:, table.channel_indices(system)] -= mu
+        return lambda times: _along_time(times, t, e)
+
+
+def _along_time(t: np.ndarray, at: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (M, k) sampled at ``at`` (M,), linear in between, at times ``t``; zeros
+    with fewer than two samples."""
+    out = np.zeros((len(t), values.shape[1]))
+    if len(at) >= 2:
+        for k in range(values.shape[1]):
+            out[:, k] = np.interp(t, at, values[:, k])
+    return out
 
 
 @dataclass(frozen=True)
@@ -129,6 +156,7 @@ class Plant:
     seed: int | None = None
     duration: float | None = None
     note: str = ""
+    noise: bool = True  # truth plant: simulated with turbulence and estimation noise
 
     def __post_init__(self) -> None:
         if self.name not in PLANTS:
@@ -136,10 +164,19 @@ class Plant:
 
 
 def learned_plant(
-    table: DisturbanceTable, effects: Mapping[str, Mapping[str, float] | float] | None = None
+    table: DisturbanceTable | None,
+    effects: Mapping[str, Mapping[str, float] | float] | None = None,
+    innovation: bool = True,
 ) -> Plant:
-    """Nominal + the table's GP mean (+ diagnosed effects)."""
-    return Plant("learned", dict(effects or {}), table, note=f"GP mean of {table.path}")
+    """Nominal + the table's GP mean (+ diagnosed effects), and with ``innovation`` the
+    flight's own innovation (the default; see the module doc). No table: the recorded
+    plant."""
+    if table is None:
+        return Plant("recorded", dict(effects or {}), note="recorded residual by time")
+    if innovation:
+        note = f"GP mean of {table.path} plus the flight's innovation"
+        return Plant("learned", dict(effects or {}), table, note=note)
+    return Plant("learned-mean", dict(effects or {}), table, note=f"GP mean of {table.path}")
 
 
 def truth_plant(truth_json: Path, flight_id: str) -> Plant:
@@ -150,6 +187,7 @@ def truth_plant(truth_json: Path, flight_id: str) -> Plant:
             return Plant(
                 "truth", entry.get("effects", {}), seed=int(entry["seed"]),
                 duration=float(entry["duration"]), note=str(truth_json),
+                noise=bool(doc.get("noise", True)),
             )  # fmt: skip
     raise KeyError(f"{truth_json}: no flight {flight_id!r} (the truth plant needs a simulated log)")
 
@@ -206,20 +244,20 @@ def replay_flight(
     desired: str = "controller",
     seed: int = 0,
     policy: LinearPolicy | None = None,
+    adversary: Adversary | None = None,
 ) -> Replay:
     """Fly ``flight`` again under ``supervisor`` (None: no supervisor) on ``plant``.
 
     ``desired``: ``controller`` (the task controller re-run on the counterfactual state,
     or ``policy``, a learned policy, in its place) or ``recorded`` (the logged
     commands). The truth plant replays with the flight's own seed, so without a
-    supervisor or policy it reproduces a simulated flight.
+    supervisor or policy it reproduces a simulated flight. ``adversary`` adds a
+    disturbance of its choosing to the plant (a stress test).
     """
     if desired not in DESIRED:
         raise ValueError(f"desired {desired!r}: use one of {', '.join(DESIRED)}")
     if policy is not None and desired != "controller":
         raise ValueError("a learned policy replaces the task controller: desired 'controller'")
-    rng = np.random.default_rng([seed, 3])
-    noise = flight.measurement_noise()
     if plant.name == "truth":
         # the simulated flight itself: from its start state at time 0, for its duration
         controller = policy if desired == "controller" else _Recorded(flight, None)
@@ -228,33 +266,31 @@ def replay_flight(
         task = policy or _task_controller(system, flight, seed)
         controller = task if desired == "controller" else _Recorded(flight, task)
         initial, start, duration = flight.x[0], float(flight.t[0]), flight.duration
-    if plant.name == "recorded":
-        noise = np.zeros_like(noise)  # the recorded residual is already a measurement
-    decisions: list[Decision] = []
-
-    def supervise(t: float, x: np.ndarray, u: np.ndarray, d_last: np.ndarray) -> np.ndarray:
-        assert supervisor is not None
-        measured = d_last + rng.normal(0.0, 1.0, d_last.shape) * noise
-        decision = supervisor.decide(x, u, measured, t)
-        decisions.append(decision)
-        return decision.u
-
+    noisy = plant.name == "truth" and plant.noise
+    loop = None
     if supervisor is not None:
-        supervisor.reset()
+        loop = SupervisedLoop(supervisor, state_noise(system, noisy), flight.measurement_noise())
+        loop.reset()
+    extra = None
+    if plant.name == "recorded":
+        extra = flight.residual_at
+    elif plant.name == "learned" and plant.table is not None:
+        extra = flight.innovation(system, plant.table)
     truth = simulate_flight(
         system,
         plant.effects,
         duration=duration,
         start=start,
         seed=plant.seed if plant.seed is not None else seed,
-        noise=plant.name == "truth",
+        noise=noisy,
         controller=controller,
         initial=initial,
-        supervise=None if supervisor is None else supervise,
-        extra=flight.residual_at if plant.name == "recorded" else None,
-        table=plant.table,
+        supervise=loop,
+        extra=extra,
+        table=plant.table if plant.name in ("learned", "learned-mean") else None,
+        adversary=adversary,
     )
-    trace = _trace(system, truth, decisions)
+    trace = _trace(system, truth, [] if loop is None else loop.decisions)
     name = "none" if supervisor is None else supervisor.kind
     return Replay(flight.flight_id, name, plant.name, trace, truth,
                   metrics(system, truth, trace, supervisor, plant.name))  # fmt: skip
@@ -275,22 +311,8 @@ def _trace(system: System, truth: Truth, decisions: list[Decision]) -> pl.DataFr
         cols["V_L"] = np.array([d.V_L for d in decisions])
         cols["margin"] = np.array([d.margin for d in decisions])
         cols["raised"] = np.array([d.raised for d in decisions])
+        cols["predicted"] = np.array([d.predicted for d in decisions])
     return pl.DataFrame(cols)
-
-
-#: Runs of an event closer than this [s] count as one (sensor noise at a wall).
-MERGE_S = 0.1
-
-
-def _episodes(mask: np.ndarray, t: np.ndarray) -> int:
-    """Number of runs of True in ``mask`` along ``t``, runs less than MERGE_S apart merged."""
-    mask = np.asarray(mask, dtype=bool)
-    if not mask.any():
-        return 0
-    starts = np.flatnonzero(mask & ~np.concatenate([[False], mask[:-1]]))
-    ends = np.flatnonzero(mask & ~np.concatenate([mask[1:], [False]]))
-    gaps = t[starts[1:]] - t[ends[:-1]]
-    return int(1 + np.sum(gaps >= MERGE_S))
 
 
 def outcome_metrics(
@@ -298,19 +320,17 @@ def outcome_metrics(
 ) -> dict[str, Any]:
     """Constraint and collision metrics of a trajectory ``X`` (N, n) at times ``t`` (N,).
 
-    Violations count the entries into ``l < 0``; time outside K integrates the samples
-    outside (each holds for its own step); collisions count entries into the system's
-    collision set.
+    Violations count the entries into the outside of K (:func:`outside_K`); time outside
+    K integrates the samples outside (each holds for its own step); collisions count
+    entries into the system's collision set.
     """
-    lv = system.l_batch(X)
-    outside = lv < 0
+    lv, outside, hit = outside_K(system, X)
     dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.0))
-    hit = system.collision_batch(X)
     return {
-        "violations": _episodes(outside, t),
+        "violations": len(episodes(outside, t)),
         "time_outside_K": float(np.sum(dt[outside])),
         "worst_depth": float(max(0.0, -lv.min())) if lv.size else 0.0,
-        "collisions": _episodes(hit, t),
+        "collisions": len(episodes(hit, t)),
         "min_V": None if V is None or not V.size else float(np.min(V)),
     }
 
@@ -334,12 +354,13 @@ def metrics(
     out |= {
         "safe_control_fraction": float(np.mean(safe)) if safe.size else 0.0,
         "switches": int(np.sum(safe[1:] != safe[:-1])),
-        "contractions": _episodes(raised, trace["t"].to_numpy()) if raised.size else 0,
+        "contractions": len(episodes(raised, trace["t"].to_numpy())) if raised.size else 0,
         "final_V_L": float(supervisor.V_L) if supervisor is not None else 0.0,
         "tracking_cost": tracking_cost(
             system, X, trace["ref"].to_numpy() if "ref" in trace.columns else None
         ),
         "plant": plant,
+        "events": events(system, truth, trace, supervisor),
     }
     return out
 
@@ -351,5 +372,6 @@ def recorded_metrics(system: System, flight: RecordedFlight, safe_set: Any) -> d
     out |= {
         "safe_control_fraction": 0.0, "switches": 0, "contractions": 0, "final_V_L": 0.0,
         "tracking_cost": tracking_cost(system, flight.x, flight.ref), "plant": "recorded",
+        "events": recorded_events(system, flight.t, flight.x),
     }  # fmt: skip
     return out

@@ -6,9 +6,9 @@ seed: the same turbulence, noise and starting policy, so the runs differ only by
 barrier. The disturbance (Coulomb friction and turbulence) stays inside the prior
 ``D0 = [-5, 5]`` N under which the kernel is computed.
 
-The supervisor acts at the command rate (50 Hz) while the kernel assumes switching in
-continuous time, so it switches to ``u*`` at ``V <= threshold`` (0.05 m by default;
-the README gives the exits measured at lower thresholds).
+The supervisor decides at the command rate (50 Hz) by the sampled-data rule of
+:mod:`reachaudit.replay.supervisors` (``rule="paper"`` with a ``threshold`` gives the
+continuous-time rule of the paper, which needs a hand-picked threshold at 50 Hz).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from ..kernels.safeset import SafeSet
 from ..systems import System, load_system
 from .batch import write_json
 from .counterfactual import _trace, metrics
-from .paper import OnlineSupervisor, compute_kernel, measurement_noise
+from .paper import compute_kernel, live_loop
 from .pgsd import LinearPolicy, PGSDLearner, PGSDSettings, cartpole_initial_theta
 from .simulator import simulate_flight
 from .supervisors import DisturbanceBound, Supervisor
@@ -40,15 +40,16 @@ R = np.zeros((1, 1))
 class LearningSettings:
     """One learning run: ``duration`` [s] of simulated time, PGSD's step size ``alpha``
     and ``horizon`` [control ticks], the safety weight ``gamma`` used with the metric,
-    the supervisor and its switching ``threshold`` [m, units of V], the true plant's
-    ``effects`` and the moving-average ``window`` [s] of the figure."""
+    the supervisor, its ``rule`` and (paper rule) switching ``threshold`` [m, units of
+    V], the true plant's ``effects`` and the moving-average ``window`` [s] of the figure."""
 
     duration: float = 100.0
     alpha: float = 0.003
     horizon: int = 50
     gamma: float = 0.002
     supervisor: str = "validated"
-    threshold: float = 0.05
+    rule: str = "sampled"
+    threshold: float = 0.0
     effects: dict[str, float] = field(default_factory=lambda: {"coulomb_friction": 1.5})
     window: float = 10.0
 
@@ -89,8 +90,9 @@ def learn_online(
     """PGSD from the starting policy for ``settings.duration`` in the supervised loop,
     with the safety metric (``safety``) or without."""
     supervisor = Supervisor(settings.supervisor, system, safe_set, DisturbanceBound(system),
-                            settings.threshold)  # fmt: skip
-    hook = OnlineSupervisor(supervisor, measurement_noise(system), seed)
+                            settings.rule, settings.threshold)  # fmt: skip
+    hook = live_loop(supervisor)
+    hook.reset()
     start = LinearPolicy(system, "cartpole", X_STAR, cartpole_initial_theta(system))
     pgsd = PGSDSettings(Q, R, settings.horizon, settings.alpha,
                         settings.gamma if safety else 0.0)  # fmt: skip

@@ -11,11 +11,10 @@ ingested and learned from exactly like a user's log:
   disturbance the prior does not cover: the standard supervisor against the validated
   one, same flight, same seed.
 
-The supervisors run at the command rate (30 Hz) while the kernel assumes switching in
-continuous time, so here they switch to ``u*`` at ``V <= threshold`` = 0.02 rather than
-at 0 (the paper's rule, and the replay's default): with threshold 0 the state crosses
-the tight learned boundary by up to a tick's worth of motion before ``u*`` acts (the
-README states the measured difference). ``fig3.json`` also holds run 2 flown under the
+The supervisors decide at the command rate (30 Hz) by the sampled-data rule of
+:mod:`reachaudit.replay.supervisors` (``rule="paper"``, with a ``threshold``, gives the
+paper's continuous-time rule instead) and estimate the disturbance causally from the
+noisy state estimates they are given. ``fig3.json`` also holds run 2 flown under the
 standard supervisor with the same Omega1.
 """
 
@@ -24,7 +23,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +32,7 @@ import polars as pl
 
 from ..kernels.grid import Grid
 from ..kernels.safeset import SafeSet
+from ..kernels.sampled import SampledSettings
 from ..kernels.solver import DisturbanceBox, SolverSettings, solve
 from ..pipeline.ingest import ingest_logs
 from ..pipeline.learn import learn_batches
@@ -41,40 +41,30 @@ from ..systems import System, load_system
 from ..systems.tables import DisturbanceTable
 from .campaign import simulate_campaign
 from .counterfactual import _trace, metrics
-from .simulator import Truth
-from .supervisors import Decision, DisturbanceBound, Supervisor
+from .loop import SupervisedLoop, state_noise
+from .simulator import Truth, with_simulator_settings
+from .supervisors import DisturbanceBound, Supervisor
 
 
-@dataclass
-class OnlineSupervisor:
-    """A supervisor in the loop of a live (simulated) flight: it sees the plant's
-    disturbance plus measurement noise ``noise`` (k,) and keeps its decisions."""
-
-    supervisor: Supervisor
-    noise: np.ndarray
-    seed: int
-    decisions: list[Decision] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self._rng = np.random.default_rng([self.seed, 4])
-
-    def __call__(self, t: float, x: np.ndarray, u: np.ndarray, d_last: np.ndarray) -> np.ndarray:
-        measured = d_last + self._rng.normal(0.0, 1.0, d_last.shape) * self.noise
-        decision = self.supervisor.decide(x, u, measured, t)
-        self.decisions.append(decision)
-        return decision.u
-
-
-def measurement_noise(system: System) -> np.ndarray:
-    """The noise (k,) on the disturbance a live supervisor measures (system file)."""
+def live_noise(system: System) -> np.ndarray:
+    """The noise (k,) of a single disturbance measurement per channel for a live
+    supervisor (system file ``simulator.measurement_noise``; zeros without it)."""
     value = system.simulator.get("measurement_noise")
     return np.zeros(system.nd) if value is None else np.asarray(value, dtype=np.float64)
+
+
+def live_loop(supervisor: Supervisor) -> SupervisedLoop:
+    """A supervisor in the loop of a live simulated flight: the states it is given carry
+    the simulator's estimation noise."""
+    system = supervisor.system
+    return SupervisedLoop(supervisor, state_noise(system, True), live_noise(system))
 
 
 def compute_kernel(
     system: System, shape: tuple[int, ...], table: Path | None, accuracy: str = "fast"
 ) -> SafeSet:
-    """The discriminating kernel under the prior (``table`` None) or a learned table."""
+    """The discriminating kernel under the prior (``table`` None) or a learned table, with
+    its sampled-data kernel for the system's command period."""
     grid = Grid.for_system(system, shape)
     box = DisturbanceBox.prior(system) if table is None else DisturbanceBox.from_table(
         table, system, grid
@@ -82,7 +72,7 @@ def compute_kernel(
     sol = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
     if not sol.converged:
         raise RuntimeError(f"kernel {shape} did not converge (residual {sol.residual:.2e})")
-    return SafeSet.from_solution(system, sol)
+    return SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
 
 
 @dataclass
@@ -106,8 +96,8 @@ def fly(
     duration: float,
 ) -> Run:
     """Fly one supervised flight, write it as a log under ``out/name``."""
-    hook = OnlineSupervisor(supervisor, measurement_noise(system), seed)
-    supervisor.reset()
+    hook = live_loop(supervisor)
+    hook.reset()
     (record,) = simulate_campaign(
         system, out / name, 1, duration, effects, seed=seed, supervise=lambda _: hook
     )
@@ -133,17 +123,14 @@ def _inside(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sum(a & b) / max(np.sum(a), 1))
 
 
-#: V level [units of V] at which the sampled supervisors of the experiments switch.
-THRESHOLD = 0.02
-
-
 def fig34(
     out: Path,
     shape: tuple[int, ...] = (41, 41, 41),
     seed: int = 3,
     duration: float = 60.0,
     effects: Mapping[str, Any] | None = None,
-    threshold: float = THRESHOLD,
+    rule: str = "sampled",
+    threshold: float = 0.0,
 ) -> dict[str, Any]:
     """Runs 1 and 2 of experiment 1 and the kernels Omega0, Omega1, Omega2; run 2 is
     also flown under the standard supervisor for comparison."""
@@ -153,16 +140,16 @@ def fig34(
     t = time.perf_counter()
     omega0 = compute_kernel(q, shape, None)
     timings["omega0"] = time.perf_counter() - t
-    run1 = fly(q, out, "run1", Supervisor("validated", q, omega0, DisturbanceBound(q), threshold),
-               effects, seed, duration)  # fmt: skip
+    run1 = fly(q, out, "run1", Supervisor("validated", q, omega0, DisturbanceBound(q), rule,
+                                          threshold), effects, seed, duration)  # fmt: skip
     (table1,) = learn_tables(q, [run1.log], out / "learn1", seed)
     t = time.perf_counter()
     omega1 = compute_kernel(q, shape, table1)
     timings["omega1"] = time.perf_counter() - t
     bound1 = DisturbanceBound(q, DisturbanceTable.load(table1, q))
-    run2 = fly(q, out, "run2", Supervisor("validated", q, omega1, bound1, threshold), effects,
-               seed, duration)  # fmt: skip
-    run2_standard = fly(q, out, "run2_standard", Supervisor("standard", q, omega1, bound1,
+    run2 = fly(q, out, "run2", Supervisor("validated", q, omega1, bound1, rule, threshold),
+               effects, seed, duration)  # fmt: skip
+    run2_standard = fly(q, out, "run2_standard", Supervisor("standard", q, omega1, bound1, rule,
                         threshold), effects, seed, duration)  # fmt: skip
     tables = learn_tables(q, [run1.log, run2.log], out / "learn2", seed)
     omega2 = compute_kernel(q, shape, tables[-1])
@@ -173,7 +160,7 @@ def fig34(
         s.save(out / f"{name}.npz")
     doc = {
         "effects": effects, "seed": seed, "grid": list(shape),
-        "threshold": threshold,
+        "rule": rule, "threshold": threshold,
         "runs": {"run1": run1.metrics, "run2": run2.metrics,
                  "run2_standard": run2_standard.metrics},
         "volume_fraction": {k: float(np.mean(v)) for k, v in sets.items()},
@@ -190,31 +177,32 @@ def fig34(
     }
 
 
+#: Experiment 2's task stays inside K = [0.2, 2.8] m, as the paper's does: dives to
+#: 0.3-0.5 m and climbs to 2.3-2.6 m (the default task leaves K on purpose).
+EXPERIMENT2_TASK = {"dive_min": 0.3, "dive_max": 0.5, "dash_min": 2.3, "dash_max": 2.6}
+
+
 def fig5(
     out: Path,
     shape: tuple[int, ...] = (41, 41, 41),
     seed: int = 5,
     duration: float = 60.0,
     effects: Mapping[str, Any] | None = None,
-    threshold: float = THRESHOLD,
+    rule: str = "sampled",
+    threshold: float = 0.0,
 ) -> dict[str, Any]:
-    """Experiment 2: a prior 10x too small, standard against validated, same flight."""
+    """Experiment 2: a prior 10x too small, standard against validated, same flight, on a
+    task that stays inside K."""
     effects = dict(effects or {"bias": -1.0, "ground_effect": 0.4})
-    q = load_system("quadrotor:experiment2")
+    q = with_simulator_settings(load_system("quadrotor:experiment2"),
+                                {"gains": EXPERIMENT2_TASK})  # fmt: skip
     omega0 = compute_kernel(q, shape, None)
     runs = [
-        fly(
-            q,
-            out,
-            kind,
-            Supervisor(kind, q, omega0, DisturbanceBound(q), threshold),
-            effects,
-            seed,
-            duration,
-        )
+        fly(q, out, kind, Supervisor(kind, q, omega0, DisturbanceBound(q), rule, threshold),
+            effects, seed, duration)
         for kind in ("standard", "validated")
-    ]
+    ]  # fmt: skip
     doc = {"effects": effects, "seed": seed, "grid": list(shape), "variant": "experiment2",
-           "threshold": threshold,
+           "task": EXPERIMENT2_TASK, "rule": rule, "threshold": threshold,
            "standard": runs[0].metrics, "validated": runs[1].metrics}  # fmt: skip
     return {"doc": doc, "runs": runs, "omega0": omega0}

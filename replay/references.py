@@ -33,13 +33,18 @@ class MinJerkPath:
 
 
 def altitude_reference(
-    duration: float, rng: np.random.Generator, start: float = 1.0
+    duration: float,
+    rng: np.random.Generator,
+    start: float = 1.0,
+    lows: tuple[float, float] = (0.25, 0.4),
+    highs: tuple[float, float] = (2.85, 3.05),
 ) -> MinJerkPath:
     """The quadrotor's task (paper V-B): a reference that leaves K on purpose.
 
     Cruise legs inside the room alternate with aggressive dives towards the floor
-    (0.25-0.4 m, below K's 0.5 m) and dashes towards the ceiling (2.85-3.05 m, above
-    K's 2.8 m), each in 0.7-1.4 s, with holds between; floor and ceiling take turns.
+    (to ``lows``, by default 0.25-0.4 m, below K's 0.5 m) and dashes towards the ceiling
+    (to ``highs``, by default 2.85-3.05 m, above K's 2.8 m), each in 0.7-1.4 s, with
+    holds between; floor and ceiling take turns.
     """
     t, y = [0.0, 2.0], [start, start]
     extreme = rng.integers(2)
@@ -48,7 +53,7 @@ def altitude_reference(
         t += [t[-1] + rng.uniform(1.5, 3.0), 0.0]
         t[-1] = t[-2] + rng.uniform(0.5, 2.0)
         y += [cruise, cruise]
-        target = rng.uniform(0.25, 0.4) if extreme == 0 else rng.uniform(2.85, 3.05)
+        target = rng.uniform(*lows) if extreme == 0 else rng.uniform(*highs)
         extreme = 1 - extreme
         t += [t[-1] + rng.uniform(0.7, 1.4), 0.0]
         t[-1] = t[-2] + rng.uniform(0.5, 2.5)

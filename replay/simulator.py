@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.signal
@@ -27,6 +27,15 @@ from .controllers import CONTROLLERS, Controller
 Supervise = Callable[[float, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 #: ``extra(t_steps) -> (steps, k)``: an additive disturbance along time (a recorded residual).
 Extra = Callable[[np.ndarray], np.ndarray]
+
+
+class Adversary(Protocol):
+    """A disturbance (k,) of its own choosing at time ``t`` [s] and true state ``x``,
+    added to the plant and held for ``1 / updates_per_tick`` of a control period."""
+
+    updates_per_tick: int
+
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass
@@ -124,6 +133,7 @@ def simulate_flight(
     extra: Extra | None = None,
     table: DisturbanceTable | None = None,
     start: float = 0.0,
+    adversary: Adversary | None = None,
 ) -> Truth:
     """Fly the true plant of ``system`` with its task controller.
 
@@ -131,8 +141,9 @@ def simulate_flight(
     exact run of the deterministic plant). The seed fixes everything random, whichever
     ``controller`` flies (default: the system's task controller). The plant
     may carry more disturbance than its effects: ``extra`` along time, ``table``'s mean
-    ``mu(x)`` along the state. ``supervise`` sits between controller and plant. The
-    flight starts at time ``start`` [s] (a replay starts where its log does).
+    ``mu(x)`` along the state, ``adversary``'s choice along the true state.
+    ``supervise`` sits between controller and plant. The flight starts at time ``start``
+    [s] (a replay starts where its log does).
     """
     cfg = system.simulator
     if not cfg:
@@ -221,13 +232,22 @@ def simulate_flight(
         t_steps = t + np.arange(per_tick) * dt
         idx = np.floor((t_steps[:, None] - start - delays[None, :]) / period + 1e-9).astype(int)
         ulag[:] = cmd_u[np.clip(idx, 0, k)]
-        sl = slice(k * per_tick, (k + 1) * per_tick)
-        x, X[sl], D[sl], C[sl] = system.module.plant_segment(
-            x, u, ulag, sig[k], P, active, ou[sl], ou_channel,
-            no_extra if extra is None else np.ascontiguousarray(extra(t_steps), dtype=float),
-            *tab, dt, lower, upper, ci, vi,
-        )  # fmt: skip
-        d_last = D[sl][-1]
+        rows = no_extra if extra is None else np.ascontiguousarray(extra(t_steps), dtype=float)
+        # one segment per tick, or per adversary update with its choice held over it
+        chunk = per_tick if adversary is None else -(-per_tick // adversary.updates_per_tick)
+        for a in range(0, per_tick, chunk):
+            b = min(per_tick, a + chunk)
+            part = rows[a:b] if rows.shape[0] else rows
+            if adversary is not None:
+                base = part if part.shape[0] else np.zeros((b - a, system.nd))
+                push = np.asarray(adversary(float(t_steps[a]), x), dtype=float)
+                part = np.ascontiguousarray(base + push[None, :])
+            sl = slice(k * per_tick + a, k * per_tick + b)
+            x, X[sl], D[sl], C[sl] = system.module.plant_segment(
+                x, u, ulag[a:b], sig[k], P, active, ou[sl], ou_channel, part, *tab, dt,
+                lower, upper, ci, vi,
+            )  # fmt: skip
+        d_last = D[(k + 1) * per_tick - 1]
     return Truth(
         system=system.name,
         t=start + np.arange(steps) * dt,

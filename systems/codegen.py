@@ -218,6 +218,51 @@ def contact_batch(X):
     return out
 
 
+@njit(**JIT)
+def flow(x0, u, d, dt, steps):
+    """RK4 of xdot = f(x, u, d) over ``steps`` steps of ``dt`` with u and d held: the
+    end state and the least l at the start and at the end of every step."""
+    x = x0.copy()
+    lmin = l(x)
+    for _ in range(steps):
+        k1 = f(x, u, d)
+        k2 = f(x + 0.5 * dt * k1, u, d)
+        k3 = f(x + 0.5 * dt * k2, u, d)
+        k4 = f(x + dt * k3, u, d)
+        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        lmin = min(lmin, l(x))
+    return x, lmin
+
+
+@njit(parallel=True, **JIT)
+def flow_batch(X, u, D, dt, steps):
+    """:func:`flow` from N states X (N, n) under one held control u (m,) and the held
+    disturbance D (N or 1, k) per state: end states (N, n) and least l (N,)."""
+    N = X.shape[0]
+    Y = np.empty((N, NX))
+    L = np.empty(N)
+    for i in prange(N):
+        y, lmin = flow(X[i], u, D[i % D.shape[0]], dt, steps)
+        Y[i] = y
+        L[i] = lmin
+    return Y, L
+
+
+@njit(**JIT)
+def successors(x, U, Dc, dt, steps):
+    """:func:`flow` from one state x under every control of U (c, m) and every held
+    disturbance of Dc (q, k): end states (c q, n), control-major, and least l (c q,)."""
+    c, q = U.shape[0], Dc.shape[0]
+    Y = np.empty((c * q, NX))
+    L = np.empty(c * q)
+    for a in range(c):
+        for b in range(q):
+            y, lmin = flow(x, U[a], Dc[b], dt, steps)
+            Y[a * q + b] = y
+            L[a * q + b] = lmin
+    return Y, L
+
+
 @njit(parallel=True, **JIT)
 def collision_batch(X):
     """Whether each of N states is a physical collision, shape (N,)."""

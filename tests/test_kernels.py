@@ -213,15 +213,24 @@ def test_kernel_command_writes_the_safe_set_file(tmp_path) -> None:
     table = _table(tmp_path / "d.npz", np.zeros(13), np.full(13, 0.1))
     args = ["kernel", "--system", str(SYSTEMS / "double_integrator.toml"), "--grid", "41,41"]
     result = CliRunner().invoke(
-        app, [*args, "--disturbance", str(table), "--out", str(out), "--json"]
+        app, [*args, "--disturbance", str(table), "--period", "0.05", "--out", str(out), "--json"]
     )
     assert result.exit_code == 0, result.output
     import json
 
     summary = json.loads(result.stdout)
     assert summary["converged"] and "table d.npz" in summary["disturbance"]
+    assert summary["sampled"]["converged"] and summary["sampled"]["period"] == 0.05
     with np.load(out) as f:
         assert f["V"].shape == (41, 41) and bool(f["converged"])
+        assert f["V_sampled"].shape == (41, 41)
+        assert np.all(f["V_sampled"] <= f["V"])  # the sampled-data set lies inside the kernel
+    # the system file has no command rate: the period must be given (0: no sampled kernel)
+    bare = CliRunner().invoke(app, [*args, "--out", str(out)])
+    assert bare.exit_code == 2 and "--period" in bare.output
+    assert CliRunner().invoke(app, [*args, "--period", "0", "--out", str(out)]).exit_code == 0
+    with np.load(out) as f:
+        assert "V_sampled" not in f
     bad = CliRunner().invoke(app, [*args[:3], "--grid", "41,x", "--out", str(out)])
     assert bad.exit_code == 2 and "--grid" in bad.output
 

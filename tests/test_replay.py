@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from reachaudit.cli import app
 from reachaudit.kernels.grid import Grid
 from reachaudit.kernels.safeset import SafeSet
+from reachaudit.kernels.sampled import SampledSettings
 from reachaudit.kernels.solver import SolverSettings, solve
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
@@ -20,6 +21,7 @@ from reachaudit.replay.campaign import simulate_campaign
 from reachaudit.replay.counterfactual import Plant, RecordedFlight, replay_flight, truth_plant
 from reachaudit.replay.supervisors import (
     DisturbanceBound,
+    Measurement,
     Supervisor,
     reliability_margin,
     standard_rule,
@@ -50,19 +52,23 @@ def test_margin_in_a_symmetric_box(d: list[float], want: float) -> None:
 
 def test_margin_in_boxes_of_several_channels() -> None:
     lo, hi = np.array([-1.0, 0.0]), np.array([3.0, 10.0])  # half-widths 2 and 5
-    # the nearest face decides, over the smallest half-width
-    assert reliability_margin(np.array([1.0, 5.0]), lo, hi) == pytest.approx(2.0 / 2.0)
+    # each channel in units of its own half-width; the nearest face decides
+    assert reliability_margin(np.array([1.0, 5.0]), lo, hi) == pytest.approx(1.0)
     assert reliability_margin(np.array([2.5, 5.0]), lo, hi) == pytest.approx(0.5 / 2.0)
-    # outside: the Euclidean distance to the box
-    assert reliability_margin(np.array([6.0, 14.0]), lo, hi) == pytest.approx(-5.0 / 2.0)
-    # a channel known exactly (zero width) is not validated
-    assert reliability_margin(
-        np.array([0.0, 7.0]), np.array([0.0, 0.0]), np.array([0.0, 10.0])
-    ) == (pytest.approx(3.0 / 5.0))
+    assert reliability_margin(np.array([1.0, 9.0]), lo, hi) == pytest.approx(1.0 / 5.0)
+    # outside: the Euclidean distance to the box in those units (3/2 and 4/5 outside)
+    assert reliability_margin(np.array([6.0, 14.0]), lo, hi) == pytest.approx(-np.hypot(1.5, 0.8))
+    # a channel known exactly (zero width) is left out without a tolerance ...
+    zero_lo, zero_hi = np.array([0.0, 0.0]), np.array([0.0, 10.0])
+    assert reliability_margin(np.array([0.0, 7.0]), zero_lo, zero_hi) == pytest.approx(3.0 / 5.0)
     assert reliability_margin(np.array([5.0]), np.array([0.0]), np.array([0.0])) == np.inf
+    # ... and judged against its tolerance with one: 0.5 of 2 inside, 3 is 1/2 outside
+    tol = np.array([2.0, 0.0])
+    assert reliability_margin(np.array([0.5, 5.0]), zero_lo, zero_hi, tol) == pytest.approx(0.75)
+    assert reliability_margin(np.array([3.0, 5.0]), zero_lo, zero_hi, tol) == pytest.approx(-0.5)
 
 
-def test_standard_rule() -> None:
+def test_standard_rule_of_the_paper() -> None:
     assert not standard_rule(0.3) and standard_rule(0.0) and standard_rule(-0.1)
     assert standard_rule(0.04, threshold=0.05)
 
@@ -84,38 +90,49 @@ def test_validated_rule_raises_and_never_lowers_the_critical_level() -> None:
 
 @pytest.fixture(scope="module")
 def quad_kernel(tmp_path_factory) -> SafeSet:
-    """The quadrotor's kernel at the prior D0 on a 41^3 grid (ENO2, a few seconds)."""
+    """The quadrotor's kernel at the prior D0 on a 41^3 grid (ENO2, a few seconds) with
+    its sampled-data kernel for the 30 Hz command."""
     sol = solve(
         QUAD, Grid.for_system(QUAD, (41, 41, 41)), settings=SolverSettings.with_accuracy("fast")
     )
     assert sol.converged
-    path = SafeSet.from_solution(QUAD, sol).save(tmp_path_factory.mktemp("kernel") / "omega0.npz")
+    safe = SafeSet.from_solution(QUAD, sol, sampled=SampledSettings.for_system(QUAD))
+    path = safe.save(tmp_path_factory.mktemp("kernel") / "omega0.npz")
     return SafeSet.load(path)
 
 
+@pytest.mark.parametrize("rule", ["sampled", "paper"])
 def test_supervisor_overrides_at_the_boundary_with_the_braking_control(
-    quad_kernel: SafeSet,
+    quad_kernel: SafeSet, rule: str
 ) -> None:
-    sup = Supervisor("standard", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    sup = Supervisor("standard", QUAD, quad_kernel, DisturbanceBound(QUAD), rule)
     desired = np.array([420.0])
-    inside = sup.decide(np.array([1.5, 0.0, 420.0]), desired, np.zeros(2))
+    inside = sup.decide(np.array([1.5, 0.0, 420.0]), desired)
     assert not inside.safe and inside.u[0] == 420.0 and inside.V > 0
     # falling fast towards the floor with little thrust: outside the kernel, full thrust
-    falling = sup.decide(np.array([0.9, -3.5, 300.0]), desired, np.zeros(2))
+    falling = sup.decide(np.array([0.9, -3.5, 300.0]), desired)
     assert falling.safe and falling.V <= 0 and falling.u[0] == QUAD.u_max[0]
     # climbing fast towards the ceiling: least thrust
-    climbing = sup.decide(np.array([2.4, 3.5, 540.0]), desired, np.zeros(2))
+    climbing = sup.decide(np.array([2.4, 3.5, 540.0]), desired)
     assert climbing.safe and climbing.u[0] == QUAD.u_min[0]
 
 
 def test_validated_supervisor_contracts_on_a_bad_measurement(quad_kernel: SafeSet) -> None:
     sup = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
     x, desired = np.array([1.5, 0.0, 420.0]), np.array([420.0])
-    ok = sup.decide(x, desired, np.array([0.0, 0.0]))
+    lo, hi = QUAD.d_prior_lo, QUAD.d_prior_hi
+    ok = sup.decide(x, desired, Measurement(np.array([0.0, 0.0]), lo, hi))
     assert not ok.safe and ok.V_L == 0.0 and ok.margin == pytest.approx(1.0)
-    bad = sup.decide(x, desired, np.array([1.9, 0.0]))  # margin 0.05 <= lambda_L = 0.1
-    assert bad.raised and bad.safe
-    assert bad.V_L == bad.V
+    # margin 0.05 <= lambda_L = 0.1: the level rises to W here (less the off-grid defect
+    # of one period), so only controls that keep W above it over the next period pass
+    bad = sup.decide(x, desired, Measurement(np.array([1.9, 0.0]), lo, hi))
+    defect = quad_kernel.meta["sampled"]["defect"]
+    assert bad.raised and bad.V_L == pytest.approx(bad.V - defect) and bad.predicted >= bad.V_L
+    assert 0 < defect < 0.01
+    # nothing measured yet (NaN): nothing to validate
+    fresh = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    d = fresh.decide(x, desired, Measurement(np.full(2, np.nan), lo, hi))
+    assert not d.raised and not d.safe and np.isnan(d.margin)
     sup.reset()
     assert sup.V_L == 0.0
 
@@ -189,24 +206,16 @@ def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Pa
     assert keys <= set(per["standard"])
     trace = pl.read_parquet(tmp_path / "r" / fid / "validated.parquet")
     assert {"t", "z", "vz", "w", "u", "safe", "V", "V_L", "margin"} <= set(trace.columns)
-    # the learned plant needs its model
+    assert per["standard"]["events"] == [] and per["recorded"]["events"]
+    assert {e["cause"] for e in per["recorded"]["events"]} == {"as_flown"}
+    # the learned plant without a model is the recorded residual; its mean alone needs one
+    default = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--out",
+                                       str(tmp_path / "x")])  # fmt: skip
+    assert default.exit_code == 0, default.output
+    assert json.loads((tmp_path / "x" / "replay.json").read_text())["plant"] == "recorded"
     bad = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--plant",
-                                   "learned", "--out", str(tmp_path / "x")])  # fmt: skip
+                                   "learned-mean", "--out", str(tmp_path / "y")])  # fmt: skip
     assert bad.exit_code == 2 and "--plant-model" in bad.output
-
-
-def test_validated_supervisor_reacts_to_persistent_not_single_outliers(quad_kernel) -> None:
-    """The measurement is low-passed (0.2 s): one sample at the box's edge passes, the
-    same value held for a second contracts the set."""
-    x, desired = np.array([1.5, 0.0, 420.0]), np.array([420.0])
-    sup = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
-    ticks = np.arange(60) / 30.0
-    for t in ticks[:30]:
-        assert not sup.decide(x, desired, np.array([0.0, 0.0]), t).raised
-    assert not sup.decide(x, desired, np.array([1.95, 0.0]), ticks[30]).raised  # one outlier
-    raised = [sup.decide(x, desired, np.array([1.95, 0.0]), t).raised for t in ticks[31:]]
-    assert any(raised) and sup.V_L > 0
-    # nothing measured yet (NaN): no validation, the standard rule against V_L
-    fresh = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
-    d = fresh.decide(x, desired, np.full(2, np.nan), 0.0)
-    assert not d.raised and not d.safe and np.isnan(d.margin)
+    paper = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--threshold",
+                                     "0.02", "--out", str(tmp_path / "z")])  # fmt: skip
+    assert paper.exit_code == 2 and "--rule paper" in paper.output

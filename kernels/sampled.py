@@ -1,0 +1,372 @@
+"""The sampled-data kernel: safe sets for a supervisor that decides every control period.
+
+The discriminating kernel ``{V >= 0}`` of :mod:`reachaudit.kernels.solver` is a
+continuous-time object: paper eq. 4 switches to ``u*`` the instant ``V`` reaches 0.
+A supervisor that decides every ``period`` seconds and holds its control in between
+(zero-order hold) may let the state cross ``V = 0`` between two decisions, and from
+outside the kernel staying in K is no longer guaranteed. This module computes what such
+a supervisor decides with instead.
+
+**The decision function W.** With ``Phi(x, u, d)`` the state one period after ``x``
+with ``u`` and ``d`` held (RK4, the system's own ``f``) and ``lmin(x, u, d)`` the least
+``l`` along the way, ``W`` is the fixed point below ``W0`` of the one-tick game
+
+    W(x) = min( W(x), max_{u in U_c} min_{d in corners D(x)} min(W(Phi(x, u, d)), lmin(x, u, d)) )
+
+on the grid, ``W(Phi)`` interpolated multilinearly, ``U_c`` every combination of each
+control's lower bound, mid-point and upper bound. At the fixed point every node with
+``W(x) >= c`` has a held control that keeps ``W >= c`` one period later and ``l >= c``
+throughout, for every level ``c``: each superlevel set is invariant under zero-order
+hold, which is what the standard (``c = 0``) and the validated (``c = V_L``) supervisors
+need. The iteration only lowers values, starting from
+
+    W0 = V - erosion * || (dx_i dV/dx_i)_i ||_2
+
+that is V less its change over ``erosion`` cells (default half a cell) in grid units, so
+that ``{W0 >= 0}`` is the kernel eroded by half a cell along its normal. The scheme
+places the kernel's boundary to within a fraction of a cell but not exactly, and errs
+outwards near the corners of K (on the double integrator at 101^2, 16 nodes of the ENO2
+kernel lie outside the exact one, by up to 0.31 of a cell); eroded by half a cell, none
+does, for either scheme, at 51^2, 101^2 and 201^2 (``tests/test_sampled.py``).
+
+**What is and is not proved.** The invariance holds exactly at the grid's nodes for the
+interpolated ``W``, with ``d`` constant over a period at a corner of ``D(x)`` at the
+period's start. A disturbance that varies within a period, a ``D`` that changes along the
+period's path and an off-grid state differ from that by terms of second order in the
+period or of the order of the interpolation error, which the half-cell erosion covers
+in the tests (``tests/test_adversarial.py`` drives the supervisors with the worst case
+``d*(x)`` updated eight times a period, bias at 80% of the bound and bang-bang switching).
+
+The iteration stops when ``max |W(tau) - W(tau - window)|`` over the nodes with
+``|W| <= band`` falls below ``tol``, the solver's own test.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from ..systems import System
+from ..systems.tables import interpolate_many
+from .grid import Grid
+from .stencils import gradients
+
+JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@dataclass(frozen=True)
+class SampledSettings:
+    """How the sampled-data kernel is computed: the control ``period`` [s]; the RK4
+    ``substep`` [s] of the one-period flow; ``erosion`` [cells] of the starting set;
+    ``tol`` [units of V] per ``window`` [s] on the nodes with ``|W| <= band``; at most
+    ``max_periods`` periods of iteration."""
+
+    period: float
+    substep: float = 0.005
+    erosion: float = 0.5
+    tol: float = 1e-4
+    window: float = 0.1
+    band: float = 0.1
+    max_periods: int = 3000
+
+    def __post_init__(self) -> None:
+        if not self.period > 0:
+            raise ValueError(f"control period {self.period!r} s: must be positive")
+        if not self.substep > 0 or self.erosion < 0:
+            raise ValueError("substep must be positive and erosion non-negative")
+
+    @property
+    def steps(self) -> int:
+        """RK4 steps per period."""
+        return max(1, int(np.ceil(self.period / self.substep - 1e-9)))
+
+    def as_dict(self) -> dict[str, float | int]:
+        """JSON-able form."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def for_system(cls, system: System, **changes: float) -> SampledSettings:
+        """The settings for ``system``'s command period (``[rates] cmd``)."""
+        rate = system.rates.get("cmd")
+        if not rate:
+            raise ValueError(f"system {system.name!r} has no command rate ([rates] cmd)")
+        return cls(period=1.0 / float(rate), **changes)  # type: ignore[arg-type]
+
+
+def control_candidates(system: System) -> np.ndarray:
+    """Every combination (3^m, m) of each control's lower bound, mid-point and upper bound:
+    the held controls the one-tick game chooses from."""
+    levels = [(lo, 0.5 * (lo + hi), hi) for lo, hi in zip(system.u_min, system.u_max, strict=True)]
+    return np.array(list(itertools.product(*levels)), dtype=np.float64)
+
+
+def corner_masks(width: np.ndarray) -> list[np.ndarray]:
+    """The corners of a box as masks (k,) of channels at their upper bound; channels of
+    zero width (``width`` (k,) False) stay at their lower bound, so no corner repeats."""
+    free = np.flatnonzero(width)
+    masks = []
+    for bits in itertools.product((False, True), repeat=len(free)):
+        mask = np.zeros(len(width), dtype=bool)
+        mask[free] = bits
+        masks.append(mask)
+    return masks
+
+
+def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The distinct corners (q, k) of the box ``[lo, hi]`` (k,)."""
+    masks = corner_masks(hi > lo)
+    return np.array([np.where(m, hi, lo) for m in masks], dtype=np.float64)
+
+
+def erosion_margin(V: np.ndarray, grid: Grid, scheme: str, cells: float) -> np.ndarray:
+    """``cells * || (dx_i |dV/dx_i|)_i ||_2`` on the grid, with ``|dV/dx_i|`` the larger of
+    the two upwind derivatives: V's change over ``cells`` cells along its gradient."""
+    left, right = gradients(V, grid.dx, grid.periodic, scheme)
+    total = np.zeros(grid.shape)
+    for i, (a, b) in enumerate(zip(left, right, strict=True)):
+        total += (np.maximum(np.abs(a), np.abs(b)) * grid.dx[i]) ** 2
+    return cells * np.sqrt(total)
+
+
+@njit(**JIT)
+def value_at(
+    W: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    y: np.ndarray,
+    base: np.ndarray,
+    frac: np.ndarray,
+) -> float:
+    """``W`` (N,) interpolated multilinearly at ``y`` (n,), with scratch ``base``, ``frac``
+    (n,); periodic dimensions wrap, other states are clamped to the grid (the convention
+    of :func:`reachaudit.systems.tables.interpolate`, without its allocations)."""
+    n = y.shape[0]
+    for i in range(n):
+        s = (y[i] - lo[i]) / dx[i]
+        if periodic[i]:
+            s = s % shape[i]
+            k = int(np.floor(s))
+        else:
+            s = min(max(s, 0.0), shape[i] - 1.0)
+            k = min(int(np.floor(s)), shape[i] - 2)
+        base[i] = k
+        frac[i] = s - k
+    out = 0.0
+    for corner in range(1 << n):
+        weight = 1.0
+        flat = 0
+        for i in range(n):
+            bit = (corner >> i) & 1
+            k = base[i] + bit
+            if periodic[i]:
+                k = k % shape[i]
+            weight *= frac[i] if bit else 1.0 - frac[i]
+            flat = flat * shape[i] + k
+        if weight != 0.0:
+            out += weight * W[flat]
+    return out
+
+
+@njit(parallel=True, **JIT)
+def best_worst(
+    W: np.ndarray,
+    Y: np.ndarray,
+    L: np.ndarray,
+    q: int,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+) -> np.ndarray:
+    """Per start state (M,): ``max_u min_d min(W(Y), L)`` from its successors Y (c q, M, n)
+    and least l L (c q, M), control-major, ``W`` (N,) on the grid."""
+    M = Y.shape[1]
+    n = Y.shape[2]
+    c = Y.shape[0] // q
+    out = np.empty(M)
+    for i in prange(M):
+        base = np.empty(n, np.int64)
+        frac = np.empty(n)
+        best = -np.inf
+        for a in range(c):
+            worst = np.inf
+            for b in range(q):
+                j = a * q + b
+                v = min(value_at(W, lo, dx, shape, periodic, Y[j, i], base, frac), L[j, i])
+                worst = min(worst, v)
+            best = max(best, worst)
+        out[i] = best
+    return out
+
+
+@njit(**JIT)
+def worst_per_control(
+    W: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    Y: np.ndarray,
+    L: np.ndarray,
+    q: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per control (c,), over its q successors of Y (c q, n): the least
+    ``min(W(y), lmin)`` and the least ``lmin`` alone (which still ranks the controls where
+    ``W`` is flat at its floor, far outside the set)."""
+    c = Y.shape[0] // q
+    n = Y.shape[1]
+    base = np.empty(n, np.int64)
+    frac = np.empty(n)
+    value = np.empty(c)
+    least = np.empty(c)
+    for a in range(c):
+        worst = np.inf
+        low = np.inf
+        for b in range(q):
+            j = a * q + b
+            v = value_at(W, lo, dx, shape, periodic, Y[j], base, frac)
+            worst = min(worst, min(v, L[j]))
+            low = min(low, L[j])
+        value[a] = worst
+        least[a] = low
+    return value, least
+
+
+@dataclass
+class SampledKernel:
+    """``W`` on the grid (see the module doc) and how its iteration went."""
+
+    W: np.ndarray
+    settings: SampledSettings
+    converged: bool
+    periods: int
+    residual: float
+    seconds: float
+    eroded_fraction: float  # of the kernel {V >= 0}'s nodes, left out by the erosion
+    lowered_fraction: float  # of the eroded set's nodes, left out by the one-tick game
+    defect: float  # the most one period can lower W off the nodes (module doc)
+
+    @property
+    def volume_fraction(self) -> float:
+        """The fraction of grid nodes with ``W >= 0``."""
+        return float(np.mean(self.W >= 0))
+
+    def meta(self) -> dict[str, object]:
+        """What the safe-set file records of it."""
+        return {
+            **self.settings.as_dict(),
+            "converged": self.converged,
+            "periods": self.periods,
+            "residual": self.residual,
+            "seconds": round(self.seconds, 3),
+            "volume_fraction": self.volume_fraction,
+            "eroded_fraction": self.eroded_fraction,
+            "lowered_fraction": self.lowered_fraction,
+            "defect": self.defect,
+        }
+
+
+def _successors(
+    system: System, X: np.ndarray, lo: np.ndarray, hi: np.ndarray, settings: SampledSettings
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One period from each state of ``X`` (M, n) under every candidate control and every
+    corner of the box ``lo``, ``hi`` (M or 1, k): successors (c q, M, n), least l (c q, M)
+    and q."""
+    dt, steps = settings.period / settings.steps, settings.steps
+    masks = corner_masks(np.any(hi > lo, axis=0))
+    Ys, Ls = [], []
+    for u in control_candidates(system):
+        for mask in masks:
+            D = np.ascontiguousarray(np.where(mask[None, :], hi, lo), dtype=np.float64)
+            Y, L = system.module.flow_batch(X, u, D, dt, steps)
+            Ys.append(Y)
+            Ls.append(L)
+    return np.stack(Ys), np.stack(Ls), len(masks)
+
+
+#: Off-grid states sampled to measure W's off-grid defect.
+DEFECT_SAMPLES = 20000
+
+
+def sampled_kernel(
+    system: System,
+    grid: Grid,
+    V: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    scheme: str,
+    settings: SampledSettings,
+) -> SampledKernel:
+    """``W`` for the kernel ``V`` (grid shape) computed under the disturbance box ``lo``,
+    ``hi`` (N or 1, k) with the stencil ``scheme``; its off-grid defect measured at
+    random states of ``{W >= 0}`` (seeded: the same inputs give the same ``W``)."""
+    start = time.perf_counter()
+    X = grid.points()
+    eps = erosion_margin(V, grid, scheme, settings.erosion)
+    lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
+    Y, L, q = _successors(system, X, lo, hi, settings)
+    args = (
+        np.asarray(grid.lo, np.float64), np.asarray(grid.dx, np.float64),
+        np.asarray(grid.shape, np.int64), np.asarray(grid.periodic, np.bool_),
+    )  # fmt: skip
+    low = float(system.l_batch(X).min())
+    floor = low if low < 0 else -np.inf
+    W0 = np.ascontiguousarray((V - eps).ravel(), dtype=np.float64)
+    W = W0
+    per_window = max(1, int(np.ceil(settings.window / settings.period - 1e-9)))
+    periods, residual, converged = 0, np.inf, False
+    while periods < settings.max_periods:
+        before = W
+        for _ in range(per_window):
+            W = np.maximum(floor, np.minimum(W, best_worst(W, Y, L, q, *args)))
+        periods += per_window
+        band = (np.abs(before) <= settings.band) | (np.abs(W) <= settings.band)
+        residual = float(np.max(before[band] - W[band])) if band.any() else 0.0
+        if residual < settings.tol:
+            converged = True
+            break
+    del Y, L
+    kernel = V.ravel() >= 0
+    eroded = W0 >= 0
+    return SampledKernel(
+        W.reshape(grid.shape), settings, converged, periods, residual,
+        time.perf_counter() - start,
+        float(np.sum(kernel & ~eroded) / max(kernel.sum(), 1)),
+        float(np.sum(eroded & (W < 0)) / max(eroded.sum(), 1)),
+        _defect(system, grid, W, lo, hi, settings, args),
+    )  # fmt: skip
+
+
+def _defect(
+    system: System,
+    grid: Grid,
+    W: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    settings: SampledSettings,
+    args: tuple[np.ndarray, ...],
+) -> float:
+    """The largest ``W(x) - max_u min_d min(W(Phi), lmin)`` over random off-grid states
+    with ``W >= 0`` (0 if none falls short): how much one period can cost off the nodes."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(grid.lo, grid.lo + grid.dx * (np.asarray(grid.shape) - 1),
+                    (DEFECT_SAMPLES, grid.ndim))  # fmt: skip
+    per_node = lo.shape[0] > 1
+    rows = [W[None, :], lo.T, hi.T] if per_node else [W[None, :]]
+    at = interpolate_many(np.ascontiguousarray(np.vstack(rows)), *args, X)
+    value = at[:, 0]
+    keep = value >= 0
+    if not keep.any():
+        return 0.0
+    X = np.ascontiguousarray(X[keep])
+    k = lo.shape[1]
+    lo_x = np.ascontiguousarray(at[keep, 1 : 1 + k]) if per_node else lo
+    hi_x = np.ascontiguousarray(at[keep, 1 + k :]) if per_node else hi
+    Y, L, q = _successors(system, X, lo_x, hi_x, settings)
+    return float(max(0.0, np.max(value[keep] - best_worst(W, Y, L, q, *args))))
