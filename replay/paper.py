@@ -7,9 +7,9 @@ ingested and learned from exactly like a user's log:
   Omega1; run 2 under Omega1 with the validated supervisor (contractions); a GP on runs
   1 + 2 gives Omega2. Fig. 3: the altitude of both runs with the interventions; Fig. 4:
   2-D sections of Omega0, Omega1, the contracted Omega1 and Omega2 at hover rotor speed.
-* fig5: experiment 2 (K down to the floor, a prior 10x too small) with a true
-  disturbance the prior does not cover: the standard supervisor against the validated
-  one, same flight, same seed.
+* fig5: experiment 2 (K down to the floor, a prior 10x too small, a task that stays
+  inside K) with a true disturbance the prior does not cover: the standard supervisor
+  against the validated one, same flight, same seed.
 
 The supervisors decide at the command rate (30 Hz) by the sampled-data rule of
 :mod:`reachaudit.replay.supervisors` (``rule="paper"``, with a ``threshold``, gives the
@@ -192,8 +192,9 @@ def fig5(
     threshold: float = 0.0,
 ) -> dict[str, Any]:
     """Experiment 2: a prior 10x too small, standard against validated, same flight, on a
-    task that stays inside K."""
-    effects = dict(effects or {"bias": -1.0, "ground_effect": 0.4})
+    task that stays inside K. The true plant has a bias of -2 m/s^2 (ten times the
+    prior's bound: a payload a fifth heavier than the model) and ground effect."""
+    effects = dict(effects or {"bias": -2.0, "ground_effect": 0.4})
     q = with_simulator_settings(load_system("quadrotor:experiment2"),
                                 {"gains": EXPERIMENT2_TASK})  # fmt: skip
     omega0 = compute_kernel(q, shape, None)

@@ -20,7 +20,9 @@ and two rules for "could leave":
 
   else the held control of ``U_c`` (each control's bounds and mid-point) with the
   largest such value (ties, where ``W`` is flat at its floor far outside the set, go to
-  the control that keeps ``l`` highest over the period). *Argument.* Suppose ``W(x_k) >= c``. If ``u_d`` passes the check,
+  the control that keeps ``l`` highest over the period).
+
+  *Argument.* Suppose ``W(x_k) >= c``. If ``u_d`` passes the check,
   ``W(x_{k+1}) >= c`` and ``l >= c >= 0`` until then, by the check itself. If it fails,
   ``W`` is a fixed point of the one-period game, so some held ``u`` in ``U_c`` keeps
   ``W >= W(x_k) >= c`` and ``l >= c`` over the period for every corner, and the fallback

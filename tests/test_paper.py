@@ -23,9 +23,30 @@ def test_fig5_standard_collides_and_validated_does_not(fig5: dict) -> None:
     """A prior 10x too small: the standard supervisor trusts it and hits the floor; the
     validated one sees the measured disturbance outside D0 and retracts."""
     assert fig5["standard"]["collisions"] >= 1
+    # a collision at the floor, K's lower edge, is also an exit from K; each names its cause
+    assert fig5["standard"]["violations"] >= fig5["standard"]["collisions"]
+    assert {e["cause"] for e in fig5["standard"]["events"]} == {"disturbance_outside_D"}
+    assert all("accel" in e["detail"] for e in fig5["standard"]["events"])
     assert fig5["validated"]["collisions"] == 0 and fig5["validated"]["violations"] == 0
     assert fig5["validated"]["contractions"] >= 1 and fig5["validated"]["final_V_L"] > 0
     assert fig5["standard"]["contractions"] == 0
+    assert fig5["rule"] == "sampled" and fig5["task"]["dash_max"] < 2.8
+
+
+def test_experiment2_task_stays_inside_K() -> None:
+    """Fig. 5's reference does not itself try to leave K = [0.2, 2.8] m (the paper's)."""
+    import numpy as np
+
+    from reachaudit.replay.controllers import AltitudeTracking
+    from reachaudit.replay.paper import EXPERIMENT2_TASK
+    from reachaudit.systems import load_system
+
+    q = load_system("quadrotor:experiment2")
+    gains = {**q.simulator["gains"], **EXPERIMENT2_TASK}
+    for seed in range(5):
+        task = AltitudeTracking(q, gains, np.random.default_rng(seed), 60.0)
+        ref = np.array([task.reference(t)["ref"] for t in np.arange(0, 60, 0.05)])
+        assert ref.min() >= 0.3 - 1e-9 and ref.max() <= 2.6 + 1e-9
 
 
 @pytest.fixture(scope="module")

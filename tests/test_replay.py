@@ -127,7 +127,7 @@ def test_validated_supervisor_contracts_on_a_bad_measurement(quad_kernel: SafeSe
     # of one period), so only controls that keep W above it over the next period pass
     bad = sup.decide(x, desired, Measurement(np.array([1.9, 0.0]), lo, hi))
     defect = quad_kernel.meta["sampled"]["defect"]
-    assert bad.raised and bad.V_L == pytest.approx(bad.V - defect) and bad.predicted >= bad.V_L
+    assert bad.raised and pytest.approx(bad.V - defect) == bad.V_L and bad.predicted >= bad.V_L
     assert 0 < defect < 0.01
     # nothing measured yet (NaN): nothing to validate
     fresh = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
