@@ -830,28 +830,35 @@ def demo(
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
 ) -> None:
-    """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole runs).
+    """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
+    runs), and audit the paper's experiment 2 (2 quadrotor flights under a prior ten times
+    too small: the standard supervisor collides, the validated one does not).
 
     Example: reachaudit demo --out reachaudit-demo
     """
     from . import data
     from .audit import AuditSettings
 
+    cases = (("quadrotor", "quadrotor", "*.mcap", True), ("cartpole", "cartpole", "*.bag", True),
+             ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False))  # fmt: skip
+
     def body() -> int:
         sample = Path(data.__file__).parent / "sample"
-        for system, pattern in (("quadrotor", "*.mcap"), ("cartpole", "*.bag")):
-            logs = sorted((sample / system).glob(pattern))
+        for system, folder, pattern, gap in cases:
+            logs = sorted((sample / folder).glob(pattern))
             if not logs:
-                raise UsageError(f"no sample logs in {sample / system}: reinstall reachaudit")
+                raise UsageError(f"no sample logs in {sample / folder}: reinstall reachaudit")
             with _workers(executor, jobs, None) as workers:
-                result, _ = _audit(logs, system, None, out / system, AuditSettings(), workers)
-                with _reporter(False) as reporter:
-                    doc = _gap_doc(result.system, out / system / "ingest", out / system,
-                                   workers, reporter)  # fmt: skip
-            err.print(f"gap: {doc['verdict']}")
+                result, _ = _audit(logs, system, None, out / folder, AuditSettings(), workers)
+                if gap:
+                    with _reporter(False) as reporter:
+                        doc = _gap_doc(result.system, out / folder / "ingest", out / folder,
+                                       workers, reporter)  # fmt: skip
+                    err.print(f"gap: {doc['verdict']}")
         err.print(
-            f"demo reports: {out / 'quadrotor' / 'report.html'}, "
-            f"{out / 'cartpole' / 'report.html'} (report.pdf, gap.html, gap.pdf beside each)"
+            "demo reports: "
+            + ", ".join(str(out / folder / "report.html") for _, folder, _, _ in cases)
+            + " (report.pdf beside each; gap.html and gap.pdf beside the first two)"
         )
         return 0
 

@@ -135,11 +135,10 @@ def _cause(
     c = int(np.argmax(lost))
     if lost[c] >= EXPLAINS * fall:
         j = int(np.argmax(np.abs(beyond[:, c])))
-        unit = system.channel_names[c]
         return "disturbance_outside_D", (
-            f"{unit}: up to {abs(beyond[j, c]):.3g} beyond D(x) (at {truth.t[steps][j]:.2f} s); "
-            f"it accounts for {min(lost[c] / fall, 9.99):.0%} of {name}'s fall from "
-            f"{V[k]:.3f} at {ticks[k]:.2f} s"
+            f"{system.channel_names[c]}: up to {abs(beyond[j, c]):.3g} beyond D(x) at "
+            f"{truth.t[steps][j]:.2f} s; that part alone lowered {name} by {lost[c]:.3g} since "
+            f"{ticks[k]:.2f} s, when {name} was {V[k]:.3f} (it fell by {fall:.3g})"
         )
     if supervisor.rule == "paper":
         return "late_switch", (

@@ -18,6 +18,13 @@ from .estimation import CausalEstimate
 from .supervisors import SIGMA_FLOOR, ZERO_WIDTH_SIGMAS, Decision, Measurement, Supervisor
 
 
+def declared_noise(system: System) -> np.ndarray:
+    """The error (k,) of one residual measurement per channel with the system's sensors
+    (system file ``simulator.measurement_noise``; zeros without it)."""
+    value = system.simulator.get("measurement_noise")
+    return np.zeros(system.nd) if value is None else np.asarray(value, dtype=np.float64)
+
+
 def state_noise(system: System, noisy: bool) -> np.ndarray:
     """The noise (n,) on the states a supervisor in the simulator is given: the system
     file's ``simulator.estimate_noise`` on a noisy plant, none otherwise."""
@@ -29,9 +36,10 @@ def state_noise(system: System, noisy: bool) -> np.ndarray:
 class SupervisedLoop:
     """The ``supervise`` hook of :func:`reachaudit.replay.simulator.simulate_flight`.
 
-    ``noise`` (n,): the noise on the states it is given; ``log_noise`` (k,): the noise of
-    a single residual sample per channel in the flight's log (it widens the tolerance of
-    channels whose bound has no width, which the plant's recorded innovation carries).
+    ``noise`` (n,): the noise on the states it is given; ``log_noise`` (k,): the error of
+    a single residual measurement per channel, at least the system's declared one (it
+    widens the tolerance of channels whose bound has no width, whose recorded
+    innovation the learned plant carries).
     """
 
     supervisor: Supervisor
@@ -43,7 +51,8 @@ class SupervisedLoop:
     def __post_init__(self) -> None:
         system = self.supervisor.system
         self.estimator = CausalEstimate(system, 1.0 / system.rates["cmd"], self.window, self.noise)
-        self._log = np.zeros(system.nd) if self.log_noise is None else np.asarray(self.log_noise)
+        declared = declared_noise(system)
+        self._log = declared if self.log_noise is None else np.maximum(self.log_noise, declared)
 
     def reset(self) -> None:
         """A new flight."""

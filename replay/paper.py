@@ -42,22 +42,14 @@ from ..systems.tables import DisturbanceTable
 from .campaign import simulate_campaign
 from .counterfactual import _trace, metrics
 from .loop import SupervisedLoop, state_noise
-from .simulator import Truth, with_simulator_settings
+from .simulator import Truth
 from .supervisors import DisturbanceBound, Supervisor
-
-
-def live_noise(system: System) -> np.ndarray:
-    """The noise (k,) of a single disturbance measurement per channel for a live
-    supervisor (system file ``simulator.measurement_noise``; zeros without it)."""
-    value = system.simulator.get("measurement_noise")
-    return np.zeros(system.nd) if value is None else np.asarray(value, dtype=np.float64)
 
 
 def live_loop(supervisor: Supervisor) -> SupervisedLoop:
     """A supervisor in the loop of a live simulated flight: the states it is given carry
     the simulator's estimation noise."""
-    system = supervisor.system
-    return SupervisedLoop(supervisor, state_noise(system, True), live_noise(system))
+    return SupervisedLoop(supervisor, state_noise(supervisor.system, True))
 
 
 def compute_kernel(
@@ -177,11 +169,6 @@ def fig34(
     }
 
 
-#: Experiment 2's task stays inside K = [0.2, 2.8] m, as the paper's does: dives to
-#: 0.3-0.5 m and climbs to 2.3-2.6 m (the default task leaves K on purpose).
-EXPERIMENT2_TASK = {"dive_min": 0.3, "dive_max": 0.5, "dash_min": 2.3, "dash_max": 2.6}
-
-
 def fig5(
     out: Path,
     shape: tuple[int, ...] = (41, 41, 41),
@@ -195,8 +182,7 @@ def fig5(
     task that stays inside K. The true plant has a bias of -2 m/s^2 (ten times the
     prior's bound: a payload a fifth heavier than the model) and ground effect."""
     effects = dict(effects or {"bias": -2.0, "ground_effect": 0.4})
-    q = with_simulator_settings(load_system("quadrotor:experiment2"),
-                                {"gains": EXPERIMENT2_TASK})  # fmt: skip
+    q = load_system("quadrotor:experiment2")  # its task stays inside K (the system file)
     omega0 = compute_kernel(q, shape, None)
     runs = [
         fly(q, out, kind, Supervisor(kind, q, omega0, DisturbanceBound(q), rule, threshold),
@@ -204,6 +190,8 @@ def fig5(
         for kind in ("standard", "validated")
     ]  # fmt: skip
     doc = {"effects": effects, "seed": seed, "grid": list(shape), "variant": "experiment2",
-           "task": EXPERIMENT2_TASK, "rule": rule, "threshold": threshold,
+           "task": {k: q.simulator["gains"][k] for k in ("dive_min", "dive_max", "dash_min",
+                                                          "dash_max")},
+           "rule": rule, "threshold": threshold,
            "standard": runs[0].metrics, "validated": runs[1].metrics}  # fmt: skip
     return {"doc": doc, "runs": runs, "omega0": omega0}

@@ -164,6 +164,7 @@ def _rows(result: Any) -> list[dict[str, Any]]:
                     "verdict": f.verdicts.get(kind, "-"),
                     "reason": f.reasons.get(kind, ""),
                     "values": [_fmt(m.get(key), spec) for key, _, spec in METRICS],
+                    "events": m.get("events", []),
                 }
             )
         rows.append(
@@ -289,6 +290,17 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
                     r.cell(_latin1(s["values"][j]))
         for s in row["supervisors"]:
             para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
+        events = [(s["kind"], e) for s in row["supervisors"] for e in s["events"]]
+        if events:
+            with pdf.table(text_align="LEFT", col_widths=(16, 14, 12, 12, 26, 70)) as table:
+                head = table.row()
+                for h in ("replay", "event", "time [s]", "depth", "cause", "detail"):
+                    head.cell(h)
+                for kind, e in events:
+                    r = table.row()
+                    for v in (kind, e["kind"], f"{e['t']:.2f}", f"{e['depth']:.3f}", e["cause"],
+                              e["detail"]):  # fmt: skip
+                        r.cell(_latin1(str(v)))
     pdf.add_page()
     heading("Safe sets")
     figure(figures["kernels"])
@@ -324,7 +336,11 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "plant": result.plant,
         "unsafe": result.unsafe,
         "flights": {
-            f.flight_id: {k: {"verdict": f.verdicts[k], "reason": f.reasons[k]} for k in f.verdicts}
+            f.flight_id: {
+                k: {"verdict": f.verdicts[k], "reason": f.reasons[k],
+                    "events": f.metrics.get(k, {}).get("events", [])}
+                for k in f.verdicts
+            }  # fmt: skip
             for f in result.flights
         },
         "failures": result.failures,

@@ -281,6 +281,7 @@ def _build(text: str, where: str, variant: str | None) -> System:
         raise SystemFileError(f"{where}: not valid TOML: {exc}") from None
     raw_constants = dict(doc.get("constants", {}))
     priors_override: dict[str, Any] = {}
+    simulator = dict(doc.get("simulator", {}))
     if variant is not None:
         variants = doc.get("variants", {})
         if variant not in variants:
@@ -288,6 +289,10 @@ def _build(text: str, where: str, variant: str | None) -> System:
             raise SystemFileError(f"{where}: no variant {variant!r} (known: {known})")
         raw_constants |= variants[variant].get("constants", {})
         priors_override = variants[variant].get("priors", {})
+        for key, value in variants[variant].get("simulator", {}).items():
+            old = simulator.get(key)
+            both = isinstance(old, dict) and isinstance(value, dict)
+            simulator[key] = {**old, **value} if both else value
     constants = _resolve_constants(raw_constants, where)
 
     states = _named_list(doc, "states", where)
@@ -434,7 +439,7 @@ def _build(text: str, where: str, variant: str | None) -> System:
         tracked=_tracked(doc, src.states, where),
         rates={k2: float(v) for k2, v in doc.get("rates", {}).items()},
         effects=effects,
-        simulator=dict(doc.get("simulator", {})),
+        simulator=simulator,
         module=module,
         variant=variant,
         text=text,

@@ -164,8 +164,32 @@ def test_quadrotor_and_cartpole_kernels_converge_at_the_prior() -> None:
         c, Grid.for_system(c, (15, 15, 15, 15)), settings=SolverSettings.with_accuracy("fast")
     )
     assert sol.converged and 0.1 < sol.volume_fraction < 0.7
-    # the pole is periodic: V at theta = -pi and theta just below +pi are neighbours
-    assert np.abs(sol.V[:, :, 0] - sol.V[:, :, -1]).max() < np.abs(sol.V).max()
+
+
+def _cartpole_shifted(periodic: bool, shift: int) -> np.ndarray:
+    """The cart-pole's V at 15^4 with the theta axis starting ``shift`` cells after -pi."""
+    c = load_system("cartpole")
+    base = Grid.for_system(c, (15, 15, 15, 15))
+    lo, hi = base.lo.copy(), base.hi.copy()
+    lo[2] += shift * base.dx[2]
+    hi[2] += shift * base.dx[2]
+    flags = base.periodic.copy()
+    flags[2] = periodic
+    grid = Grid(lo, hi, base.shape, flags, base.names)
+    sol = solve(c, grid, settings=SolverSettings.with_accuracy("fast"))
+    assert sol.converged
+    return sol.V
+
+
+def test_the_pole_angle_wraps_around() -> None:
+    """theta is periodic: starting its axis 7 cells further round gives the same V, node
+    for node. With theta treated as an interval the two grids have their ends at
+    different angles (the pole hanging down, against nearly level) and disagree."""
+    same = _cartpole_shifted(True, 0)
+    turned = _cartpole_shifted(True, 7)
+    np.testing.assert_allclose(turned, np.roll(same, -7, axis=2), atol=1e-9)
+    open_ends = _cartpole_shifted(False, 0), _cartpole_shifted(False, 7)
+    assert np.abs(open_ends[1] - np.roll(open_ends[0], -7, axis=2)).max() > 0.01
 
 
 def test_settings_are_checked() -> None:

@@ -38,13 +38,11 @@ def test_experiment2_task_stays_inside_K() -> None:
     import numpy as np
 
     from reachaudit.replay.controllers import AltitudeTracking
-    from reachaudit.replay.paper import EXPERIMENT2_TASK
     from reachaudit.systems import load_system
 
     q = load_system("quadrotor:experiment2")
-    gains = {**q.simulator["gains"], **EXPERIMENT2_TASK}
     for seed in range(5):
-        task = AltitudeTracking(q, gains, np.random.default_rng(seed), 60.0)
+        task = AltitudeTracking(q, q.simulator["gains"], np.random.default_rng(seed), 60.0)
         ref = np.array([task.reference(t)["ref"] for t in np.arange(0, 60, 0.05)])
         assert ref.min() >= 0.3 - 1e-9 and ref.max() <= 2.6 + 1e-9
 

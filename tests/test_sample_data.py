@@ -31,18 +31,20 @@ def _payloads(path: Path) -> list[tuple[str, int, bytes]]:
         return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
 
 
-@pytest.mark.parametrize("system", ["quadrotor", "cartpole"])
+@pytest.mark.parametrize("system", ["quadrotor", "cartpole", "quadrotor:experiment2"])
 def test_sample_logs_regenerate_from_their_documented_command(tmp_path, system: str) -> None:
     args = _commands()[system]
+    folder = SAMPLE / Path(args[args.index("--out") + 1]).name
     out = args.index("--out") + 1
     args[out] = str(tmp_path)
     flights = args.index("--flights") + 1
+    count = int(args[flights])
     args[flights] = "1"  # the first flight alone has the same seed as in the full set
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
-    bundled = json.loads((SAMPLE / system / "truth.json").read_text())
+    bundled = json.loads((folder / "truth.json").read_text())
     first = bundled["flights"][0]
     fresh = json.loads((tmp_path / "truth.json").read_text())["flights"][0]
     assert fresh["effects"] == first["effects"] and fresh["seed"] == first["seed"]
-    assert _payloads(tmp_path / first["file"]) == _payloads(SAMPLE / system / first["file"])
-    assert len(bundled["flights"]) == 3
+    assert _payloads(tmp_path / first["file"]) == _payloads(folder / first["file"])
+    assert len(bundled["flights"]) == count
