@@ -328,6 +328,12 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def _summary(flight: Any, kind: str) -> dict[str, Any]:
+    """One replay's verdict, why, and its exits and collisions with their causes."""
+    events = flight.metrics.get(kind, {}).get("events", [])
+    return {"verdict": flight.verdicts[kind], "reason": flight.reasons[kind], "events": events}
+
+
 def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
     """``summary.json`` (every verdict) and ``junit.xml`` (a test case per flight and
     supervisor, failures as failures)."""
@@ -335,14 +341,7 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "system": result.system.name,
         "plant": result.plant,
         "unsafe": result.unsafe,
-        "flights": {
-            f.flight_id: {
-                k: {"verdict": f.verdicts[k], "reason": f.reasons[k],
-                    "events": f.metrics.get(k, {}).get("events", [])}
-                for k in f.verdicts
-            }  # fmt: skip
-            for f in result.flights
-        },
+        "flights": {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights},
         "failures": result.failures,
     }
     _atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())

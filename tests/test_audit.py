@@ -166,8 +166,10 @@ def test_experiment2_audit_fails_the_standard_supervisor_with_its_cause(tmp_path
 
     sample = Path(str(resources.files("reachaudit.data") / "sample" / "quadrotor_experiment2"))
     out = tmp_path / "audit"
-    res = CliRunner().invoke(app, ["audit", *map(str, sorted(sample.glob("*.mcap"))),
-                                   "--system", "quadrotor:experiment2", "--out", str(out)])  # fmt: skip
+    logs = [str(p) for p in sorted(sample.glob("*.mcap"))]
+    res = CliRunner().invoke(
+        app, ["audit", *logs, "--system", "quadrotor:experiment2", "--out", str(out)]
+    )
     assert res.exit_code == 1, res.output  # a safety finding
     summary = json.loads((out / "summary.json").read_text())
     first, second = summary["flights"].values()
