@@ -58,6 +58,12 @@ class SafeSet:
             parts += [self.W.reshape(1, -1), self.dW.reshape(self.grid.ndim, -1)]
         self._fields = np.ascontiguousarray(np.concatenate(parts), dtype=np.float64)
         self._w_row = 1 + self.grid.ndim + self.u_star.shape[0]
+        doc = self.meta.get("sampled")
+        keys = SampledSettings.__dataclass_fields__
+        self._sampled = (
+            None if self.W is None or doc is None
+            else SampledSettings(**{k: v for k, v in doc.items() if k in keys})
+        )  # fmt: skip
         self._args = (
             np.asarray(self.grid.lo, dtype=np.float64),
             np.asarray(self.grid.dx, dtype=np.float64),
@@ -130,11 +136,7 @@ class SafeSet:
     @property
     def sampled(self) -> SampledSettings | None:
         """The settings of the sampled-data kernel ``W``, None without one."""
-        doc = self.meta.get("sampled")
-        if self.W is None or doc is None:
-            return None
-        keys = SampledSettings.__dataclass_fields__
-        return SampledSettings(**{k: v for k, v in doc.items() if k in keys})
+        return self._sampled
 
     def sampled_at(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``W`` and ``dW/dx`` (n,) at a state ``x`` (n,), interpolated."""

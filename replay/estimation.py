@@ -25,12 +25,27 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..systems import System
 
 #: Finite-difference step of the sensitivities: a disturbance of this size [channel
 #: units], a state perturbation of this size [state units].
 STEP = 1e-3
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def one_period(Y: np.ndarray, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The one-period estimate ``e`` (k,) and its weighted pseudo-inverse ``P`` (k, n),
+    from the predictions ``Y`` (k + 1, n) without a disturbance and with ``STEP`` on each
+    channel, the state ``x`` (n,) reached and the row weights ``w`` (n,)."""
+    k = Y.shape[0] - 1
+    S = np.empty((Y.shape[1], k))
+    for j in range(k):
+        S[:, j] = (Y[j + 1] - Y[0]) / STEP
+    SW = S.T * w
+    P = np.linalg.pinv(SW @ S) @ SW
+    return P @ (x - Y[0]), P
 
 
 @dataclass
@@ -72,13 +87,9 @@ class CausalEstimate:
         """A new flight: no states seen yet."""
         self._x = None
         self._u: np.ndarray | None = None
-        self._e: deque[np.ndarray] = deque(maxlen=self.ticks)
+        self._e: deque[np.ndarray] = deque()
+        self._sum = np.zeros(self.system.nd)
         self._sigma = None
-
-    def _pinv(self, S: np.ndarray) -> np.ndarray:
-        """Weighted pseudo-inverse (k, n) of the sensitivity S (n, k)."""
-        SW = S.T * self._w
-        return np.linalg.pinv(SW @ S) @ SW
 
     def observe(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """See the state ``x`` (n,) of this tick: the estimate (k,) and its noise standard
@@ -89,16 +100,18 @@ class CausalEstimate:
             Y, _ = self.system.module.successors(
                 self._x, self._u[None, :], self._probe, self._dt, self._steps
             )
-            S = (Y[1:] - Y[0]).T / STEP
-            P = self._pinv(S)
-            self._e.append(P @ (x - Y[0]))
+            e, P = one_period(Y, x, self._w)
+            self._e.append(e)
+            self._sum += e
+            if len(self._e) > self.ticks:
+                self._sum -= self._e.popleft()
             if len(self._e) == self.ticks and self._sigma is None:
                 self._sigma = self._noise(P)
         self._x, self._u = x, None
         if self._sigma is None:
             nan = np.full(self.system.nd, np.nan)
             return nan, nan
-        return np.mean(self._e, axis=0), self._sigma
+        return self._sum / self.ticks, self._sigma
 
     def hold(self, u: np.ndarray) -> None:
         """The control (m,) applied and held from the state last observed."""

@@ -59,24 +59,31 @@ class SupervisedLoop:
         self.supervisor.reset()
         self.estimator.reset()
         self.decisions.clear()
-        self._boxes: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.estimator.ticks + 1)
+        self._boxes: deque[np.ndarray] = deque()
+        self._sum = np.zeros((2, self.supervisor.system.nd))
+
+    def _window_box(self, x: np.ndarray) -> np.ndarray:
+        """``D`` (2, k: lo, hi) averaged over the estimator's window: the trapezoid mean
+        over the intervals between the last ``ticks + 1`` states seen."""
+        box = np.array(self.supervisor.bound.at(x))
+        self._boxes.append(box)
+        self._sum += box
+        if len(self._boxes) > self.estimator.ticks + 1:
+            self._sum -= self._boxes.popleft()
+        if len(self._boxes) < 2:
+            return box
+        ends = 0.5 * (self._boxes[0] + self._boxes[-1])
+        return (self._sum - ends) / (len(self._boxes) - 1)
 
     def __call__(self, t: float, x: np.ndarray, u: np.ndarray, d_last: np.ndarray) -> np.ndarray:
         d, sd = self.estimator.observe(x)
-        self._boxes.append(self.supervisor.bound.at(x))
-        lo, hi = (np.array([b[i] for b in self._boxes]) for i in (0, 1))
-        spread = np.sqrt(np.nan_to_num(sd) ** 2 + self._log**2)
-        measured = Measurement(
-            d, _trapezoid(lo), _trapezoid(hi), ZERO_WIDTH_SIGMAS * np.maximum(spread, SIGMA_FLOOR)
-        )
+        lo, hi = self._window_box(x)
+        measured = None
+        if np.all(np.isfinite(d)):
+            spread = np.sqrt(sd**2 + self._log**2)
+            tolerance = ZERO_WIDTH_SIGMAS * np.maximum(spread, SIGMA_FLOOR)
+            measured = Measurement(d, lo, hi, tolerance)
         decision = self.supervisor.decide(x, u, measured)
         self.estimator.hold(decision.u)
         self.decisions.append(decision)
         return decision.u
-
-
-def _trapezoid(values: np.ndarray) -> np.ndarray:
-    """The mean (k,) over the intervals between consecutive rows of ``values`` (M, k)."""
-    if len(values) < 2:
-        return values[-1]
-    return 0.5 * (values[:-1] + values[1:]).mean(axis=0)

@@ -216,22 +216,29 @@ def simulate_flight(
             np.zeros(1, np.bool_), np.zeros(1, np.int64), np.zeros(0, np.int64),
         )  # fmt: skip
     d_last = np.full(system.nd, np.nan)  # nothing measured before the first step
+    u_min, u_max = system.u_min, system.u_max
+    offsets = np.arange(per_tick) * dt
+    delayed = bool(delays.any())
     for k in range(ticks):
         t = start + k * period
         x_est = x + (rng.normal(0.0, est_std) if noise and est_std.any() else 0.0)
-        u = np.clip(controller.command(t, x_est), system.u_min, system.u_max)
+        u = np.minimum(np.maximum(controller.command(t, x_est), u_min), u_max)
         if supervise is not None:
-            u = np.clip(supervise(t, x_est, u, d_last), system.u_min, system.u_max)
+            u = np.minimum(np.maximum(supervise(t, x_est, u, d_last), u_min), u_max)
         cmd_u[k] = u
         for name, value in controller.reference(t).items():
             refs.setdefault(name, []).append(value)
         if battery is not None:
             values = {"v": v0 - decay * t / 60.0, "v0": v0}
             sig[k] = [values[n] for n in system.signal_names]
-        # The command in force at t_i - tau, for each fine step and each delayed effect.
-        t_steps = t + np.arange(per_tick) * dt
-        idx = np.floor((t_steps[:, None] - start - delays[None, :]) / period + 1e-9).astype(int)
-        ulag[:] = cmd_u[np.clip(idx, 0, k)]
+        # The command in force at t_i - tau, for each fine step and each delayed effect
+        # (without a delay, this tick's).
+        t_steps = t + offsets
+        if delayed:
+            idx = np.floor((t_steps[:, None] - start - delays[None, :]) / period + 1e-9)
+            ulag[:] = cmd_u[np.clip(idx.astype(int), 0, k)]
+        else:
+            ulag[:] = u
         rows = no_extra if extra is None else np.ascontiguousarray(extra(t_steps), dtype=float)
         # one segment per tick, or per adversary update with its choice held over it
         chunk = per_tick if adversary is None else -(-per_tick // adversary.updates_per_tick)

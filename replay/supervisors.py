@@ -57,9 +57,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ..kernels.safeset import SafeSet
-from ..kernels.sampled import box_corners, control_candidates
+from ..kernels.sampled import control_candidates, corner_masks
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 
@@ -87,18 +88,31 @@ def reliability_margin(
     is ``inf`` (nothing to validate).
     """
     d, lo, hi = (np.asarray(a, dtype=np.float64) for a in (d, lo, hi))
-    if tolerance is not None:
-        tol = np.where(hi > lo, 0.0, np.asarray(tolerance, dtype=np.float64))
-        lo, hi = lo - tol, hi + tol
-    keep = hi > lo
-    if not keep.any():
-        return float("inf")
-    d, lo, hi = d[keep], lo[keep], hi[keep]
-    half = 0.5 * (hi - lo)
-    depth = np.minimum(d - lo, hi - d) / half
-    if np.all(depth >= 0):
-        return float(depth.min())
-    return -float(np.linalg.norm((d - np.clip(d, lo, hi)) / half))
+    tol = np.zeros_like(d) if tolerance is None else np.asarray(tolerance, dtype=np.float64)
+    return _margin(d, lo, hi, tol)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _margin(d: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: np.ndarray) -> float:
+    """:func:`reliability_margin` on arrays (k,)."""
+    inside = np.inf
+    outside = 0.0
+    kept = 0
+    for i in range(d.shape[0]):
+        a, b = lo[i], hi[i]
+        if b <= a:
+            a, b = a - tol[i], b + tol[i]
+        if b <= a:
+            continue  # no width and no tolerance: not validated
+        kept += 1
+        half = 0.5 * (b - a)
+        depth = min(d[i] - a, b - d[i]) / half
+        inside = min(inside, depth)
+        if depth < 0:
+            outside += (-depth) ** 2
+    if kept == 0:
+        return np.inf
+    return inside if outside == 0.0 else -np.sqrt(outside)
 
 
 def standard_rule(V: float, threshold: float = 0.0) -> bool:
@@ -229,11 +243,22 @@ class Supervisor:
         self._U = control_candidates(self.system)
         sampled = self.safe_set.meta.get("sampled", {})
         self._defect = float(sampled.get("defect", 0.0)) if self.rule == "sampled" else 0.0
+        self._masks: dict[bytes, np.ndarray] = {}
         self.reset()
 
     def reset(self) -> None:
         """A new disturbance model arrived (or a new flight): ``V_L`` back to 0."""
         self.V_L = 0.0
+
+    def _corners(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The distinct corners (q, k) of the box ``[lo, hi]``, the masks of each pattern
+        of widths computed once."""
+        width = hi > lo
+        key = width.tobytes()
+        masks = self._masks.get(key)
+        if masks is None:
+            masks = self._masks[key] = np.array(corner_masks(width))
+        return np.where(masks, hi, lo)
 
     def safe_control(self, x: np.ndarray, dV: np.ndarray) -> np.ndarray:
         """``u*(x) = argmax_u dV/dx . g(x) u``: the box corner (mid-box where flat)."""
@@ -268,7 +293,7 @@ class Supervisor:
             return Decision(u, safe, V, dV, self.V_L, margin, raised)
         W, dW = self.safe_set.sampled_at(x)
         margin, raised = self._validate(W, measured)
-        corners = box_corners(lo, hi)
+        corners = self._corners(lo, hi)
         worst = float(self.safe_set.worst_after(self.system, x, u_desired[None, :], corners)[0][0])
         if worst >= self.V_L:
             return Decision(u_desired, False, W, dW, self.V_L, margin, raised, worst)

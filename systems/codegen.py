@@ -114,6 +114,25 @@ def _vector_function(src: ModelSource, fname: str, rows: list[list[str]], key: s
     return f"\n\n@njit(**JIT)\ndef {fname}(x):\n" + "\n".join(body) + "\n"
 
 
+def _field_into(src: ModelSource) -> str:
+    """``f_into(x, u, d, out)``: ``h + g u + G_d d`` written into ``out`` without
+    temporaries (the one-period flows run it millions of times)."""
+    symbols = _symbols(src)
+    body = _prologue(src, controls=False, signals=False)
+    for i, h_text in enumerate(src.h):
+        where = f"{src.where}: dynamics"
+        terms = [expr.translate(expr.parse(h_text, where), symbols, where)]
+        for rows, vec in ((src.g, "u"), (src.gd, "d")):
+            parts = ["0.0"]
+            for j, text in enumerate(rows[i]):
+                code = expr.translate(expr.parse(text, where), symbols, where)
+                if code != "0.0":
+                    parts.append(f"({code}) * {vec}[{j}]")
+            terms.append("(" + " + ".join(parts) + ")")
+        body.append(f"    out[{i}] = ({terms[0]}) + {terms[1]} + {terms[2]}")
+    return "\n\n@njit(**JIT)\ndef f_into(x, u, d, out):\n" + "\n".join(body) + "\n"
+
+
 def _scalar_function(src: ModelSource, fname: str, text: str, key: str) -> str:
     where = f"{src.where}: {key}"
     code = expr.translate(expr.parse(text, where), _symbols(src), where)
@@ -223,13 +242,21 @@ def flow(x0, u, d, dt, steps):
     """RK4 of xdot = f(x, u, d) over ``steps`` steps of ``dt`` with u and d held: the
     end state and the least l at the start and at the end of every step."""
     x = x0.copy()
+    k1, k2, k3, k4, xt = np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX)
     lmin = l(x)
     for _ in range(steps):
-        k1 = f(x, u, d)
-        k2 = f(x + 0.5 * dt * k1, u, d)
-        k3 = f(x + 0.5 * dt * k2, u, d)
-        k4 = f(x + dt * k3, u, d)
-        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        f_into(x, u, d, k1)
+        for i in range(NX):
+            xt[i] = x[i] + 0.5 * dt * k1[i]
+        f_into(xt, u, d, k2)
+        for i in range(NX):
+            xt[i] = x[i] + 0.5 * dt * k2[i]
+        f_into(xt, u, d, k3)
+        for i in range(NX):
+            xt[i] = x[i] + dt * k3[i]
+        f_into(xt, u, d, k4)
+        for i in range(NX):
+            x[i] = x[i] + (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         lmin = min(lmin, l(x))
     return x, lmin
 
@@ -286,10 +313,12 @@ def _impact_function(src: ModelSource) -> str:
 _PLANT = '''
 
 @njit(**JIT)
-def plant_rhs(x, u, ulag, sig, P, active, dn):
-    """True-plant vector field: nominal model plus active effects plus noise dn (k,)."""
+def plant_rhs(x, u, ulag, sig, P, active, dn, out):
+    """True-plant vector field into ``out``: nominal model plus active effects plus noise
+    dn (k,); returns the disturbance."""
     d = effects_total(x, u, ulag, sig, P, active) + dn
-    return f(x, u, d), d
+    f_into(x, u, d, out)
+    return d
 
 
 @njit(**JIT)
@@ -315,6 +344,7 @@ def plant_segment(
     contact = np.zeros(steps, np.bool_)
     x = x0.copy()
     dn = np.zeros(ND)
+    k1, k2, k3, k4, xt = np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX)
     nt = tab_channels.shape[0]
     for i in range(steps):
         dn[:] = 0.0
@@ -326,13 +356,20 @@ def plant_segment(
             v = interpolate(table, tab_lo, tab_dx, tab_shape, tab_periodic, x[tab_dims])
             for c in range(nt):
                 dn[tab_channels[c]] += v[c]
-        k1, d = plant_rhs(x, u, ulag[i], sig, P, active, dn)
-        k2, _ = plant_rhs(x + 0.5 * dt * k1, u, ulag[i], sig, P, active, dn)
-        k3, _ = plant_rhs(x + 0.5 * dt * k2, u, ulag[i], sig, P, active, dn)
-        k4, _ = plant_rhs(x + dt * k3, u, ulag[i], sig, P, active, dn)
+        d = plant_rhs(x, u, ulag[i], sig, P, active, dn, k1)
+        for j in range(NX):
+            xt[j] = x[j] + 0.5 * dt * k1[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k2)
+        for j in range(NX):
+            xt[j] = x[j] + 0.5 * dt * k2[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k3)
+        for j in range(NX):
+            xt[j] = x[j] + dt * k3[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k4)
         X[i] = x
         D[i] = d
-        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        for j in range(NX):
+            x[j] = x[j] + (dt / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         if ci >= 0 and (x[ci] < lower or x[ci] > upper):
             into = x[vi] < 0.0 if x[ci] < lower else x[vi] > 0.0
             if into:
@@ -356,6 +393,7 @@ def generate(src: ModelSource) -> str:
         _scalar_function(src, "l", src.l, "constraint.l"),
         _scalar_function(src, "collision", src.collision, "constraint.collision"),
         _scalar_function(src, "contact", src.contact, "constraint.contact"),
+        _field_into(src),
         _FIXED,
     ]
     parts += [_effect_function(src, i, e) for i, e in enumerate(src.effects)]

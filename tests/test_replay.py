@@ -219,3 +219,31 @@ def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Pa
     paper = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--threshold",
                                      "0.02", "--out", str(tmp_path / "z")])  # fmt: skip
     assert paper.exit_code == 2 and "--rule paper" in paper.output
+
+
+def test_a_biased_flight_replayed_on_its_true_plant_stays_in_K(tmp_path: Path) -> None:
+    """``simulate --effect bias=-1.6 --no-noise`` (80% of D0), the prior kernel, ``replay
+    --plant truth``: neither supervisor leaves K at the logged 30 Hz; the paper's
+    continuous-time rule on the same flight does (exit code 1, its exits named late)."""
+    runner = CliRunner()
+    logs = tmp_path / "logs"
+    args = ["simulate", "--flights", "1", "--duration", "30", "--effect", "bias=-1.6",
+            "--no-noise", "--seed", "5", "--out", str(logs)]  # fmt: skip
+    assert runner.invoke(app, args).exit_code == 0
+    kernel = tmp_path / "omega0.npz"
+    res = runner.invoke(app, ["kernel", "--accuracy", "fast", "--out", str(kernel)])
+    assert res.exit_code == 0, res.output
+    log = str(next(logs.glob("*.mcap")))
+    replay = ["replay", log, "--safe-set", str(kernel), "--plant", "truth", "--out"]
+    res = runner.invoke(app, [*replay, str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    (per,) = json.loads((tmp_path / "r" / "replay.json").read_text())["flights"].values()
+    for kind in ("standard", "validated"):
+        assert per[kind]["violations"] == 0 and per[kind]["collisions"] == 0
+        assert per[kind]["plant"] == "truth"
+    assert per["recorded"]["violations"] > 0  # the logged flight itself left K
+    res = runner.invoke(app, [*replay, str(tmp_path / "p"), "--rule", "paper"])
+    assert res.exit_code == 1, res.output
+    (paper,) = json.loads((tmp_path / "p" / "replay.json").read_text())["flights"].values()
+    assert paper["standard"]["violations"] > 0
+    assert {e["cause"] for e in paper["standard"]["events"]} == {"late_switch"}
