@@ -15,12 +15,20 @@ period. Channels whose bound has no width get their (single) value.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..kernels.safeset import SafeSet
 from ..systems import System
-from .supervisors import DisturbanceBound
+from ..systems.tables import DisturbanceTable
+from .campaign import simulate_campaign
+from .counterfactual import _trace, metrics
+from .loop import SupervisedLoop, state_noise
+from .paper import compute_kernel, learn_tables
+from .simulator import Adversary, simulate_flight
+from .supervisors import DisturbanceBound, Supervisor
 
 #: Adversary updates per control period: it switches inside a held period.
 UPDATES = 8
@@ -72,3 +80,56 @@ class BangBang:
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
         lo, hi = self.bound.at(x)
         return hi if int(np.floor((t - self.phase) / self.every)) % 2 else lo
+
+
+def adversaries(system: System, safe_set: SafeSet, bound: DisturbanceBound) -> dict[str, Adversary]:
+    """The stress tests of the module doc, by name: bias at +/-80% of the bound, the worst
+    case, bang-bang every 0.5 s (switching 13 ms after a tick, inside a held period)."""
+    return {
+        "bias +80%": Bias(bound, 0.8),
+        "bias -80%": Bias(bound, -0.8),
+        "worst case": WorstCase(system, safe_set, bound),
+        "bang-bang 0.5 s": BangBang(bound, every=0.5, phase=0.013),
+    }
+
+
+def stress(
+    system: System,
+    safe_set: SafeSet,
+    bound: DisturbanceBound,
+    kind: str,
+    rule: str,
+    adversary: Adversary,
+    seed: int,
+    duration: float,
+) -> dict[str, Any]:
+    """The replay metrics of one simulated flight of ``system``'s task (drawn by
+    ``seed``) whose only disturbance is ``adversary``'s, under a ``kind`` supervisor
+    deciding by ``rule`` with exact states, at the system's command rate."""
+    sup = Supervisor(kind, system, safe_set, bound, rule)
+    loop = SupervisedLoop(sup, state_noise(system, False))
+    loop.reset()
+    truth = simulate_flight(system, {}, duration=duration, seed=seed, noise=False,
+                            supervise=loop, adversary=adversary)  # fmt: skip
+    return metrics(system, truth, _trace(system, truth, loop.decisions), sup, "truth")
+
+
+#: What a stress test's learned kernel is learned from: two simulated flights (of this
+#: many seconds) with each system's usual unmodelled effects.
+LEARNED_FROM = {
+    "quadrotor": ({"ground_effect": 0.4, "linear_drag": 0.3}, 30.0),
+    "cartpole": ({"coulomb_friction": 1.5}, 20.0),
+}
+
+
+def stress_kernels(system: System, root: Path) -> dict[str, tuple[SafeSet, DisturbanceBound]]:
+    """The prior kernel and a kernel learned from two simulated flights (``LEARNED_FROM``,
+    written under ``root``), each with its sampled-data kernel and its D(x)."""
+    effects, duration = LEARNED_FROM[system.name]
+    records = simulate_campaign(system, Path(root) / "logs", 2, duration, effects, seed=1)
+    table = learn_tables(system, [r.path for r in records], Path(root) / "learn", 0)[-1]
+    return {
+        "prior": (compute_kernel(system, system.grid_shape, None), DisturbanceBound(system)),
+        "learned": (compute_kernel(system, system.grid_shape, table),
+                    DisturbanceBound(system, DisturbanceTable.load(table, system))),
+    }  # fmt: skip

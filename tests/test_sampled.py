@@ -52,9 +52,10 @@ def di_kernels() -> dict[str, tuple[Grid, np.ndarray]]:
 
 
 # Measured at 101^2 (cell 0.04 m/s in v), period 0.05 s: the fast preset's V >= 0 has 16
-# nodes outside the exact kernel (up to 0.012 m/s), the accurate one none; W has none for
-# either, and its edge lies 0.014-0.061 m/s (fast) and 0.025-0.061 m/s (accurate) inside
-# the exact one, 0.045 m/s on average (about one cell).
+# nodes outside the exact kernel (its edge up to 0.012 m/s outside), the accurate one none
+# (but 6 at 51^2); W has none for either at 51^2, 101^2 and 201^2, and its edge lies
+# 0.010-0.071 m/s (fast, mean 0.040) and 0.022-0.059 m/s (accurate, mean 0.042) inside the
+# exact one: about one cell (mean 0.022 m/s at 201^2, cell 0.02).
 @pytest.mark.parametrize("accuracy", ["fast", "accurate"])
 def test_sampled_kernel_of_every_preset_lies_inside_the_exact_kernel(di_kernels, accuracy):
     grid, V = di_kernels[accuracy]

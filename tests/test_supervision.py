@@ -104,9 +104,10 @@ def _validated_flight(omega0: SafeSet, effects: dict, tolerance: bool = True):
     sup.decide = spy  # type: ignore[method-assign]
     truth = simulate_flight(QUAD, effects, duration=20.0, seed=4, noise=False, supervise=loop)
     m = metrics(QUAD, truth, _trace(QUAD, truth, loop.decisions), sup, "truth")
-    margins = np.array([s.margin for s in seen])
-    bare = np.array([reliability_margin(s.d, s.lo, s.hi) if np.isfinite(s.d).all() else np.nan
-                     for s in seen])  # fmt: skip
+    measured = [s for s in seen if s is not None]  # None: no full window seen yet
+    assert len(measured) > 0.9 * len(seen)
+    margins = np.array([s.margin for s in measured])
+    bare = np.array([reliability_margin(s.d, s.lo, s.hi) for s in measured])
     return m, margins, bare
 
 
