@@ -15,7 +15,14 @@ import numpy as np
 
 from ..systems import System
 from .estimation import CausalEstimate
-from .supervisors import SIGMA_FLOOR, ZERO_WIDTH_SIGMAS, Decision, Measurement, Supervisor
+from .supervisors import (
+    NOISE_SIGMAS,
+    SIGMA_FLOOR,
+    ZERO_WIDTH_SIGMAS,
+    Decision,
+    Measurement,
+    Supervisor,
+)
 
 
 def declared_noise(system: System) -> np.ndarray:
@@ -36,10 +43,11 @@ def state_noise(system: System, noisy: bool) -> np.ndarray:
 class SupervisedLoop:
     """The ``supervise`` hook of :func:`reachaudit.replay.simulator.simulate_flight`.
 
-    ``noise`` (n,): the noise on the states it is given; ``log_noise`` (k,): the error of
-    a single residual measurement per channel, at least the system's declared one (it
-    widens the tolerance of channels whose bound has no width, whose recorded
-    innovation the learned plant carries).
+    ``noise`` (n,): the noise on the states it is given (the estimate's noise follows from
+    it and widens every channel's bound); ``log_noise`` (k,): the error of a single
+    residual measurement per channel, at least the system's declared one (the tolerance
+    of channels whose bound has no width, whose recorded innovation the learned plant
+    carries).
     """
 
     supervisor: Supervisor
@@ -80,9 +88,9 @@ class SupervisedLoop:
         lo, hi = self._window_box(x)
         measured = None
         if np.all(np.isfinite(d)):
-            spread = np.sqrt(sd**2 + self._log**2)
-            tolerance = ZERO_WIDTH_SIGMAS * np.maximum(spread, SIGMA_FLOOR)
-            measured = Measurement(d, lo, hi, tolerance)
+            # a channel with no width has only the measurement's error to be judged by
+            error = ZERO_WIDTH_SIGMAS * np.maximum(np.maximum(sd, self._log), SIGMA_FLOOR)
+            measured = Measurement(d, lo, hi, np.where(hi > lo, NOISE_SIGMAS * sd, error))
         decision = self.supervisor.decide(x, u, measured)
         self.estimator.hold(decision.u)
         self.decisions.append(decision)

@@ -46,10 +46,13 @@ The reliability margin judges a :class:`Measurement`: the disturbance the superv
 estimated causally (:mod:`reachaudit.replay.estimation`: the mean over a trailing
 window) against the bound it should lie in, ``D`` averaged along the same window (if
 ``d(t)`` stays in ``D(x(t))`` its mean stays in the mean box, so a state-dependent bound
-raises no false alarm through the estimate's lag), every channel normalised by its own
-half-width. A channel the model says is known exactly (``D`` of zero width) takes part
-with the tolerance ``ZERO_WIDTH_SIGMAS`` standard deviations of the estimate's own noise
-(at least ``SIGMA_FLOOR``): an unmodelled effect there is seen, noise is not.
+raises no false alarm through the estimate's lag), widened by ``NOISE_SIGMAS`` standard
+deviations of the estimate's own noise (the noise of the states the supervisor is
+given: none on exact states), every channel normalised by its own half-width. A
+channel the model says is known exactly (``D`` of zero width) takes part with the
+tolerance of ``ZERO_WIDTH_SIGMAS`` times the larger of that noise and one residual
+sample's error (at least ``SIGMA_FLOOR``): an unmodelled effect there is seen, noise is
+not.
 """
 
 from __future__ import annotations
@@ -67,9 +70,12 @@ from ..systems.tables import DisturbanceTable
 SUPERVISORS = ("standard", "validated")
 RULES = ("sampled", "paper")
 
-#: A channel whose bound has no width is judged against this many noise standard
-#: deviations of its estimate: noise alone crosses 90% of that (lambda_L = 0.1) in
-#: fewer than one window in 10^5.
+#: A bound is widened by this many noise standard deviations of the estimate (the noise
+#: of the states the supervisor is given): with the disturbance at its centre, noise
+#: alone then reaches lambda_L = 0.1 of the edge in fewer than one window in 2000.
+NOISE_SIGMAS = 3.0
+#: A channel whose bound has no width is judged against this many standard deviations:
+#: it has no width of its own to absorb noise (fewer than one window in 10^5).
 ZERO_WIDTH_SIGMAS = 5.0
 #: The least noise standard deviation credited to an estimate [channel units]: the
 #: estimator's numerical resolution when its states are exact.
@@ -83,9 +89,9 @@ def reliability_margin(
 
     Inside: the least distance to a face, each channel in units of its own half-width
     (1 at the centre, 0 on the boundary). Outside: minus the Euclidean distance to the
-    box in those units. A channel of zero width is widened by ``tolerance`` (k,) on both
-    sides where that is positive and left out otherwise; with no channel left the margin
-    is ``inf`` (nothing to validate).
+    box in those units. Each channel is first widened by ``tolerance`` (k,) on both sides;
+    a channel still of zero width is left out; with no channel left the margin is ``inf``
+    (nothing to validate).
     """
     d, lo, hi = (np.asarray(a, dtype=np.float64) for a in (d, lo, hi))
     tol = np.zeros_like(d) if tolerance is None else np.asarray(tolerance, dtype=np.float64)
@@ -99,9 +105,7 @@ def _margin(d: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: np.ndarray) -> f
     outside = 0.0
     kept = 0
     for i in range(d.shape[0]):
-        a, b = lo[i], hi[i]
-        if b <= a:
-            a, b = a - tol[i], b + tol[i]
+        a, b = lo[i] - tol[i], hi[i] + tol[i]
         if b <= a:
             continue  # no width and no tolerance: not validated
         kept += 1
@@ -170,7 +174,7 @@ class DisturbanceBound:
 @dataclass(frozen=True)
 class Measurement:
     """A disturbance estimate ``d`` (k,) to validate, the box ``lo``, ``hi`` (k,) it is
-    judged against and, for channels of zero width, its ``tolerance`` (k,)."""
+    judged against and the ``tolerance`` (k,) it is widened by for the estimate's noise."""
 
     d: np.ndarray
     lo: np.ndarray

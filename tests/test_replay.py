@@ -66,6 +66,9 @@ def test_margin_in_boxes_of_several_channels() -> None:
     tol = np.array([2.0, 0.0])
     assert reliability_margin(np.array([0.5, 5.0]), zero_lo, zero_hi, tol) == pytest.approx(0.75)
     assert reliability_margin(np.array([3.0, 5.0]), zero_lo, zero_hi, tol) == pytest.approx(-0.5)
+    # a tolerance widens a channel with width as well: [0, 10] by 5 is [-5, 15]
+    wide = np.array([2.0, 5.0])
+    assert reliability_margin(np.array([0.0, 13.0]), zero_lo, zero_hi, wide) == pytest.approx(0.2)
 
 
 def test_standard_rule_of_the_paper() -> None:
