@@ -51,7 +51,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..systems import System
-from ..systems.tables import interpolate_many
+from ..systems.tables import interpolate_many, value_at
 from .grid import Grid
 from .stencils import gradients
 
@@ -130,47 +130,6 @@ def erosion_margin(V: np.ndarray, grid: Grid, scheme: str, cells: float) -> np.n
     for i, (a, b) in enumerate(zip(left, right, strict=True)):
         total += (np.maximum(np.abs(a), np.abs(b)) * grid.dx[i]) ** 2
     return cells * np.sqrt(total)
-
-
-@njit(**JIT)
-def value_at(
-    W: np.ndarray,
-    lo: np.ndarray,
-    dx: np.ndarray,
-    shape: np.ndarray,
-    periodic: np.ndarray,
-    y: np.ndarray,
-    base: np.ndarray,
-    frac: np.ndarray,
-) -> float:
-    """``W`` (N,) interpolated multilinearly at ``y`` (n,), with scratch ``base``, ``frac``
-    (n,); periodic dimensions wrap, other states are clamped to the grid (the convention
-    of :func:`reachaudit.systems.tables.interpolate`, without its allocations)."""
-    n = y.shape[0]
-    for i in range(n):
-        s = (y[i] - lo[i]) / dx[i]
-        if periodic[i]:
-            s = s % shape[i]
-            k = int(np.floor(s))
-        else:
-            s = min(max(s, 0.0), shape[i] - 1.0)
-            k = min(int(np.floor(s)), shape[i] - 2)
-        base[i] = k
-        frac[i] = s - k
-    out = 0.0
-    for corner in range(1 << n):
-        weight = 1.0
-        flat = 0
-        for i in range(n):
-            bit = (corner >> i) & 1
-            k = base[i] + bit
-            if periodic[i]:
-                k = k % shape[i]
-            weight *= frac[i] if bit else 1.0 - frac[i]
-            flat = flat * shape[i] + k
-        if weight != 0.0:
-            out += weight * W[flat]
-    return out
 
 
 @njit(parallel=True, **JIT)

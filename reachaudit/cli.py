@@ -152,6 +152,16 @@ JobsOpt = Annotated[
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
 ]
+RuleOpt = Annotated[
+    str,
+    typer.Option(
+        help="How the supervisors decide: sampled (for the control period, the default) or "
+        "paper (the continuous-time rule of eqs. 4, 10-11)."
+    ),
+]
+ThresholdOpt = Annotated[
+    float, typer.Option(help="--rule paper: apply u* once V - V_L <= threshold (0: as written).")
+]
 SchedulerOpt = Annotated[
     str | None,
     typer.Option(
@@ -570,16 +580,8 @@ def replay(
             "controller, in place of the task controller."
         ),
     ] = None,
-    rule: Annotated[
-        str,
-        typer.Option(
-            help="sampled (decide for the control period, the default) or paper (the "
-            "continuous-time rule of eqs. 4, 10-11)."
-        ),
-    ] = "sampled",
-    threshold: Annotated[
-        float, typer.Option(help="--rule paper: apply u* once V <= threshold (0: as written).")
-    ] = 0.0,
+    rule: RuleOpt = "sampled",
+    threshold: ThresholdOpt = 0.0,
     profile: ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
     executor: ExecutorOpt = "processes",
@@ -686,12 +688,8 @@ def paper(
     duration: Annotated[
         float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
     ] = None,
-    rule: Annotated[
-        str, typer.Option(help="Supervisors: sampled (the default) or paper (continuous time).")
-    ] = "sampled",
-    threshold: Annotated[
-        float, typer.Option(help="--rule paper: the supervisors switch at V <= threshold.")
-    ] = 0.0,
+    rule: RuleOpt = "sampled",
+    threshold: ThresholdOpt = 0.0,
     alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
     horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
 ) -> None:
@@ -783,12 +781,8 @@ def audit(
     desired: Annotated[
         str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
     ] = "controller",
-    rule: Annotated[
-        str, typer.Option(help="Supervisors: sampled (the default) or paper (continuous time).")
-    ] = "sampled",
-    threshold: Annotated[
-        float, typer.Option(help="--rule paper: apply u* once V <= threshold.")
-    ] = 0.0,
+    rule: RuleOpt = "sampled",
+    threshold: ThresholdOpt = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,

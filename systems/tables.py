@@ -23,6 +23,48 @@ if TYPE_CHECKING:
 JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
+@njit(inline="always", **JIT)
+def locate(
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    x: np.ndarray,
+    base: np.ndarray,
+    frac: np.ndarray,
+) -> None:
+    """The cell of ``x`` (n,): its lower node ``base`` and the fractions ``frac`` along
+    each dimension, written into those arrays (n,)."""
+    for i in range(x.shape[0]):
+        s = (x[i] - lo[i]) / dx[i]
+        if periodic[i]:
+            s = s % shape[i]
+            k = int(np.floor(s))
+        else:
+            s = min(max(s, 0.0), shape[i] - 1.0)
+            k = min(int(np.floor(s)), shape[i] - 2)
+        base[i] = k
+        frac[i] = s - k
+
+
+@njit(inline="always", **JIT)
+def corner(
+    c: int, base: np.ndarray, frac: np.ndarray, shape: np.ndarray, periodic: np.ndarray
+) -> tuple[float, int]:
+    """Weight and flat C-order index of corner ``c`` (bit i: upper node along i) of the
+    cell found by :func:`locate`."""
+    weight = 1.0
+    flat = 0
+    for i in range(base.shape[0]):
+        bit = (c >> i) & 1
+        k = base[i] + bit
+        if periodic[i]:
+            k = k % shape[i]
+        weight *= frac[i] if bit else 1.0 - frac[i]
+        flat = flat * shape[i] + k
+    return weight, flat
+
+
 @njit(**JIT)
 def interpolate(
     fields: np.ndarray,
@@ -36,32 +78,35 @@ def interpolate(
     n = x.shape[0]
     base = np.empty(n, dtype=np.int64)
     frac = np.empty(n)
-    for i in range(n):
-        s = (x[i] - lo[i]) / dx[i]
-        if periodic[i]:
-            s = s % shape[i]
-            k = int(np.floor(s))
-            base[i] = k
-            frac[i] = s - k
-        else:
-            s = min(max(s, 0.0), shape[i] - 1.0)
-            k = min(int(np.floor(s)), shape[i] - 2)
-            base[i] = k
-            frac[i] = s - k
+    locate(lo, dx, shape, periodic, x, base, frac)
     out = np.zeros(fields.shape[0])
-    for corner in range(1 << n):
-        weight = 1.0
-        flat = 0
-        for i in range(n):
-            bit = (corner >> i) & 1
-            k = base[i] + bit
-            if periodic[i]:
-                k = k % shape[i]
-            weight *= frac[i] if bit else 1.0 - frac[i]
-            flat = flat * shape[i] + k
+    for c in range(1 << n):
+        weight, flat = corner(c, base, frac, shape, periodic)
         if weight != 0.0:
             for f in range(fields.shape[0]):
                 out[f] += weight * fields[f, flat]
+    return out
+
+
+@njit(**JIT)
+def value_at(
+    field: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    x: np.ndarray,
+    base: np.ndarray,
+    frac: np.ndarray,
+) -> float:
+    """One field (N,) at ``x`` (n,), with scratch ``base``, ``frac`` (n,): the lookup of
+    :func:`interpolate` without its allocations, for loops that call it millions of times."""
+    locate(lo, dx, shape, periodic, x, base, frac)
+    out = 0.0
+    for c in range(1 << x.shape[0]):
+        weight, flat = corner(c, base, frac, shape, periodic)
+        if weight != 0.0:
+            out += weight * field[flat]
     return out
 
 
