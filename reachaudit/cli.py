@@ -630,10 +630,12 @@ def replay(
             learned = None if policy is None else LinearPolicy.load(policy, sys_model)
         except (OSError, ValueError, KeyError) as exc:
             raise UsageError(f"cannot read an input: {exc}") from None
-        if rule == "sampled" and safe.sampled is None:
-            with err.status("the safe set has no sampled-data kernel: computing it"):
+        wanted = SampledSettings.for_system(sys_model)
+        if rule == "sampled" and (safe.sampled is None or safe.sampled.period != wanted.period):
+            why = "has none" if safe.sampled is None else "has one for another control period"
+            with err.status(f"the safe set {why}: computing its sampled-data kernel"):
                 lo, hi = bound.at_many(safe.grid.points())
-                safe = safe.with_sampled(sys_model, lo, hi, SampledSettings.for_system(sys_model))
+                safe = safe.with_sampled(sys_model, lo, hi, wanted)
         logs_of = {f.flight_id: f.log for f in result.flights}
 
         def plant_for(flight: RecordedFlight) -> Plant:

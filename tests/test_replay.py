@@ -227,14 +227,16 @@ def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Pa
 def test_a_biased_flight_replayed_on_its_true_plant_stays_in_K(tmp_path: Path) -> None:
     """``simulate --effect bias=-1.6 --no-noise`` (80% of D0), the prior kernel, ``replay
     --plant truth``: neither supervisor leaves K at the logged 30 Hz; the paper's
-    continuous-time rule on the same flight does (exit code 1, its exits named late)."""
+    continuous-time rule on the same flight does (exit code 1, its exits named late). The
+    safe-set file has no sampled-data kernel, so replay computes it from the bound."""
     runner = CliRunner()
     logs = tmp_path / "logs"
     args = ["simulate", "--flights", "1", "--duration", "30", "--effect", "bias=-1.6",
             "--no-noise", "--seed", "5", "--out", str(logs)]  # fmt: skip
     assert runner.invoke(app, args).exit_code == 0
-    kernel = tmp_path / "omega0.npz"
-    res = runner.invoke(app, ["kernel", "--accuracy", "fast", "--out", str(kernel)])
+    kernel = tmp_path / "omega0.npz"  # without its sampled-data kernel: replay computes it
+    res = runner.invoke(app, ["kernel", "--accuracy", "fast", "--period", "0", "--out",
+                              str(kernel)])  # fmt: skip
     assert res.exit_code == 0, res.output
     log = str(next(logs.glob("*.mcap")))
     replay = ["replay", log, "--safe-set", str(kernel), "--plant", "truth", "--out"]
