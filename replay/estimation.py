@@ -13,10 +13,12 @@ mean disturbance over the last ``window`` seconds, so it lags a changing disturb
 about ``window / 2`` (0.1 s by default) and needs ``N`` periods after a reset. It uses
 only the model's terms and the states already seen: no smoothing across the present.
 
-Its noise, for the tolerance of channels whose bound has no width: state noise ``R``
-enters each ``e_j`` twice, as ``n_j - A n_{j-1}`` (``A = dPhi/dx``), so the window mean
-has covariance ``(P R P' + P A R A' P' + (N - 1) P (I - A) R (I - A)' P') / N^2`` with
-``P = pinv_R(S)``, evaluated at the first full window of a flight.
+Its noise, which the validated supervisor allows for: state noise ``R`` enters each
+``e_j`` twice, as ``n_j - A n_{j-1}`` (``A = dPhi/dx``), so the window mean has
+covariance ``(P R P' + P A R A' P' + (N - 1) P (I - A) R (I - A)' P') / N^2`` with
+``P = pinv_R(S)``, evaluated at the first full window of a flight (on the quadrotor with
+the simulator's estimation noise: 0.22 m/s^2 on the accel channel, within 20% of the
+spread measured over a flight, ``tests/test_supervision.py``).
 """
 
 from __future__ import annotations
