@@ -146,14 +146,6 @@ class SafeSet:
         out = interpolate(rows, *self._args, np.asarray(x, dtype=np.float64))
         return float(out[0]), out[1:]
 
-    def sampled_values(self, X: np.ndarray) -> np.ndarray:
-        """``W`` at states ``X`` (M, n)."""
-        if self.W is None:
-            raise ValueError("this safe set has no sampled-data kernel")
-        X = np.ascontiguousarray(X, dtype=np.float64)
-        rows = self._fields[self._w_row : self._w_row + 1]
-        return interpolate_many(rows, *self._args, X)[:, 0]
-
     def values_and_gradients(
         self, X: np.ndarray, sampled: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:

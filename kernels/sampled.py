@@ -116,12 +116,6 @@ def corner_masks(width: np.ndarray) -> list[np.ndarray]:
     return masks
 
 
-def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The distinct corners (q, k) of the box ``[lo, hi]`` (k,)."""
-    masks = corner_masks(hi > lo)
-    return np.array([np.where(m, hi, lo) for m in masks], dtype=np.float64)
-
-
 def erosion_margin(V: np.ndarray, grid: Grid, scheme: str, cells: float) -> np.ndarray:
     """``cells * || (dx_i |dV/dx_i|)_i ||_2`` on the grid, with ``|dV/dx_i|`` the larger of
     the two upwind derivatives: V's change over ``cells`` cells along its gradient."""

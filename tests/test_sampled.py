@@ -131,4 +131,5 @@ def test_safe_set_file_keeps_the_sampled_kernel(tmp_path: Path) -> None:
     x = np.array([1.5, 0.0, 420.0])
     W, dW = loaded.sampled_at(x)
     assert loaded.at(x)[0] >= W and dW.shape == (3,)
-    assert SafeSet.load(safe.save(tmp_path / "o.npz")).sampled_values(x[None, :])[0] == W
+    values, grads = loaded.values_and_gradients(x[None, :], sampled=True)
+    assert values[0] == W and np.array_equal(grads[0], dW)
