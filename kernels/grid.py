@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import InputError
 from ..systems import System
 
 
@@ -25,18 +26,18 @@ class Grid:
 
     def __post_init__(self) -> None:
         if not (len(self.lo) == len(self.hi) == len(self.shape) == len(self.periodic)):
-            raise ValueError("grid: lo, hi, shape and periodic need one entry per dimension")
+            raise InputError("grid: lo, hi, shape and periodic need one entry per dimension")
         if min(self.shape) < 5:
-            raise ValueError(f"grid: at least 5 nodes per dimension, not {self.shape}")
+            raise InputError(f"grid: at least 5 nodes per dimension, not {self.shape}")
         if np.any(self.hi <= self.lo):
-            raise ValueError("grid: every dimension needs lo < hi")
+            raise InputError("grid: every dimension needs lo < hi")
 
     @classmethod
     def for_system(cls, system: System, shape: tuple[int, ...] | None = None) -> Grid:
         """The system file's default grid, optionally at another resolution."""
         shape = tuple(shape) if shape is not None else system.grid_shape
         if len(shape) != system.nx:
-            raise ValueError(f"grid: {system.name} has {system.nx} states, not {len(shape)}")
+            raise InputError(f"grid: {system.name} has {system.nx} states, not {len(shape)}")
         return cls(
             system.grid_min.copy(), system.grid_max.copy(), shape, system.periodic.copy(),
             system.state_names,

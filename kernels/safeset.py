@@ -11,7 +11,6 @@ complete.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,8 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..core.errors import InputError
+from ..core.outputs import write_npz
 from ..systems import System
 from ..systems.tables import interpolate, interpolate_many
 from .grid import Grid
@@ -141,7 +142,7 @@ class SafeSet:
     def sampled_at(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``W`` and ``dW/dx`` (n,) at a state ``x`` (n,), interpolated."""
         if self.W is None:
-            raise ValueError("this safe set has no sampled-data kernel")
+            raise InputError("this safe set has no sampled-data kernel")
         rows = self._fields[self._w_row :]
         out = interpolate(rows, *self._args, np.asarray(x, dtype=np.float64))
         return float(out[0]), out[1:]
@@ -154,7 +155,7 @@ class SafeSet:
         n = self.grid.ndim
         if sampled:
             if self.W is None:
-                raise ValueError("this safe set has no sampled-data kernel")
+                raise InputError("this safe set has no sampled-data kernel")
             rows = self._fields[self._w_row :]
         else:
             rows = self._fields[: 1 + n]
@@ -169,7 +170,7 @@ class SafeSet:
         least ``l`` on the way alone."""
         settings = self.sampled
         if settings is None:
-            raise ValueError("this safe set has no sampled-data kernel")
+            raise InputError("this safe set has no sampled-data kernel")
         steps = settings.steps
         Y, L = system.module.successors(
             np.asarray(x, dtype=np.float64), U, corners, settings.period / steps, steps
@@ -205,11 +206,7 @@ class SafeSet:
 
     def save(self, path: Path) -> Path:
         """Write the safe-set file atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-        np.savez_compressed(
-            tmp,
+        arrays = dict(
             V=self.V,
             grid_min=self.grid.lo,
             grid_max=self.grid.hi,
@@ -223,8 +220,7 @@ class SafeSet:
             u_star=self.u_star,
             **({} if self.W is None else {"V_sampled": self.W}),
         )
-        tmp.replace(path)
-        return path
+        return write_npz(Path(path), arrays)
 
     @classmethod
     def load(cls, path: Path) -> SafeSet:

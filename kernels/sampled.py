@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from ..core.errors import InputError
 from ..systems import System
 from ..systems.tables import interpolate_many, value_at
 from .grid import Grid
@@ -75,9 +76,9 @@ class SampledSettings:
 
     def __post_init__(self) -> None:
         if not self.period > 0:
-            raise ValueError(f"control period {self.period!r} s: must be positive")
+            raise InputError(f"control period {self.period!r} s: must be positive")
         if not self.substep > 0 or self.erosion < 0:
-            raise ValueError("substep must be positive and erosion non-negative")
+            raise InputError("substep must be positive and erosion non-negative")
 
     @property
     def steps(self) -> int:
@@ -93,7 +94,7 @@ class SampledSettings:
         """The settings for ``system``'s command period (``[rates] cmd``)."""
         rate = system.rates.get("cmd")
         if not rate:
-            raise ValueError(f"system {system.name!r} has no command rate ([rates] cmd)")
+            raise InputError(f"system {system.name!r} has no command rate ([rates] cmd)")
         return cls(period=1.0 / float(rate), **changes)  # type: ignore[arg-type]
 
 

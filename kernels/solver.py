@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.errors import InputError
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .grid import Grid
@@ -57,13 +58,13 @@ class SolverSettings:
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
-            raise ValueError(f"scheme {self.scheme!r}: use one of {', '.join(SCHEMES)}")
+            raise InputError(f"scheme {self.scheme!r}: use one of {', '.join(SCHEMES)}")
         if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator {self.integrator!r}: use one of {INTEGRATORS}")
+            raise InputError(f"integrator {self.integrator!r}: use one of {INTEGRATORS}")
         if not 0 < self.cfl <= 1:
-            raise ValueError("cfl must be in (0, 1]")
+            raise InputError("cfl must be in (0, 1]")
         if self.dtype not in ("float64", "float32"):
-            raise ValueError("dtype must be float64 or float32")
+            raise InputError("dtype must be float64 or float32")
 
     @classmethod
     def with_accuracy(cls, accuracy: str, **changes: object) -> SolverSettings:
@@ -74,7 +75,7 @@ class SolverSettings:
             "accurate": cls(scheme="weno5", integrator="rk3"),
         }
         if accuracy not in presets:
-            raise ValueError(f"accuracy {accuracy!r}: use fast or accurate")
+            raise InputError(f"accuracy {accuracy!r}: use fast or accurate")
         return replace(presets[accuracy], **changes)  # type: ignore[arg-type]
 
 
@@ -168,9 +169,9 @@ class Problem:
     ) -> Problem:
         """Evaluate the system's dynamics and constraint at every node of the grid."""
         if disturbance.lo.shape[0] not in (1, grid.size) or disturbance.lo.shape[1] != system.nd:
-            raise ValueError(f"disturbance box of shape {disturbance.lo.shape}: need (1 or N, k)")
+            raise InputError(f"disturbance box of shape {disturbance.lo.shape}: need (1 or N, k)")
         if np.any(disturbance.hi < disturbance.lo):
-            raise ValueError("disturbance box with hi < lo")
+            raise InputError("disturbance box with hi < lo")
         X = grid.points()
         h, g, gd = system.dynamics_batch(X)
         um = 0.5 * (system.u_min + system.u_max)

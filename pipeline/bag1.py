@@ -3,21 +3,22 @@
 rosbags opens and validates the bag and knows its types; it also reads records one by
 one through a general header parser, which costs more than the rest of ingestion. This
 reader walks the same documented structure (bag header -> index section -> chunk infos
--> chunks of connection and message-data records) in one tight loop per chunk. It is
-only an accelerator: any surprise raises :class:`BagLayoutError` and the caller reads
-the bag through rosbags instead.
+-> chunks of connection and message-data records) in one tight loop per chunk. Any
+surprise raises :class:`BagLayoutError`; the caller then reads the bag through rosbags,
+if it has no compressed chunk (:func:`compressed_chunks`): this reader decompresses
+within :class:`~reachaudit.pipeline.limits.ReadLimits`, rosbags would not.
 """
 
 from __future__ import annotations
 
-import bz2
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-import lz4.frame
+from ..core.errors import LimitError
+from .limits import Budget
 
 OP_MSG_DATA, OP_BAG_HEADER, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x05, 0x06, 0x07
 MAGIC = b"#ROSBAG V2.0\n"
@@ -47,16 +48,6 @@ def _record(f: BinaryIO) -> tuple[dict[bytes, bytes], bytes]:
 
 def _op(header: dict[bytes, bytes]) -> int:
     return header[b"op"][0]
-
-
-def _decompress(kind: bytes, data: bytes) -> bytes:
-    if kind == b"none":
-        return data
-    if kind == b"bz2":
-        return bz2.decompress(data)
-    if kind == b"lz4":
-        return lz4.frame.decompress(data)
-    raise BagLayoutError(f"chunk compression {kind!r}")
 
 
 @dataclass(frozen=True)
@@ -112,10 +103,12 @@ def read_index(path: Path) -> BagIndex:
 
 
 def messages(
-    path: Path, topics: set[str], index: BagIndex | None = None
+    path: Path, topics: set[str], index: BagIndex | None = None, budget: Budget | None = None
 ) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log time [ns], serialized message) for the chosen topics, in file order."""
+    """(topic, log time [ns], serialized message) for the chosen topics, in file order;
+    chunks are decompressed within ``budget`` (a :class:`LimitError` past it)."""
     index = index or read_index(path)
+    budget = budget or Budget(path)
     wanted = {cid: c.topic for cid, c in index.connections.items() if c.topic in topics}
     try:
         with path.open("rb") as f:
@@ -124,9 +117,36 @@ def messages(
                 header, data = _record(f)
                 if _op(header) != OP_CHUNK:
                     raise BagLayoutError(f"no chunk record at byte {pos}")
-                yield from _chunk_messages(_decompress(header[b"compression"], data), wanted)
+                kind = header[b"compression"].decode()
+                if kind not in ("none", "lz4", "bz2"):
+                    raise BagLayoutError(f"chunk compression {kind!r}")
+                (size,) = struct.unpack("<I", header[b"size"])
+                raw = budget.decompress(f"the chunk at byte {pos}", kind, data, size)
+                yield from _chunk_messages(raw, wanted)
+    except LimitError:
+        raise
     except (struct.error, KeyError, IndexError, OSError, ValueError, RuntimeError) as exc:
         raise BagLayoutError(f"{type(exc).__name__}: {exc}") from None
+
+
+def compressed_chunks(path: Path) -> bool:
+    """Whether any top-level chunk record of the bag is compressed, or may be (read front
+    to back, headers only; past an unreadable record anything may be)."""
+    try:
+        with path.open("rb") as f:
+            f.seek(len(MAGIC))
+            while True:
+                head = f.read(4)
+                if len(head) < 4:
+                    return False
+                header = _fields(f.read(struct.unpack("<I", head)[0]))
+                (dlen,) = struct.unpack("<I", f.read(4))
+                chunk = header.get(b"op", b"\0")[:1] == bytes([OP_CHUNK])
+                if chunk and header.get(b"compression", b"none") != b"none":
+                    return True
+                f.seek(dlen, 1)
+    except (struct.error, OSError, ValueError):
+        return True  # what lies past the damage cannot be vouched for
 
 
 def _chunk_messages(data: bytes, wanted: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import polars as pl
 
+from ..core.errors import InputError
+
 ACF_THRESHOLD = 0.2
 DETREND_S = 1.0
 
@@ -132,7 +134,7 @@ def make_batches(
     samples enter; each row keeps its ``flight`` id for provenance.
     """
     if mode not in ("cumulative", "sliding"):
-        raise ValueError(f"batch mode {mode!r}: use cumulative or sliding")
+        raise InputError(f"batch mode {mode!r}: use cumulative or sliding")
     columns = [f"d_{c}" for c in channels]
     lags = [correlation_lag(t, columns, rate) if columns else 1 for _, t in flights]
     valid = [

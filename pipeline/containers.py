@@ -9,8 +9,12 @@ message only the requested fields are kept. Several connections on one topic are
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import stat
 import struct
+import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,22 +23,26 @@ from typing import Any
 import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Chunk
-from mcap.stream_reader import get_chunk_data_stream
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
+from ruamel.yaml import YAML
+from ruamel.yaml.error import YAMLError
 
+from ..core.errors import InputError, LimitError
 from . import bag1
 from .fastdecode import extract_group
+from .limits import Budget, ReadLimits
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG1_MAGIC = b"#ROSBAG V2.0\n"
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """A log that cannot be read: names the file, the topic and the offset where known."""
 
     def __init__(
@@ -217,40 +225,117 @@ _MESSAGE_HEADER = 22  # channel id u16, sequence u32, log time u64, publish time
 
 
 def _chunk_messages(
-    stream: Any, summary: Any, wanted: set[int]
+    stream: Any, summary: Any, wanted: set[int], budget: Budget
 ) -> Iterator[tuple[Any, Any, tuple[int, bytes]]]:
     """Messages of the wanted channels, chunk by chunk in file order.
 
-    The mcap library reads each chunk (and checks its CRC); walking the records inside
-    is done here in one tight loop, without building a record object per message.
+    Each chunk is checked against its index's claimed sizes before it is read, and
+    decompressed within ``budget``; walking the records inside is done here in one tight
+    loop, without building a record object per message.
     """
-    unpack = struct.unpack_from
     for index in summary.chunk_indexes:
         if not wanted & set(index.message_index_offsets):
             continue
+        what = f"the chunk at byte {index.chunk_start_offset}"
+        budget.check_claim(what, max(index.uncompressed_size, index.compressed_size))
         stream.seek(index.chunk_start_offset + 9)  # past the opcode and record length
         chunk = Chunk.read(ReadDataStream(stream))
-        data_stream, length = get_chunk_data_stream(chunk, validate_crc=True)
-        data = data_stream.read(length)
-        pos = 0
-        while pos < length:
-            opcode, size = unpack("<BQ", data, pos)
-            pos += 9
-            if opcode == _MESSAGE_OPCODE:
-                (cid,) = unpack("<H", data, pos)
-                if cid in wanted:
-                    (log_time,) = unpack("<Q", data, pos + 6)
-                    channel = summary.channels[cid]
-                    yield (
-                        summary.schemas.get(channel.schema_id),
-                        channel,
-                        (log_time, data[pos + _MESSAGE_HEADER : pos + size]),
-                    )
-            pos += size
+        data = _chunk_data(chunk, what, budget)
+        for cid, log_time, payload in _messages_in(data):
+            if cid in wanted:
+                channel = summary.channels[cid]
+                yield summary.schemas.get(channel.schema_id), channel, (log_time, payload)
 
 
-def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents:
+def _chunk_data(chunk: Chunk, what: str, budget: Budget) -> bytes:
+    """A chunk's records, decompressed within ``budget`` and checked by CRC."""
+    data = budget.decompress(what, chunk.compression, chunk.data, chunk.uncompressed_size)
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
+    return data
+
+
+def _records(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """(opcode, start, end) of each record in a run of MCAP records."""
+    unpack = struct.unpack_from
+    pos, length = 0, len(data)
+    while pos + 9 <= length:
+        opcode, size = unpack("<BQ", data, pos)
+        start = pos + 9
+        if size > length - start:
+            raise ValueError(f"a record of {size} bytes runs past the end of its chunk")
+        yield opcode, start, start + size
+        pos = start + size
+
+
+def _messages_in(data: bytes) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time, payload) of each message record of a chunk."""
+    unpack = struct.unpack_from
+    for opcode, start, end in _records(data):
+        if opcode == _MESSAGE_OPCODE and end - start >= _MESSAGE_HEADER:
+            (cid,) = unpack("<H", data, start)
+            (log_time,) = unpack("<Q", data, start + 6)
+            yield cid, log_time, data[start + _MESSAGE_HEADER : end]
+
+
+_SCHEMA, _CHANNEL, _CHUNK, _METADATA = 0x03, 0x04, 0x06, 0x0C
+
+
+def _walk_mcap(
+    stream: Any, topics: set[str], budget: Budget, metadata: dict[str, str]
+) -> Iterator[tuple[Any, Any, tuple[int, bytes]]]:
+    """Messages of the wanted topics from the front of a file without a usable summary
+    (a truncated recording), records and chunks in file order, each record and chunk
+    within ``budget``; metadata records are added to ``metadata`` as they come."""
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+
+    def records(data: bytes) -> Iterator[tuple[Any, Any, tuple[int, bytes]]]:
+        for opcode, start, end in _records(data):
+            body = ReadDataStream(io.BytesIO(data[start:end]))
+            if opcode == _SCHEMA:
+                schema = Schema.read(body)
+                schemas[schema.id] = schema
+            elif opcode == _CHANNEL:
+                channel = Channel.read(body)
+                channels[channel.id] = channel
+            elif opcode == _MESSAGE_OPCODE:
+                message = Message.read(body, end - start)
+                channel = channels.get(message.channel_id)
+                if channel is not None and channel.topic in topics:
+                    schema = schemas.get(channel.schema_id)
+                    yield schema, channel, (message.log_time, message.data)
+            elif opcode == _METADATA:
+                metadata.update(Metadata.read(body).metadata)
+
+    stream.seek(len(MCAP_MAGIC))
+    while True:
+        head = stream.read(9)
+        if len(head) < 9:
+            return
+        opcode, size = struct.unpack("<BQ", head)
+        budget.check_claim(f"the record at byte {stream.tell() - 9}", size)
+        content = stream.read(size)
+        if len(content) < size:
+            raise EOFError(f"the file ends inside a record of {size} bytes")
+        if opcode == _CHUNK:
+            what = f"the chunk at byte {stream.tell() - size - 9}"
+            yield from records(_chunk_data(Chunk.read(ReadDataStream(io.BytesIO(content))),
+                                           what, budget))  # fmt: skip
+        else:
+            yield from records(_one(opcode, content))
+
+
+def _one(opcode: int, content: bytes) -> bytes:
+    """One top-level record framed as a run of records."""
+    return struct.pack("<BQ", opcode, len(content)) + content
+
+
+def _read_mcap(
+    path: Path, requests: Mapping[str, Sequence[str]], limits: ReadLimits
+) -> LogContents:
     warnings: list[str] = []
+    budget = Budget(path, limits)
     with path.open("rb") as stream:
         try:
             reader: Any = SeekingReader(stream, validate_crcs=True)
@@ -264,7 +349,7 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 metadata |= dict(m.metadata)
             if summary.chunk_indexes:
                 wanted = {cid for cid, ch in channels.items() if ch.topic in requests}
-                records = _chunk_messages(stream, summary, wanted)
+                records = _chunk_messages(stream, summary, wanted, budget)
             else:
                 records = reader.iter_messages(topics=list(requests), log_time_order=False)
         except (McapError, ValueError, EOFError, OSError) as exc:
@@ -275,10 +360,7 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                 "reading the file from the start"
             )
             channels, schemas, metadata = {}, {}, {}
-            # file order: sorting by log time would read everything before yielding
-            records = NonSeekingReader(stream, validate_crcs=True).iter_messages(
-                topics=list(requests), log_time_order=False
-            )
+            records = _walk_mcap(stream, set(requests), budget, metadata)
         collectors: dict[str, _Collector] = {}
         codecs: dict[int, _Codec] = {}
         partial = False
@@ -307,7 +389,7 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
                     message if isinstance(message, tuple) else (message.log_time, message.data)
                 )
                 collectors[channel.topic].add(log_time, data)
-        except LogError:
+        except (LogError, LimitError):
             raise
         except Exception as exc:  # mcap, zstd and lz4 each raise their own error types
             got = sum(len(c.log) for c in collectors.values())
@@ -329,7 +411,9 @@ def _read_mcap(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents
     return LogContents(path, "mcap", topics, available, metadata, warnings, partial)
 
 
-def _read_bag1_fast(path: Path, requests: Mapping[str, Sequence[str]]) -> LogContents:
+def _read_bag1_fast(
+    path: Path, requests: Mapping[str, Sequence[str]], limits: ReadLimits
+) -> LogContents:
     """A ROS 1 bag through :mod:`reachaudit.pipeline.bag1`; raises BagLayoutError."""
     index = bag1.read_index(path)
     available = {c.topic: c.msgtype for c in index.connections.values()}
@@ -356,13 +440,17 @@ def _read_bag1_fast(path: Path, requests: Mapping[str, Sequence[str]]) -> LogCon
                 path, f"connections of types {col.msgtype} and {conn.msgtype}", conn.topic
             )
         col.connections += 1
-    for topic, t, raw in bag1.messages(path, set(collectors), index):
+    for topic, t, raw in bag1.messages(path, set(collectors), index, Budget(path, limits)):
         collectors[topic].add(t, raw)
     topics = {t: c.result(path) for t, c in collectors.items()}
     return LogContents(path, "ROS 1 bag", topics, available)
 
 
-def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -> LogContents:
+def _read_rosbag(
+    path: Path, requests: Mapping[str, Sequence[str]], kind: str, refuse: str = ""
+) -> LogContents:
+    """A bag through rosbags' ``AnyReader``; with ``refuse`` (why), only opened, for the
+    precise error it gives, and otherwise refused."""
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
@@ -370,6 +458,9 @@ def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -
         hint = " (a ROS 1 bag cut short loses its index: `rosbag reindex` may recover it)"
         reason = f"cannot open {kind}: {exc}" + (hint if kind == "ROS 1 bag" else "")
         raise LogError(path, reason) from None
+    if refuse:
+        reader.close()
+        raise LogError(path, f"a {kind} laid out in a way not read here ({refuse})")
     try:
         available = {c.topic: c.msgtype for c in reader.connections}
         wanted = [c for c in reader.connections if c.topic in requests]
@@ -404,14 +495,30 @@ def _read_rosbag(path: Path, requests: Mapping[str, Sequence[str]], kind: str) -
     return LogContents(path, kind, topics, available)
 
 
+def check_log_path(path: Path) -> None:
+    """Refuse anything but a regular file, or a folder of regular files and folders (a
+    FIFO or a device would block a reader or never end)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise LogError(path, "no such file") from None
+    except OSError as exc:
+        raise LogError(path, f"cannot be read: {exc.strerror}") from None
+    if stat.S_ISDIR(mode):
+        for sub in path.rglob("*"):
+            if not (sub.is_file() or sub.is_dir()):
+                raise LogError(sub, "neither a regular file nor a folder: not read")
+    elif not stat.S_ISREG(mode):
+        raise LogError(path, "neither a regular file nor a bag folder (a FIFO or device?)")
+
+
 def container_of(path: Path) -> str:
     """What kind of log ``path`` is, from its content (not its name)."""
+    check_log_path(path)
     if path.is_dir():
         if (path / "metadata.yaml").is_file():
             return "ROS 2 bag"
         raise LogError(path, "a folder that is not a ROS 2 bag (it has no metadata.yaml)")
-    if not path.exists():
-        raise LogError(path, "no such file")
     with path.open("rb") as f:
         head = f.read(16)
     if not head:
@@ -427,15 +534,81 @@ def container_of(path: Path) -> str:
     raise LogError(path, f"not a log container this tool reads (starts with {head[:8]!r})")
 
 
-def read_log(path: Path | str, requests: Mapping[str, Sequence[str]]) -> LogContents:
-    """Read the requested ``{topic: [field paths]}`` of the log at ``path``."""
+#: The largest ``metadata.yaml`` of a ROS 2 bag that is read [bytes].
+MAX_BAG2_METADATA = 1 << 20
+
+
+def _bag2_storage(path: Path) -> tuple[str, list[Path]]:
+    """The storage plugin of a ROS 2 bag folder and its files, from ``metadata.yaml``;
+    compressed bags are refused (their decompression could not be bounded)."""
+    meta = path / "metadata.yaml"
+    if meta.stat().st_size > MAX_BAG2_METADATA:
+        raise LimitError(f"{meta}: larger than {MAX_BAG2_METADATA} bytes: not a bag's metadata")
+    try:
+        doc = YAML(typ="safe").load(meta.read_text())["rosbag2_bagfile_information"]
+        storage = str(doc["storage_identifier"])
+        files = [path / Path(str(p)).name for p in doc["relative_file_paths"]]
+        mode = str(doc.get("compression_mode", "") or "").lower()
+    except (YAMLError, OSError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise LogError(meta, f"not a ROS 2 bag's metadata ({type(exc).__name__}: {exc})") from None
+    if mode not in ("", "none"):
+        raise LogError(
+            path,
+            f"a compressed ROS 2 bag (compression_mode {mode}): not read, since its "
+            "decompression cannot be bounded; `ros2 bag convert` it without compression",
+        )
+    return storage, files
+
+
+def _merge(path: Path, kind: str, parts: list[LogContents]) -> LogContents:
+    """The contents of a bag stored in several files, in file order."""
+    topics: dict[str, TopicData] = {}
+    for part in parts:
+        for name, d in part.topics.items():
+            if name not in topics:
+                topics[name] = d
+                continue
+            old = topics[name]
+            stamps = None
+            if old.stamp_ns is not None and d.stamp_ns is not None:
+                stamps = np.concatenate([old.stamp_ns, d.stamp_ns])
+            fields = {k: old.fields[k] + d.fields[k] for k in old.fields}
+            log_ns = np.concatenate([old.log_ns, d.log_ns])
+            topics[name] = TopicData(name, old.msgtype, log_ns, stamps, fields,
+                                     max(old.connections, d.connections))  # fmt: skip
+    available = {k: v for p in parts for k, v in p.available.items()}
+    metadata = {k: v for p in parts for k, v in p.metadata.items()}
+    warnings = [w for p in parts for w in p.warnings]
+    return LogContents(path, kind, topics, available, metadata, warnings,
+                       any(p.partial for p in parts))  # fmt: skip
+
+
+def read_log(
+    path: Path | str,
+    requests: Mapping[str, Sequence[str]],
+    limits: ReadLimits | None = None,
+) -> LogContents:
+    """Read the requested ``{topic: [field paths]}`` of the log at ``path``, decompressing
+    within ``limits`` (a :class:`LimitError` past them)."""
     path = Path(path)
+    limits = limits or ReadLimits()
     kind = container_of(path)
     if kind == "mcap":
-        return _read_mcap(path, requests)
+        return _read_mcap(path, requests, limits)
     if kind == "ROS 1 bag":
         try:
-            return _read_bag1_fast(path, requests)
-        except bag1.BagLayoutError:
-            pass  # rosbags reads it, or says precisely what is wrong with it
+            return _read_bag1_fast(path, requests, limits)
+        except bag1.BagLayoutError as exc:
+            # rosbags reads it, or says precisely what is wrong with it; a compressed one
+            # it only opens, since it would decompress without a limit
+            unbounded = f"{exc}; its chunks are compressed" if bag1.compressed_chunks(path) else ""
+            return _read_rosbag(path, requests, kind, refuse=unbounded)
+    if kind == "ROS 2 bag":
+        storage, files = _bag2_storage(path)
+        if storage == "mcap":
+            parts = []
+            for f in files:
+                check_log_path(f)
+                parts.append(_read_mcap(f, requests, limits))
+            return _merge(path, kind, parts)
     return _read_rosbag(path, requests, kind)

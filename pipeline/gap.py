@@ -33,6 +33,7 @@ import polars as pl
 import scipy.optimize
 import scipy.stats
 
+from ..core.errors import InputError
 from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..progress import Reporter
 from ..systems import System
@@ -404,7 +405,7 @@ def diagnose(
     """The whole diagnosis as ``gap.json`` (CLI.md), every channel with residuals; one
     task per channel on ``executor`` (default: here, in order)."""
     if not flights:
-        raise ValueError("no flight with residuals to diagnose")
+        raise InputError("no flight with residuals to diagnose")
     measured = [
         c
         for k, c in enumerate(system.channel_names)

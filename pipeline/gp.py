@@ -26,12 +26,13 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
+from ..core.errors import InputError
 from .batches import thin_by_bins
 
 MIN_SAMPLES = 20
 
 
-class GPError(ValueError):
+class GPError(InputError):
     """A batch the GP cannot learn from (too few samples, no variance, numerical failure)."""
 
 

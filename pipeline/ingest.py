@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import re
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,13 +17,15 @@ from typing import Any
 import polars as pl
 
 from .. import __version__
-from ..cache import Cache
-from ..cache import digest as cache_digest
+from ..core.cache import Cache
+from ..core.cache import digest as cache_digest
+from ..core.outputs import safe_name, sha256_log, staged_folder, write_json
+from ..core.runs import RESERVED
 from ..executors import Executor, SerialExecutor, run_stage
 from ..progress import Reporter
 from ..systems import System
 from .batches import make_batches
-from .containers import LogError, read_log
+from .containers import LogError, check_log_path, read_log
 from .profiles import Profile, ProfileError, apply_profile
 from .residuals import FlightTables, flight_tables
 
@@ -51,25 +50,6 @@ class IngestResult:
     failures: list[dict[str, str]] = field(default_factory=list)
 
 
-def file_digest(path: Path) -> str:
-    """SHA-256 of a log file, or of a bag folder's files in name order."""
-    h = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for f in files:
-        h.update(f.name.encode())
-        with f.open("rb") as stream:
-            for block in iter(lambda: stream.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
-def write_json(path: Path, doc: Any) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=False, default=str) + "\n")
-    tmp.replace(path)
-
-
 def flight_name(path: Path, metadata: dict[str, str]) -> str:
     """The flight's name as the log gives it (metadata ``flight_id``, else the file name):
     for display only, it may hold any character."""
@@ -77,9 +57,9 @@ def flight_name(path: Path, metadata: dict[str, str]) -> str:
 
 
 def _flight_id(path: Path, metadata: dict[str, str], taken: set[str]) -> str:
-    """A unique id that is safe as a folder name: the flight's name with every character
-    other than letters, digits, ``.``, ``_`` and ``-`` replaced by ``_``."""
-    base = re.sub(r"[^A-Za-z0-9._-]", "_", flight_name(path, metadata)).strip(".") or "flight"
+    """A unique id that is safe as a folder name (:func:`safe_name` of the flight's name,
+    never one of the names a command writes beside the flights)."""
+    base = safe_name(flight_name(path, metadata), reserved=RESERVED)
     fid, k = base, 2
     while fid in taken:
         fid, k = f"{base}_{k}", k + 1
@@ -88,20 +68,11 @@ def _flight_id(path: Path, metadata: dict[str, str], taken: set[str]) -> str:
 
 
 def _write_flight(out: Path, flight_id: str, tables: FlightTables) -> Path:
-    folder = out / flight_id
-    staging = out / f".{flight_id}.{os.getpid()}.partial"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
+    with staged_folder(out / flight_id) as staging:
         tables.signals.write_parquet(staging / "signals.parquet")
         if tables.residuals is not None:
             tables.residuals.write_parquet(staging / "residuals.parquet")
-        if folder.exists():
-            shutil.rmtree(folder)
-        staging.rename(folder)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return folder
+    return out / flight_id
 
 
 def ingest_one(
@@ -135,7 +106,8 @@ def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
     """Worker: one log's tables, metadata, report fields and hash (from the cache when a
     ``cache`` is given and holds them). Raises :class:`LogError` for a bad log."""
     system, profile, path, root, sha = task
-    sha = sha or file_digest(path)
+    check_log_path(path)  # before hashing: a FIFO would never end
+    sha = sha or sha256_log(path)
     if root is None:
         tables, metadata, info = ingest_one(system, profile, path)
         return {"tables": tables, "metadata": metadata, "info": info, "sha256": sha,
@@ -197,8 +169,9 @@ def ingest_logs(
     if cache is not None:
         for i, p in enumerate(paths):
             try:
-                sha = file_digest(p)
-            except OSError:  # missing or unreadable: the worker says so, as for any log
+                check_log_path(p)
+                sha = sha256_log(p)
+            except (LogError, OSError):  # the worker says what is wrong, as for any log
                 sha = None
             tasks[i] = (system, profile, p, cache.root, sha)
 
@@ -240,13 +213,9 @@ def ingest_logs(
         with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed,
         channels=learned, rate=profile.rate,
     )  # fmt: skip
-    batch_dir = out / "batches"
-    shutil.rmtree(batch_dir, ignore_errors=True)
-    batch_dir.mkdir()
-    for b in batches:
-        tmp = batch_dir / f".batch_{b.index}.parquet.tmp"
-        b.table.write_parquet(tmp)
-        tmp.replace(batch_dir / f"batch_{b.index}.parquet")
+    with staged_folder(out / "batches") as batch_dir:
+        for b in batches:
+            b.table.write_parquet(batch_dir / f"batch_{b.index}.parquet")
     write_json(
         out / "ingest.json",
         {

@@ -13,7 +13,6 @@ disturbance.npz`` (CLI.md) and ``OUT/learn.json``; everything atomically.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,11 +22,11 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
+from ..core.outputs import write_json, write_npz
 from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..progress import Reporter
 from ..systems import System
 from .gp import DisturbanceGP, GPError
-from .ingest import write_json
 
 CHUNK = 50_000
 
@@ -69,12 +68,6 @@ class TableGrid:
         ]
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([g.ravel() for g in mesh], axis=1)
-
-
-def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
 
 
 def calibration(
@@ -155,7 +148,7 @@ def _fit_batch(task: tuple[Any, ...]) -> BatchModel:
         }
     folder = out / f"batch_{k}"
     folder.mkdir(exist_ok=True)
-    _save_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
+    write_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
     table_arrays: dict[str, np.ndarray] = {
         "grid_min": grid.lo, "grid_max": grid.hi, "shape": np.asarray(grid.shape),
         "dim_names": np.asarray(grid.names), "m": np.asarray(m),
@@ -164,7 +157,7 @@ def _fit_batch(task: tuple[Any, ...]) -> BatchModel:
         table_arrays[f"mu_{channel}"] = arrays[f"{channel}__table_mu"]
         table_arrays[f"sigma_{channel}"] = arrays[f"{channel}__table_sigma"]
     meta = report | {"system": system.name, "reachaudit": __version__}
-    _save_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
+    write_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
     return BatchModel(k, models, report)
 
 

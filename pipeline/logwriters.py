@@ -9,8 +9,6 @@ Every file is written to a temporary path beside the target and renamed when com
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Literal
@@ -21,6 +19,9 @@ from rosbags.rosbag1 import Writer as Bag1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
 
+from ..core.errors import InputError
+from ..core.outputs import safe_name, staged_folder, write_with
+from ..core.runs import RESERVED
 from .messages import Message, json_schema, msgdef, ros1_name, serialize, to_json, typestore
 
 Format = Literal["mcap", "mcap-ros1", "mcap-json", "bag", "ros2-db3", "ros2-mcap"]
@@ -29,10 +30,13 @@ _CALLERID = "/reachaudit_sim"
 
 
 def log_path(out_dir: Path, flight_id: str, fmt: str) -> Path:
-    """Where the log of one flight goes: a file, or a folder for ROS 2 bags."""
+    """Where the log of one flight goes: a file, or a folder for ROS 2 bags, named by
+    :func:`~reachaudit.core.outputs.safe_name` of ``flight_id`` (never outside
+    ``out_dir``)."""
+    name = safe_name(flight_id, reserved=RESERVED)
     if fmt.startswith("ros2-"):
-        return out_dir / flight_id
-    return out_dir / f"{flight_id}.{'bag' if fmt == 'bag' else 'mcap'}"
+        return out_dir / name
+    return out_dir / f"{name}.{'bag' if fmt == 'bag' else 'mcap'}"
 
 
 def _ordered(messages: Iterable[Message]) -> list[Message]:
@@ -148,34 +152,23 @@ def write_log(
     ``bag_compression`` is ``none``, ``lz4`` or ``bz2`` (ROS 1 bags only).
     """
     if fmt not in FORMATS:
-        raise ValueError(f"unknown log format {fmt!r}; choose one of {', '.join(FORMATS)}")
+        raise InputError(f"unknown log format {fmt!r}; choose one of {', '.join(FORMATS)}")
     ordered = _ordered(messages)
     known = typestore(1 if fmt in ("bag", "mcap-ros1") else 2).fielddefs
     for topic, msgtype in {(m.topic, m.msgtype) for m in ordered}:
         if msgtype not in known:
-            raise ValueError(f"{path}: topic {topic!r} has message type {msgtype!r}, unknown here")
+            raise InputError(f"{path}: topic {topic!r} has message type {msgtype!r}, unknown here")
     meta = {str(k): str(v) for k, v in (metadata or {}).items()}
     path = Path(path)
-    staging = path.parent / f".{path.name}.{os.getpid()}.partial"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    tmp = staging / path.name
-    try:
-        if fmt == "mcap":
-            _write_mcap(ordered, tmp, "ros2", meta)
-        elif fmt == "mcap-ros1":
-            _write_mcap(ordered, tmp, "ros1", meta)
-        elif fmt == "mcap-json":
-            _write_mcap(ordered, tmp, "json", meta)
-        elif fmt == "bag":
-            _write_bag1(ordered, tmp, bag_compression, meta)
-        else:
-            _write_bag2(ordered, tmp, fmt.removeprefix("ros2-"), meta)
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
-        tmp.rename(path)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    if fmt.startswith("ros2-"):  # the folder's files are named after it: built inside
+        with staged_folder(path) as staging:
+            _write_bag2(ordered, staging / path.name, fmt.removeprefix("ros2-"), meta)
+            for part in (staging / path.name).iterdir():
+                part.rename(staging / part.name)
+            (staging / path.name).rmdir()
+    elif fmt == "bag":
+        write_with(path, lambda tmp: _write_bag1(ordered, tmp, bag_compression, meta))
+    else:
+        encoding = {"mcap": "ros2", "mcap-ros1": "ros1", "mcap-json": "json"}[fmt]
+        write_with(path, lambda tmp: _write_mcap(ordered, tmp, encoding, meta))
     return path

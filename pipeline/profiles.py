@@ -15,17 +15,20 @@ from typing import Any
 
 import numpy as np
 
+from ..core.errors import InputError
 from .containers import LogContents, LogError
 
 _KEYS = {
     "topic", "field", "reduce", "index", "select", "scale", "offset", "time", "hold",
     "optional", "derivative_of", "unit",
 }  # fmt: skip
+#: The highest resampling rate a profile may ask for [Hz].
+MAX_RATE = 10_000.0
 #: A header stamp further than this from the log time is not the recorder's clock.
 MAX_STAMP_OFFSET_S = 1.0
 
 
-class ProfileError(ValueError):
+class ProfileError(InputError):
     """A malformed profile: names the file, the variable and the problem."""
 
 
@@ -141,10 +144,13 @@ def load_profile(profile: str | Path) -> Profile:
             raise ProfileError(f"{where}: {v.name} is the derivative of unknown {v.derivative_of}")
     if "system" not in doc:
         raise ProfileError(f"{where}: missing 'system'")
+    rate = doc.get("rate", 100.0)
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate <= MAX_RATE:
+        raise ProfileError(f"{where}: rate = {rate!r} Hz: must be a number in (0, {MAX_RATE:g}]")
     return Profile(
         name=str(doc.get("name", Path(where).stem)),
         system=str(doc["system"]),
-        rate=float(doc.get("rate", 100.0)),
+        rate=float(rate),
         variables=variables,
         source=where,
         text=text,

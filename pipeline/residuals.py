@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import polars as pl
 
+from ..core.errors import LimitError
 from ..systems import System
 from . import align, derivatives
 from .containers import LogError
@@ -33,6 +34,11 @@ class FlightTables:
     signals: pl.DataFrame
     residuals: pl.DataFrame | None
     report: dict[str, object] = field(default_factory=dict)
+
+
+#: The most resampled samples one log may give (14 h at 100 Hz, 83 min at 1 kHz; the
+#: tables and filters of that many take about 2 GB).
+MAX_SAMPLES = 5_000_000
 
 
 def _valid_range(system: System, name: str) -> tuple[float, float]:
@@ -153,6 +159,14 @@ def flight_tables(
         )
     rate = profile.rate
     dt = 1.0 / rate
+    samples = sum((b - a) * rate for a, b in segs)
+    if samples > MAX_SAMPLES:
+        seconds = sum(b - a for a, b in segs)
+        raise LimitError(
+            f"{path}: {seconds:.0f} s at the profile's {rate:g} Hz would be {samples:.3g} "
+            f"samples, more than the limit of {MAX_SAMPLES:.0e} per log: check the log's "
+            "time stamps, or lower the profile's rate, or split the log"
+        )
     sig_frames, res_frames, seg_reports = [], [], []
     for k, seg in enumerate(segs):
         t = align.grid(seg, rate)

@@ -24,7 +24,9 @@ import numpy as np
 import polars as pl
 
 from . import __version__
-from .cache import Cache, digest, file_hash
+from .core.cache import Cache, digest
+from .core.errors import InputError
+from .core.outputs import finite, sha256_file, write_json, write_parquet
 from .executors import Done, Executor, SerialExecutor, every_value, run_stage
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
@@ -34,7 +36,7 @@ from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import learn_batches
 from .pipeline.profiles import Profile
 from .progress import Reporter
-from .replay.batch import finite, replay_one, write_json, write_parquet
+from .replay.batch import replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
 from .replay.supervisors import DisturbanceBound
 from .systems import System
@@ -184,7 +186,7 @@ def run_audit(
     )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
     if not ingested.flights:
-        raise ValueError(
+        raise InputError(
             "no log could be read: " + "; ".join(f["error"] for f in ingested.failures)
         )
 
@@ -209,7 +211,7 @@ def run_audit(
         "flights": {f.flight_id: f.metrics for f in flights},
         "failures": failures,
     }
-    write_json(finite(doc), out / "replay.json")
+    write_json(out / "replay.json", finite(doc), sort_keys=True, strict=True)
     manifest = {
         "reachaudit": __version__,
         "created_unix": round(time.time(), 3),
@@ -231,7 +233,7 @@ def run_audit(
         "cache": {"built": cache.built, "reused": cache.reused},
         "executor": {"kind": executor.name, "workers": executor.workers},
     }
-    write_json(manifest, out / "manifest.json")
+    write_json(out / "manifest.json", manifest, sort_keys=True, strict=True)
     return AuditResult(
         system,
         out,
@@ -268,7 +270,7 @@ def _learn(
     doc = json.loads((out / "ingest" / "ingest.json").read_text())
     flights = [(f.flight_id, f.residuals) for f in ingested.flights if f.residuals is not None]
     hashes = {
-        f.flight_id: file_hash(f.folder / "residuals.parquet")
+        f.flight_id: sha256_file(f.folder / "residuals.parquet")
         for f in ingested.flights
         if f.residuals is not None
     }
@@ -277,7 +279,7 @@ def _learn(
     for entry in doc["batches"]["list"]:
         last = order.index(entry["flights"][-1])
         following = order[last + 1] if last + 1 < len(order) else None
-        key = digest("learn", system.digest, file_hash(out / "ingest" / entry["file"]),
+        key = digest("learn", system.digest, sha256_file(out / "ingest" / entry["file"]),
                      hashes.get(following), following, settings.m, settings.seed,
                      settings.restarts)  # fmt: skip
         # the batch's last flight and the one that calibrates it: all the fit needs
@@ -356,7 +358,7 @@ def _kernels(
     tasks = []
     for table in [None, *tables]:
         key = digest("kernel", system.digest, list(grid.shape), settings.accuracy,
-                     None if table is None else file_hash(table),
+                     None if table is None else sha256_file(table),
                      SampledSettings.for_system(system).as_dict())  # fmt: skip
         tasks.append((system, grid.shape, settings.accuracy, table, cache.root, key))
     labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
@@ -390,8 +392,8 @@ def _replay_task(task: tuple[Any, ...]) -> tuple[str, bool]:
         metrics, replays = replay_one(system, flight, safe, bound, plant, SUPERVISORS,
                                       s.desired, s.seed, s.rule, s.threshold)  # fmt: skip
         for kind, r in replays.items():
-            write_parquet(r.trace, folder / f"{kind}.parquet")
-        write_json(finite(metrics), folder / "metrics.json")
+            write_parquet(folder / f"{kind}.parquet", r.trace)
+        write_json(folder / "metrics.json", finite(metrics), sort_keys=True, strict=True)
 
     return str(cache.get_or_build("replay", key, build)), bool(cache.built)
 
@@ -408,12 +410,12 @@ def _replays(
     reporter: Reporter,
 ) -> tuple[list[FlightAudit], list[dict[str, str]]]:
     """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors."""
-    plant_key = None if plant.table is None else file_hash(Path(plant.table.path))
+    plant_key = None if plant.table is None else sha256_file(Path(plant.table.path))
     tasks, infos = [], []
     for i, f in enumerate(ingested.flights):
         info = kernels[min(i, len(kernels) - 1)]
-        key = digest("replay", system.digest, file_hash(f.folder / "signals.parquet"),
-                     file_hash(info.path), plant.name, plant_key, settings.desired,
+        key = digest("replay", system.digest, sha256_file(f.folder / "signals.parquet"),
+                     sha256_file(info.path), plant.name, plant_key, settings.desired,
                      settings.seed, settings.rule, settings.threshold)  # fmt: skip
         tasks.append((system, f.folder, str(f.log), info, plant, settings, cache.root, key))
         infos.append(info)

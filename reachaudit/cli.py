@@ -1,16 +1,19 @@
 """The ``reachaudit`` command line (CLI.md): thin commands over the library.
 
 Progress goes to stderr, results to files, and with ``--json`` a summary to stdout.
-Exit codes: 0 done and nothing unsafe, 1 done with a safety finding, 2 bad usage,
-bad config or unreadable input.
+Exit codes: 0 done and nothing unsafe, 1 done with a safety finding (and nothing else),
+2 bad usage, bad config or unreadable input, 3 an internal error (a bug: one line, the
+traceback with ``--debug``), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 import tomllib
+import traceback
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -20,12 +23,57 @@ import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
+from typer.core import TyperGroup
+from typer.exceptions import TyperException
 
 from . import __version__
+from .core.errors import ReachauditError, UsageError
 
 err = Console(stderr=True)
 
+
+class _Guarded(TyperGroup):
+    """The command group: takes ``--debug`` anywhere on the line, and turns every error
+    into its exit code (2 expected, 3 a bug, 130 interrupted) with one line on stderr."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        end = args.index("--") if "--" in args else len(args)
+        if "--debug" in args[:end]:
+            ctx.meta["debug"] = True
+            args = [a for a in args[:end] if a != "--debug"] + args[end:]
+        return super().parse_args(ctx, args)
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (typer.Exit, typer.Abort, TyperException):
+            raise
+        except ReachauditError as exc:
+            if _debug(ctx):
+                err.print(escape(traceback.format_exc()))
+            err.print(f"[red]error:[/] {escape(str(exc))}")
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            err.print("[yellow]interrupted[/]")
+            raise typer.Exit(130) from None
+        except Exception as exc:
+            if _debug(ctx):
+                err.print(escape(traceback.format_exc()))
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            err.print(
+                f"[red]internal error:[/] {type(exc).__name__}: {escape(str(exc))} "
+                f"({Path(where.filename).name}:{where.lineno}); this is a bug in reachaudit"
+                + ("" if _debug(ctx) else ": rerun with --debug for the traceback")
+            )
+            raise typer.Exit(3) from None
+
+
+def _debug(ctx: Any) -> bool:
+    return bool(ctx.meta.get("debug")) or os.environ.get("REACHAUDIT_DEBUG", "") not in ("", "0")
+
+
 app = typer.Typer(
+    cls=_Guarded,
     name="reachaudit",
     help=(
         "Reachability-based safety audits of robot flight logs: ingest MCAP and ROS bags, "
@@ -36,10 +84,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
-
-
-class UsageError(Exception):
-    """Bad usage, config or input: reported on stderr with exit code 2."""
 
 
 def _version(value: bool) -> None:
@@ -75,8 +119,16 @@ def main(
             exists=False,
         ),
     ] = None,
+    debug: Annotated[
+        bool,
+        typer.Option(
+            "--debug",
+            help="Show the traceback of an error (also after the command, or REACHAUDIT_DEBUG=1).",
+        ),
+    ] = False,
 ) -> None:
     """reachaudit: was this flight safe, would it have been under a learned supervisor?"""
+    ctx.meta["debug"] = ctx.meta.get("debug", False) or debug
     _load_config(ctx, config)
 
 
@@ -108,16 +160,16 @@ def _parse_effects(items: list[str], gap_file: Path | None) -> dict[str, dict[st
     return effects
 
 
-def _run(fn: Any) -> Any:
-    """Run a command body; turn expected input problems into exit code 2."""
-    from .systems import SystemFileError
+def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
+    """Run a command body and return its exit code; with ``out``, as the one run of
+    ``command`` that owns that output folder (:func:`reachaudit.core.runs.run_folder`)."""
+    if out is None:
+        return int(fn() or 0)
+    from .core.runs import run_folder
 
-    try:
-        return fn()
-    except (UsageError, SystemFileError, KeyError, ValueError, FileNotFoundError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        err.print(f"[red]error:[/] {escape(str(msg))}")
-        raise typer.Exit(2) from None
+    with run_folder(out, command) as outcome:
+        outcome["exit_code"] = int(fn() or 0)
+    return outcome["exit_code"]
 
 
 SystemOpt = Annotated[
@@ -274,7 +326,7 @@ def simulate(
             }
             typer.echo(json.dumps(summary, indent=2))
 
-    _run(body)
+    _run(body, out, "simulate")
 
 
 def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
@@ -366,7 +418,7 @@ def ingest(
             typer.echo(json.dumps(summary, indent=2))
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "ingest"))
 
 
 @app.command()
@@ -432,7 +484,7 @@ def learn(
             typer.echo(json.dumps({"learn": str(out / "learn.json"), "failures": result.failures}))
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "learn"))
 
 
 @app.command()
@@ -477,6 +529,8 @@ def kernel(
     from .systems import load_system
 
     def body() -> None:
+        if out.is_dir():
+            raise UsageError(f"--out {out} is a folder: name the safe-set file (omega.npz)")
         sys_model = load_system(system)
         try:
             shape = tuple(int(v) for v in grid.split(",")) if grid else None
@@ -673,7 +727,7 @@ def replay(
             return 1
         return 2 if result.failures or doc["failures"] else 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "replay"))
 
 
 @app.command()
@@ -736,7 +790,7 @@ def paper(
                   + ", ".join(str(f) for f in files))  # fmt: skip
         return 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "paper"))
 
 
 def _audit(
@@ -815,7 +869,7 @@ def audit(
             return 1
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "audit"))
 
 
 @app.command()
@@ -858,7 +912,7 @@ def demo(
         )
         return 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "demo"))
 
 
 def _gap_doc(
@@ -870,8 +924,8 @@ def _gap_doc(
     D(x) width and kernel volume with and without them, written as
     ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``. Each stage runs on the
     executor ``workers`` (one task per channel, flight, or side of the safety check)."""
+    from .core.outputs import finite, write_json
     from .pipeline.gap import diagnose, load_flights
-    from .replay.batch import finite, write_json
     from .replay.counterfactual import RecordedFlight
     from .replay.divergence import divergence
     from .reports.gap_report import write_gap_reports
@@ -889,7 +943,7 @@ def _gap_doc(
         doc["safety"] = safety_check(sys_model, flights, doc, recorded=recorded,
                                      executor=workers, reporter=reporter)  # fmt: skip
     doc = finite(doc)
-    write_json(doc, out / "gap.json")
+    write_json(out / "gap.json", doc, sort_keys=True, strict=True)
     write_gap_reports(sys_model, flights, doc, out)
     return doc
 
@@ -927,7 +981,7 @@ def gap(
     of the library withheld from the model (and none, a pair, one outside the library),
     diagnoses them and writes the confusion table to DIR/validation.json.
     """
-    from .replay.batch import finite, write_json
+    from .core.outputs import finite, write_json
 
     def validation() -> int:
         from .gap_validate import validate
@@ -937,7 +991,7 @@ def gap(
             doc = validate(load_system(system), seeds, flights, duration, case, workers, reporter)
         from .reports.gap_report import write_validation_html
 
-        write_json(finite(doc), out / "validation.json")
+        write_json(out / "validation.json", finite(doc), sort_keys=True, strict=True)
         write_validation_html(finite(doc), out)
         for name, rate in doc["correct_fraction"].items():
             err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
@@ -969,7 +1023,7 @@ def gap(
             return 1
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body))
+    raise typer.Exit(_run(body, out, "gap"))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -33,6 +33,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
+from .core.errors import InputError, ReachauditError
 from .progress import Reporter
 
 EXECUTORS = ("serial", "processes", "dask")
@@ -68,7 +69,7 @@ def worker_env(threads: int) -> dict[str, str]:
 #: Errors of bad input (a corrupt log, a missing topic, an unreadable file): their
 #: message is for the user as it is. Any other exception is a bug, reported with its type
 #: and where it was raised.
-INPUT_ERRORS = (ValueError, LookupError, OSError)
+INPUT_ERRORS = (ReachauditError, OSError)
 
 
 def run_task(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
@@ -83,7 +84,7 @@ def run_task(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
         return False, f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
 
 
-class ExecutorError(ValueError):
+class ExecutorError(InputError):
     """An executor that cannot start (no scheduler, no worker, a missing extra)."""
 
 
@@ -365,7 +366,7 @@ def run_stage(
     return [d for d in results if d is not None]
 
 
-class StageError(ValueError):
+class StageError(InputError):
     """Tasks of a stage that needs every one of them failed (the message lists them)."""
 
 
@@ -386,9 +387,9 @@ def make_executor(
 ) -> Executor:
     """The executor ``kind`` with ``jobs`` workers (default: the usable cores)."""
     if kind not in EXECUTORS:
-        raise ValueError(f"executor {kind!r}: use one of {', '.join(EXECUTORS)}")
+        raise ExecutorError(f"executor {kind!r}: use one of {', '.join(EXECUTORS)}")
     if scheduler is not None and kind != "dask":
-        raise ValueError("--scheduler needs --executor dask")
+        raise ExecutorError("--scheduler needs --executor dask")
     jobs = jobs or len(os.sched_getaffinity(0))
     if kind == "serial" or (kind == "processes" and jobs == 1):
         return SerialExecutor()

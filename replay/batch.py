@@ -7,14 +7,14 @@ written atomically.
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import polars as pl
 
+from ..core.errors import ReachauditError
+from ..core.outputs import finite, write_json, write_parquet
 from ..executors import Executor, SerialExecutor, run_stage
 from ..kernels.safeset import SafeSet
 from ..progress import Reporter
@@ -22,22 +22,6 @@ from ..systems import System
 from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
 from .pgsd import LinearPolicy
 from .supervisors import DisturbanceBound, Supervisor
-
-
-def write_parquet(frame: pl.DataFrame, path: Path) -> None:
-    """Write a table atomically (a reader never sees half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    frame.write_parquet(tmp)
-    tmp.replace(path)
-
-
-def write_json(doc: Any, path: Path) -> None:
-    """Write a JSON document atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n")
-    tmp.replace(path)
 
 
 def replay_one(
@@ -112,7 +96,7 @@ def replay_flights(
     for flight in flights:
         try:
             plant = plant_for(flight)
-        except (ValueError, KeyError, OSError) as exc:
+        except (ReachauditError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
             continue
         tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed, rule,
@@ -126,24 +110,13 @@ def replay_flights(
             continue
         metrics, traces = d.value
         for kind, trace in traces.items():
-            write_parquet(trace, out / fid / f"{kind}.parquet")
+            write_parquet(out / fid / f"{kind}.parquet", trace)
         doc["flights"][fid] = metrics
         doc["plant"] = plant_name
     order = {f.flight_id: i for i, f in enumerate(flights)}
     doc["failures"].sort(key=lambda fail: order[fail["flight"]])
-    write_json(finite(doc), out / "replay.json")
+    write_json(out / "replay.json", finite(doc), sort_keys=True, strict=True)
     return doc
-
-
-def finite(value: Any) -> Any:
-    """NaN and infinities as null, so the JSON is strict."""
-    if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
-    if isinstance(value, dict):
-        return {k: finite(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [finite(v) for v in value]
-    return value
 
 
 def unsafe(doc: dict[str, Any]) -> list[str]:

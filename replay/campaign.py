@@ -6,8 +6,6 @@ seeds, files). ``truth.json`` exists to check the analysis; no analysis code rea
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..core.errors import InputError
+from ..core.outputs import write_json
 from ..pipeline.logwriters import FORMATS, log_path, write_log
 from ..systems import System
 from .sensors import SENSORS
@@ -63,10 +63,10 @@ def simulate_campaign(
     paper's online experiments). Returns the records written to ``out/truth.json``.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+        raise InputError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     sensors = SENSORS.get(system.simulator.get("sensors", ""))
     if sensors is None:
-        raise ValueError(f"system {system.name!r} names no known sensor suite (simulator.sensors)")
+        raise InputError(f"system {system.name!r} names no known sensor suite (simulator.sensors)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     records: list[FlightRecord] = []
@@ -116,6 +116,4 @@ def _write_truth(
             for r in records
         ],
     }
-    tmp = out / f".truth.json.{os.getpid()}"
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
-    tmp.replace(out / "truth.json")
+    write_json(out / "truth.json", doc, sort_keys=True)

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from ..core.errors import InputError
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
@@ -73,12 +74,12 @@ class RecordedFlight:
         """From an ingested flight's ``signals`` and ``residuals`` tables (CLI.md)."""
         missing = [c for c in ("t", *system.state_names, *system.control_names) if c not in signals]
         if missing:
-            raise ValueError(f"{flight_id}: signals lack {missing}")
+            raise InputError(f"{flight_id}: signals lack {missing}")
         x = signals.select(system.state_names).to_numpy().astype(np.float64)
         u = signals.select(system.control_names).to_numpy().astype(np.float64)
         rows = np.isfinite(x).all(axis=1) & np.isfinite(u).all(axis=1)  # dropouts left out
         if rows.sum() < 3:
-            raise ValueError(f"{flight_id}: fewer than 3 samples with every state and control")
+            raise InputError(f"{flight_id}: fewer than 3 samples with every state and control")
         t = signals["t"].to_numpy()[rows]
         ref = None
         if "ref" in signals.columns:
@@ -160,7 +161,7 @@ class Plant:
 
     def __post_init__(self) -> None:
         if self.name not in PLANTS:
-            raise ValueError(f"plant {self.name!r}: use one of {', '.join(PLANTS)}")
+            raise InputError(f"plant {self.name!r}: use one of {', '.join(PLANTS)}")
 
 
 def learned_plant(
@@ -189,7 +190,9 @@ def truth_plant(truth_json: Path, flight_id: str) -> Plant:
                 duration=float(entry["duration"]), note=str(truth_json),
                 noise=bool(doc.get("noise", True)),
             )  # fmt: skip
-    raise KeyError(f"{truth_json}: no flight {flight_id!r} (the truth plant needs a simulated log)")
+    raise InputError(
+        f"{truth_json}: no flight {flight_id!r} (the truth plant needs a simulated log)"
+    )
 
 
 class _Recorded:
@@ -214,7 +217,7 @@ def _task_controller(system: System, flight: RecordedFlight, seed: int) -> Contr
     cls = CONTROLLERS[cfg["controller"]]
     reference = None if flight.ref is None else (flight.t, flight.ref)
     if reference is None and getattr(cls, "needs_reference", False):
-        raise ValueError(
+        raise InputError(
             f"{flight.flight_id}: the log has no 'ref' signal, so the task controller cannot "
             "be re-run; replay with the recorded commands (--desired recorded)"
         )
@@ -255,9 +258,9 @@ def replay_flight(
     disturbance of its choosing to the plant (a stress test).
     """
     if desired not in DESIRED:
-        raise ValueError(f"desired {desired!r}: use one of {', '.join(DESIRED)}")
+        raise InputError(f"desired {desired!r}: use one of {', '.join(DESIRED)}")
     if policy is not None and desired != "controller":
-        raise ValueError("a learned policy replaces the task controller: desired 'controller'")
+        raise InputError("a learned policy replaces the task controller: desired 'controller'")
     if plant.name == "truth":
         # the simulated flight itself: from its start state at time 0, for its duration
         controller = policy if desired == "controller" else _Recorded(flight, None)

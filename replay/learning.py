@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from ..core.outputs import write_json
 from ..kernels.safeset import SafeSet
 from ..systems import System, load_system
-from .batch import write_json
 from .counterfactual import _trace, metrics
 from .paper import compute_kernel, live_loop
 from .pgsd import LinearPolicy, PGSDLearner, PGSDSettings, cartpole_initial_theta
@@ -151,7 +151,7 @@ def fig1(
         for r in group:
             name = f"{'with' if safety else 'without'}_safety_seed{r.seed}.json"
             trained = {"seed": r.seed, "safety": safety, **asdict(settings)}
-            write_json(r.policy.to_dict(**trained), policies / name)
+            write_json(policies / name, r.policy.to_dict(**trained), sort_keys=True, strict=True)
     doc = {
         "with_safety": _summary(runs[True]),
         "without_safety": _summary(runs[False]),

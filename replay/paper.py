@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from ..core.errors import ReachauditError
 from ..kernels.grid import Grid
 from ..kernels.safeset import SafeSet
 from ..kernels.sampled import SampledSettings
@@ -63,7 +64,7 @@ def compute_kernel(
     )  # fmt: skip
     sol = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
     if not sol.converged:
-        raise RuntimeError(f"kernel {shape} did not converge (residual {sol.residual:.2e})")
+        raise ReachauditError(f"kernel {shape} did not converge (residual {sol.residual:.2e})")
     return SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
 
 
@@ -102,7 +103,7 @@ def learn_tables(system: System, logs: list[Path], out: Path, seed: int) -> list
     """Ingest ``logs`` and learn one GP batch per flight (cumulative); the table paths."""
     result = ingest_logs(logs, system, load_profile(system.name), out / "ingest", seed=seed)
     if result.failures:
-        raise RuntimeError(f"ingest failed: {result.failures}")
+        raise ReachauditError(f"ingest failed: {result.failures}")
     doc = json.loads((out / "ingest" / "ingest.json").read_text())
     flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
     models = learn_batches(system, doc["batches"]["list"], out / "ingest", out, flights,

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
+from ..core.errors import InputError
 from ..systems import System
 from .controllers import UPRIGHT_Q, UPRIGHT_R, linearise, lqr_gain, wrap_angle
 from .supervisors import Decision
@@ -159,14 +160,14 @@ class LinearPolicy:
 
     def __init__(self, system: System, features: str, x_star: np.ndarray, theta: np.ndarray):
         if features not in FEATURES:
-            raise ValueError(f"unknown features {features!r} (known: {', '.join(FEATURES)})")
+            raise InputError(f"unknown features {features!r} (known: {', '.join(FEATURES)})")
         self.system, self.features = system, features
         self.x_star = np.asarray(x_star, dtype=np.float64)
         self.theta = np.array(theta, dtype=np.float64)
         self._phi = FEATURES[features]
         k = len(self._phi(np.zeros(system.nx), self.x_star))
         if self.theta.shape != (system.nu, k):
-            raise ValueError(f"theta has shape {self.theta.shape}, the features need "
+            raise InputError(f"theta has shape {self.theta.shape}, the features need "
                              f"{(system.nu, k)}")  # fmt: skip
 
     def phi(self, x: np.ndarray) -> np.ndarray:
@@ -193,12 +194,12 @@ class LinearPolicy:
         try:
             doc = json.loads(Path(path).read_text())
             if doc.get("format") != POLICY_FORMAT:
-                raise ValueError(f"not a policy file (format {doc.get('format')!r})")
+                raise InputError(f"not a policy file (format {doc.get('format')!r})")
             if doc["system"] != system.name:
-                raise ValueError(f"the policy is for {doc['system']!r}, not {system.name!r}")
+                raise InputError(f"the policy is for {doc['system']!r}, not {system.name!r}")
             return cls(system, doc["features"], doc["x_star"], doc["theta"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: {exc}") from exc
+            raise InputError(f"{path}: {exc}") from exc
 
 
 @dataclass

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import InputError
+
 
 @dataclass(frozen=True)
 class MinJerkPath:
@@ -71,7 +73,7 @@ class SampledPath:
 
     def __post_init__(self) -> None:
         if len(self.t) < 3 or np.any(np.diff(self.t) <= 0):
-            raise ValueError("a sampled reference needs 3 or more samples at increasing times")
+            raise InputError("a sampled reference needs 3 or more samples at increasing times")
         rate = np.gradient(self.y, self.t)
         object.__setattr__(self, "_rate", rate)
         object.__setattr__(self, "_acc", np.gradient(rate, self.t))

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 import numpy as np
 import scipy.signal
 
+from ..core.errors import InputError
 from ..systems import System
 from ..systems.expr import evaluate
 from ..systems.tables import DisturbanceTable
@@ -82,11 +83,11 @@ def effect_parameters(
         if isinstance(given, Mapping):
             unknown = set(given) - set(values)
             if unknown:
-                raise KeyError(f"effect {name!r} has no parameter(s) {sorted(unknown)}")
+                raise InputError(f"effect {name!r} has no parameter(s) {sorted(unknown)}")
             values |= {k: float(v) for k, v in given.items()}
         else:
             if len(eff.params) != 1:
-                raise ValueError(f"effect {name!r} needs named parameters")
+                raise InputError(f"effect {name!r} needs named parameters")
             values[eff.params[0].name] = float(given)
         active[eff.index] = True
         P[eff.index, : len(values)] = [values[p.name] for p in eff.params]
@@ -147,7 +148,7 @@ def simulate_flight(
     """
     cfg = system.simulator
     if not cfg:
-        raise ValueError(f"system {system.name!r} has no [simulator] section")
+        raise InputError(f"system {system.name!r} has no [simulator] section")
     rng = np.random.default_rng(seed)
     duration = float(duration if duration is not None else cfg.get("duration", 60.0))
     active, P, resolved = effect_parameters(system, effects or {})
@@ -155,7 +156,7 @@ def simulate_flight(
     # flies, so that the seed gives the same turbulence and noise whatever flies.
     name = cfg["controller"]
     if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+        raise InputError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
     task = CONTROLLERS[name](system, cfg.get("gains", {}), rng, duration)
     controller = task if controller is None else controller
     rate = system.rates["cmd"]

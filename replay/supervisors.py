@@ -62,6 +62,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..core.errors import InputError
 from ..kernels.safeset import SafeSet
 from ..kernels.sampled import control_candidates, corner_masks
 from ..systems import System
@@ -224,21 +225,21 @@ class Supervisor:
 
     def __post_init__(self) -> None:
         if self.kind not in SUPERVISORS:
-            raise ValueError(f"supervisor {self.kind!r}: use one of {', '.join(SUPERVISORS)}")
+            raise InputError(f"supervisor {self.kind!r}: use one of {', '.join(SUPERVISORS)}")
         if self.rule not in RULES:
-            raise ValueError(f"rule {self.rule!r}: use one of {', '.join(RULES)}")
+            raise InputError(f"rule {self.rule!r}: use one of {', '.join(RULES)}")
         if self.rule == "sampled":
             if self.threshold != 0:
-                raise ValueError("the sampled rule computes its own margin: no threshold")
+                raise InputError("the sampled rule computes its own margin: no threshold")
             settings = self.safe_set.sampled
             if settings is None:
-                raise ValueError(
+                raise InputError(
                     "the sampled rule needs the safe set's sampled-data kernel "
                     "(reachaudit kernel writes it; SafeSet.with_sampled adds it)"
                 )
             period = 1.0 / self.system.rates["cmd"]
             if abs(settings.period - period) > 1e-9 * period:
-                raise ValueError(
+                raise InputError(
                     f"the safe set's sampled-data kernel is for a period of "
                     f"{settings.period:g} s, the system commands every {period:g} s"
                 )

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import jinja2
 from fpdf import FPDF
 
+from ..core.outputs import write_bytes, write_json
 from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..kernels.safeset import SafeSet
 from ..progress import Reporter
@@ -220,7 +220,7 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
         plant=result.plant,
         unsafe=result.unsafe,
     )
-    _atomic_write(path, html.encode())
+    write_bytes(path, html.encode())
     return path
 
 
@@ -324,7 +324,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     pdf.multi_cell(
         0, 3.2, _latin1(json.dumps(result.manifest, indent=1)), new_x="LMARGIN", new_y="NEXT"
     )
-    _atomic_write(path, bytes(pdf.output()))
+    write_bytes(path, bytes(pdf.output()))
     return path
 
 
@@ -344,7 +344,7 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "flights": {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights},
         "failures": result.failures,
     }
-    _atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    write_json(out / "summary.json", summary)
     cases = [(f, k) for f in result.flights for k in SUPERVISOR_ORDER if k in f.verdicts]
     suite = ET.Element(
         "testsuite",
@@ -365,15 +365,8 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         )
         ET.SubElement(case, "error", message=fail["error"])
     xml = ET.tostring(suite, encoding="utf-8", xml_declaration=True)
-    _atomic_write(out / "junit.xml", xml)
+    write_bytes(out / "junit.xml", xml)
     return out / "summary.json", out / "junit.xml"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
 
 
 def write_reports(

@@ -7,7 +7,6 @@ as PNG and PDF atomically, :func:`png_bytes` as bytes for the reports.
 from __future__ import annotations
 
 import io
-import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import polars as pl
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from ..core.outputs import write_with
 from ..kernels.safeset import SafeSet
 from ..systems import System
 
@@ -137,9 +137,7 @@ def save_figure(fig: Figure, stem: Path) -> list[Path]:
     paths = []
     for ext in ("png", "pdf"):
         path = stem.with_suffix(f".{ext}")
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        fig.savefig(tmp, format=ext, dpi=150)
-        tmp.replace(path)
+        write_with(path, lambda tmp, ext=ext: fig.savefig(tmp, format=ext, dpi=150))
         paths.append(path)
     plt.close(fig)
     return paths

@@ -17,10 +17,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from fpdf import FPDF
 
+from ..core.outputs import write_bytes
 from ..pipeline.effects import FlightData, candidates
 from ..pipeline.gap import prediction
 from ..systems import System
-from .audit_report import Figure, _atomic_write, _latin1
+from .audit_report import Figure, _latin1
 from .figures import png_bytes
 
 
@@ -105,7 +106,7 @@ def write_gap_reports(
     html = env.get_template("gap.html.j2").render(
         doc=doc, figures=figures, raw=json.dumps(doc, indent=2)
     )
-    _atomic_write(out / "gap.html", html.encode())
+    write_bytes(out / "gap.html", html.encode())
 
     pdf = FPDF(orientation="P", unit="mm", format="A4")
     pdf.set_auto_page_break(True, margin=15)
@@ -158,7 +159,7 @@ def write_gap_reports(
         pdf.multi_cell(
             0, 3.5, _latin1(json.dumps(doc["trajectory"], indent=1)), new_x="LMARGIN", new_y="NEXT"
         )
-    _atomic_write(out / "gap.pdf", bytes(pdf.output()))
+    write_bytes(out / "gap.pdf", bytes(pdf.output()))
     return {"html": out / "gap.html", "pdf": out / "gap.pdf"}
 
 
@@ -170,5 +171,5 @@ def write_validation_html(doc: dict[str, Any], out: Path) -> Path:
         undefined=jinja2.StrictUndefined,
     )
     path = out / "validation.html"
-    _atomic_write(path, env.get_template("validation.html.j2").render(doc=doc).encode())
+    write_bytes(path, env.get_template("validation.html.j2").render(doc=doc).encode())
     return path

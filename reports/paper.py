@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..replay.batch import finite, write_json
+from ..core.outputs import finite, write_json
 from ..replay.learning import moving_average
 from ..systems import load_system
 from .figures import save_figure, slices_figure, trajectory_figure
@@ -36,8 +36,8 @@ def write_fig34(result: dict[str, Any], out: Path) -> list[Path]:
     )  # fmt: skip
     files += save_figure(fig4, out / "fig4")
     doc = finite(result["doc"])
-    write_json(doc, out / "fig3.json")
-    write_json(doc, out / "fig4.json")
+    write_json(out / "fig3.json", doc, sort_keys=True, strict=True)
+    write_json(out / "fig4.json", doc, sort_keys=True, strict=True)
     return [*files, out / "fig3.json", out / "fig4.json"]
 
 
@@ -51,7 +51,7 @@ def write_fig5(result: dict[str, Any], out: Path) -> list[Path]:
         shade="validated",
     )  # fmt: skip
     files = save_figure(fig, out / "fig5")
-    write_json(finite(result["doc"]), out / "fig5.json")
+    write_json(out / "fig5.json", finite(result["doc"]), sort_keys=True, strict=True)
     return [*files, out / "fig5.json"]
 
 
@@ -86,5 +86,5 @@ def learning_figure(result: dict[str, Any]) -> Figure:
 def write_fig1(result: dict[str, Any], out: Path) -> list[Path]:
     """fig1: PGSD learning with and without the safety metric, with JSON."""
     files = save_figure(learning_figure(result), out / "fig1")
-    write_json(finite(result["doc"]), out / "fig1.json")
+    write_json(out / "fig1.json", finite(result["doc"]), sort_keys=True, strict=True)
     return [*files, out / "fig1.json"]

@@ -1,5 +1,7 @@
 """Exceptions raised while loading and compiling system files."""
 
+from ..core.errors import InputError
 
-class SystemFileError(ValueError):
+
+class SystemFileError(InputError):
     """A system file is malformed; the message names the file, key and problem."""

@@ -100,6 +100,8 @@ def translate(
         if isinstance(n, ast.Constant):
             if isinstance(n.value, bool) or not isinstance(n.value, int | float):
                 raise SystemFileError(f"{where}: only numbers are allowed, not {n.value!r}")
+            if not math.isfinite(float(n.value)):
+                raise SystemFileError(f"{where}: {n.value!r} is not a finite number")
             return repr(float(n.value))
         if isinstance(n, ast.Name):
             if n.id not in symbols:

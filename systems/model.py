@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.errors import InputError
 from . import codegen, expr
 from .errors import SystemFileError
 
@@ -157,20 +158,20 @@ class System:
         try:
             return self.state_names.index(name)
         except ValueError:
-            raise KeyError(f"system {self.name!r} has no state {name!r}") from None
+            raise InputError(f"system {self.name!r} has no state {name!r}") from None
 
     def channel_index(self, name: str) -> int:
         """Index of a disturbance channel by name, with a clear error."""
         try:
             return self.channel_names.index(name)
         except ValueError:
-            raise KeyError(f"system {self.name!r} has no channel {name!r}") from None
+            raise InputError(f"system {self.name!r} has no channel {name!r}") from None
 
     def effect(self, name: str) -> Effect:
         """An effect of the vocabulary by name, with a clear error."""
         if name not in self.effects:
             known = ", ".join(self.effects)
-            raise KeyError(f"system {self.name!r} has no effect {name!r} (known: {known})")
+            raise InputError(f"system {self.name!r} has no effect {name!r} (known: {known})")
         return self.effects[name]
 
     def dynamics_batch(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -203,9 +204,9 @@ def _require(table: dict[str, Any], key: str, where: str) -> Any:
 def _resolve_constants(raw: dict[str, Any], where: str) -> dict[str, float]:
     values: dict[str, float] = {}
     for name, text in raw.items():
-        if not name.isidentifier():
-            raise SystemFileError(f"{where}: constant name {name!r} is not an identifier")
-        values[name] = expr.evaluate(text, values, f"{where}: constants.{name}")
+        codegen.check_identifier(name, f"{where}: constants")
+        value = expr.evaluate(text, values, f"{where}: constants.{name}")
+        values[name] = codegen.check_number(value, f"{where}: constants.{name}")
     return values
 
 
@@ -214,8 +215,9 @@ def _named_list(doc: dict[str, Any], key: str, where: str) -> list[dict[str, Any
     if not isinstance(items, list) or not items:
         raise SystemFileError(f"{where}: {key!r} must be a non-empty list of tables")
     for i, item in enumerate(items):
-        if "name" not in item or not str(item["name"]).isidentifier():
-            raise SystemFileError(f"{where}: {key}[{i}] needs a 'name' that is an identifier")
+        if not isinstance(item, dict) or "name" not in item:
+            raise SystemFileError(f"{where}: {key}[{i}] needs a 'name'")
+        codegen.check_identifier(item["name"], f"{where}: {key}[{i}]")
     return items
 
 
@@ -265,7 +267,14 @@ def system_from_text(text: str, where: str, variant: str | None = None) -> Syste
     """The system of a system file's ``text`` (``where`` names it in errors)."""
     key = (text, where, variant)
     if key not in _BUILT:
-        _BUILT[key] = _build(text, where, variant)
+        try:
+            _BUILT[key] = _build(text, where, variant)
+        except SystemFileError:
+            raise
+        except (TypeError, ValueError, KeyError, IndexError, AttributeError) as exc:
+            # a value of the wrong kind (a string for a number, a table for a list)
+            why = f"{type(exc).__name__}: {exc}"
+            raise SystemFileError(f"{where}: a value has the wrong type or shape ({why})") from exc
     return _BUILT[key]
 
 
@@ -301,6 +310,10 @@ def _build(text: str, where: str, variant: str | None) -> System:
     signals = dict(doc.get("signals", {}))
     dyn = _require(doc, "dynamics", where)
     definitions = dict(dyn.get("definitions", {}))
+    for n in signals:
+        codegen.check_identifier(n, f"{where}: signals")
+    for n in definitions:
+        codegen.check_identifier(n, f"{where}: dynamics.definitions")
     names = [
         *constants,
         *(s["name"] for s in states),
@@ -322,6 +335,7 @@ def _build(text: str, where: str, variant: str | None) -> System:
     effect_meta: list[tuple[str, int, str, tuple[Param, ...]]] = []
     channel_names = tuple(c["name"] for c in channels)
     for ename, e in doc.get("effects", {}).items():
+        codegen.check_identifier(ename, f"{where}: effects")
         ewhere = f"{where}: effects.{ename}"
         ch = _require(e, "channel", ewhere)
         if ch not in channel_names:

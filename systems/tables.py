@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
+from ..core.errors import InputError
+
 if TYPE_CHECKING:
     from .model import System
 
@@ -154,7 +156,7 @@ class DisturbanceTable:
             names = [str(n) for n in f["dim_names"]]
             unknown = [n for n in names if n not in system.state_names]
             if unknown:
-                raise ValueError(f"{path}: table dimensions {unknown} are not states")
+                raise InputError(f"{path}: table dimensions {unknown} are not states")
             dims = np.array([system.state_index(n) for n in names], dtype=np.int64)
             shape = np.asarray(f["shape"], dtype=np.int64)
             lo = np.asarray(f["grid_min"], dtype=np.float64)
@@ -167,7 +169,7 @@ class DisturbanceTable:
             meta = json.loads(str(f["meta"])) if "meta" in f.files else {}
             m = float(f["m"])
         if np.any(fields[len(channels) :] < 0):
-            raise ValueError(f"{path}: negative sigma")
+            raise InputError(f"{path}: negative sigma")
         fields = fields.astype(np.float64)
         return cls(str(path), channels, dims, lo, dx, shape, periodic, fields, m, meta)
 

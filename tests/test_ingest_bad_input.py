@@ -48,6 +48,8 @@ def _log(tmp_path: Path, msgs: list[Message], name: str = "f.mcap") -> Path:
 
 def _only_complete_outputs(out: Path) -> None:
     for entry in out.iterdir():
+        if entry.name == ".lock":  # the run's lock file stays; its lock does not
+            continue
         assert not entry.name.startswith("."), f"leftover staging entry {entry}"
         if entry.is_dir() and entry.name != "batches":
             assert (entry / "signals.parquet").exists() and (entry / "residuals.parquet").exists()
