@@ -26,7 +26,7 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError
-from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 from ruamel.yaml import YAML
@@ -155,10 +155,13 @@ class _Collector:
         for idx in groups.values():
             got = None
             if self.codec.store is not None:
-                got = extract_group(
-                    self.codec.store, self.msgtype, [self.raws[i] for i in idx], self.paths,
-                    self.codec.ros1, self.codec.decode, extract,
-                )  # fmt: skip
+                try:
+                    got = extract_group(
+                        self.codec.store, self.msgtype, [self.raws[i] for i in idx],
+                        self.paths, self.codec.ros1, self.codec.decode, extract,
+                    )  # fmt: skip
+                except Exception:  # a message the bulk path cannot take: one by one
+                    got = None
             if got is None:
                 for i in idx:
                     row, stamps[i] = self._decode_one(path, self.raws[i], i)
@@ -174,14 +177,12 @@ class _Collector:
                         got["header.stamp.nanosec"][k]
                     )
         has_header = n > 0 and all(s is not None for s in stamps)
-        return TopicData(
-            self.topic,
-            self.msgtype,
-            np.asarray(self.log, dtype=np.int64),
-            np.asarray(stamps, dtype=np.int64) if has_header else None,
-            values,
-            self.connections,
-        )
+        try:
+            log_ns = np.asarray(self.log, dtype=np.int64)
+            stamp_ns = np.asarray(stamps, dtype=np.int64) if has_header else None
+        except (OverflowError, ValueError, TypeError):
+            raise LogError(path, "time stamps beyond the year 2262", self.topic) from None
+        return TopicData(self.topic, self.msgtype, log_ns, stamp_ns, values, self.connections)
 
 
 def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
@@ -352,7 +353,7 @@ def _read_mcap(
                 records = _chunk_messages(stream, summary, wanted, budget)
             else:
                 records = reader.iter_messages(topics=list(requests), log_time_order=False)
-        except (McapError, ValueError, EOFError, OSError) as exc:
+        except Exception as exc:  # the mcap library's errors, struct's, zstd's, lz4's
             # No usable summary (a truncated file): read front to back what is intact.
             stream.seek(0)
             warnings.append(
@@ -454,7 +455,7 @@ def _read_rosbag(
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
-    except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+    except Exception as exc:  # rosbags' errors, and its assertions on a damaged file
         hint = " (a ROS 1 bag cut short loses its index: `rosbag reindex` may recover it)"
         reason = f"cannot open {kind}: {exc}" + (hint if kind == "ROS 1 bag" else "")
         raise LogError(path, reason) from None

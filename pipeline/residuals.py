@@ -237,6 +237,8 @@ def flight_tables(
     report["rows"] = int(sum(f.height for f in sig_frames))
     if missing:
         warnings.append(f"residuals not computed: the profile maps no {', '.join(missing)}")
+    if not sig_frames:
+        raise LogError(path, "every stretch of the flight is too short to differentiate")
     signals = pl.concat(sig_frames, how="diagonal_relaxed")
     residuals = pl.concat(res_frames) if res_frames else None
     return FlightTables(signals, residuals, report)

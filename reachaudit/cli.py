@@ -9,6 +9,7 @@ traceback with ``--debug``), 130 interrupted.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -66,6 +67,18 @@ class _Guarded(TyperGroup):
                 + ("" if _debug(ctx) else ": rerun with --debug for the traceback")
             )
             raise typer.Exit(3) from None
+
+
+class _Warnings(logging.Handler):
+    """The library's warnings (a damaged cache entry rebuilt, ...) as one line on stderr."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        err.print(f"[yellow]warning:[/] {escape(record.getMessage())}")
+
+
+_LOG = logging.getLogger("reachaudit")
+if not any(isinstance(h, _Warnings) for h in _LOG.handlers):
+    _LOG.addHandler(_Warnings(logging.WARNING))
 
 
 def _debug(ctx: Any) -> bool:

@@ -181,3 +181,27 @@ def test_experiment2_audit_fails_the_standard_supervisor_with_its_cause(tmp_path
     failures = [f.get("message") for f in ET.parse(out / "junit.xml").getroot().iter("failure")]
     assert any("disturbance_outside_D" in message for message in failures)
     assert "accel: up to" in (out / "report.html").read_text()
+
+
+def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
+    logs, audited: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(audited, out)
+    (kernel,) = sorted((out / "cache" / "kernel").glob("*/safe_set.npz"))[:1]
+    data = kernel.read_bytes()
+    kernel.write_bytes(data[: len(data) // 3])
+    for metrics in (out / "cache" / "replay").glob("*/metrics.json"):
+        doc = json.loads(metrics.read_text())
+        for per in doc.values():
+            per.update(violations=0, collisions=0, time_outside_K=0.0, events=[])
+        metrics.write_text(json.dumps(doc))
+    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
+    assert res.exit_code in (0, 1), res.output
+    assert "damaged" in " ".join(res.output.split())
+    cache = json.loads((out / "manifest.json").read_text())["cache"]
+    assert cache["built"] == {"kernel": 1, "replay": 2}, cache
+    clean = json.loads((audited / "replay.json").read_text())
+    assert json.loads((out / "replay.json").read_text()) == clean

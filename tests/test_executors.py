@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from reachaudit.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
+from reachaudit.pipeline.containers import LogError
 from reachaudit.progress import Reporter
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 def _square_or_fail(x: int) -> int:
     if x == 3:
-        raise ValueError("item 3 is a corrupt log")
+        raise LogError(f"item {x}", "a corrupt log")
     if x == 4:
         raise TypeError("a bug")
     return x * x
@@ -54,7 +55,7 @@ def test_every_item_comes_back_and_a_failing_one_does_not_stop_the_rest(kind: st
     finally:
         executor.close()
     assert {i: v for i, (v, e) in got.items() if e is None} == {0: 0, 1: 1, 2: 4, 5: 25}
-    assert got[3][1] == "item 3 is a corrupt log"  # bad input: the message as it is
+    assert got[3][1] == "item 3: a corrupt log"  # bad input: the message as it is
     assert got[4][1].startswith("TypeError: a bug (test_executors.py:")  # a bug: where
 
 
@@ -94,12 +95,12 @@ def test_a_stage_takes_cache_hits_itself_and_returns_every_task_in_order() -> No
     assert executor.ran == [0, 2, 3, 4]  # the hits never reach a worker
     assert [d.index for d in done] == list(range(6))
     assert [d.value for d in done if d.ok] == [0, -1, 4, -25]
-    assert [d.error for d in done if not d.ok] == ["item 3 is a corrupt log", done[4].error]
+    assert [d.error for d in done if not d.ok] == ["item 3: a corrupt log", done[4].error]
     assert heard.events[0] == ("start", "learn", "6") and heard.events[-1] == ("finish", "learn")
     advanced = [e[1] for e in heard.events if e[0] == "advance"]
     assert sorted(advanced) == [f"item {i}" for i in range(6)]
     errors = [e[1:] for e in heard.events if e[0] == "error"]
-    assert errors[0] == ("item 3", "item 3 is a corrupt log") and len(errors) == 2
+    assert errors[0] == ("item 3", "item 3: a corrupt log") and len(errors) == 2
 
 
 def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Path) -> None:

@@ -1,0 +1,212 @@
+"""Mutation fuzzing of the log readers: MCAP, ROS 1 bags and ROS 2 bag folders.
+
+Each input is a seed log of ``tests/fuzz_corpus/`` changed by a few seeded mutations
+(bit flips, bytes set to boundary values, 32- and 64-bit fields overwritten with huge
+sizes, cuts, duplicated or deleted spans, a bomb chunk spliced in). It is ingested as a
+user's log would be (:func:`reachaudit.pipeline.ingest.ingest_one`: read, profile,
+alignment, residuals) in a worker process that the harness kills after ``--timeout``
+seconds. An input is fine if it is read or refused with a :class:`ReachauditError`; any
+other exception is a crash, a timeout a hang. Peak memory is the workers' largest RSS.
+
+Run: ``python benchmarks/fuzz_readers.py --inputs 10000 --workers 2`` (prints a JSON
+summary; crashing inputs are written to ``--crashes``). ``tests/test_fuzz.py`` runs a
+short slice in the default test run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import shutil
+import struct
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CORPUS = Path(__file__).resolve().parents[1] / "tests" / "fuzz_corpus"
+#: Seed logs and the system whose profile reads them.
+SEEDS = {
+    "quad.mcap": "quadrotor",
+    "quad_ros1.mcap": "quadrotor",
+    "cart_lz4.bag": "cartpole",
+    "cart_bz2.bag": "cartpole",
+    "quad_db3": "quadrotor",
+    "quad_mcap": "quadrotor",
+}
+HUGE = (0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 1 << 30, 0)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One fuzz input: the seed, the RNG seed of its mutations."""
+
+    seed_log: str
+    number: int
+
+
+def _target(data: bytes, rng: np.random.Generator) -> bytes:
+    """``data`` after 1-4 random mutations."""
+    buf = bytearray(data)
+    for _ in range(int(rng.integers(1, 5))):
+        if not buf:
+            break
+        kind = int(rng.integers(0, 7))
+        at = int(rng.integers(0, len(buf)))
+        if kind == 0:  # bit flips
+            for _ in range(int(rng.integers(1, 9))):
+                i = int(rng.integers(0, len(buf)))
+                buf[i] ^= 1 << int(rng.integers(0, 8))
+        elif kind == 1:  # a byte to a boundary value
+            buf[at] = int(rng.choice([0, 1, 0x7F, 0x80, 0xFF]))
+        elif kind == 2 and at + 4 <= len(buf):  # a 32-bit field to a huge value
+            buf[at : at + 4] = struct.pack("<I", int(rng.choice(HUGE)))
+        elif kind == 3 and at + 8 <= len(buf):  # a 64-bit field to a huge value
+            buf[at : at + 8] = struct.pack("<Q", int(rng.integers(1 << 31, 1 << 62)))
+        elif kind == 4:  # cut
+            del buf[at:]
+        elif kind == 5:  # duplicate a span
+            n = int(rng.integers(1, 4096))
+            buf[at:at] = buf[at : at + n]
+        else:  # delete a span
+            del buf[at : at + int(rng.integers(1, 4096))]
+    return bytes(buf)
+
+
+def mutate(case: Case, folder: Path) -> Path:
+    """Write the input of ``case`` under ``folder``; returns the log's path."""
+    rng = np.random.default_rng([case.number, len(case.seed_log)])
+    src = CORPUS / case.seed_log
+    dst = folder / case.seed_log
+    if src.is_dir():  # a bag folder: mutate its database or its metadata
+        shutil.copytree(src, dst)
+        files = sorted(p for p in dst.iterdir() if p.is_file())
+        victim = files[int(rng.integers(0, len(files)))]
+        victim.write_bytes(_target(victim.read_bytes(), rng))
+    else:
+        dst.write_bytes(_target(src.read_bytes(), rng))
+    return dst
+
+
+def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
+    """Ingest each input; report ok / refused / crash with the worker's peak RSS."""
+    import resource
+
+    from reachaudit.core.errors import ReachauditError
+    from reachaudit.pipeline.ingest import ingest_one
+    from reachaudit.pipeline.profiles import load_profile
+    from reachaudit.systems import load_system
+
+    loaded = {n: (load_system(n), load_profile(n)) for n in set(SEEDS.values())}
+    while (item := tasks.get()) is not None:
+        case, path = item
+        system, profile = loaded[SEEDS[case.seed_log]]
+        try:
+            ingest_one(system, profile, Path(path))
+            outcome, detail = "read", ""
+        except ReachauditError as exc:
+            outcome, detail = "refused", str(exc)[:200]
+        except Exception as exc:  # the harness's finding: a crash
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            outcome = "crash"
+            detail = f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        results.put((case, outcome, detail[:300], rss))
+
+
+def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) -> dict:
+    """Fuzz ``inputs`` inputs over ``workers`` processes; the summary."""
+    ctx = mp.get_context("spawn")
+    seeds = sorted(SEEDS)
+    cases = [Case(seeds[i % len(seeds)], i) for i in range(inputs)]
+    counts = {"read": 0, "refused": 0, "crash": 0, "hang": 0}
+    found: list[dict[str, str]] = []
+    peak = 0.0
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        results: mp.Queue = ctx.Queue()
+        pool: list[tuple[mp.Process, mp.Queue]] = []
+
+        def spawn() -> tuple[mp.Process, mp.Queue]:
+            q: mp.Queue = ctx.Queue()
+            p = ctx.Process(target=_worker, args=(q, results), daemon=True)
+            p.start()
+            return p, q
+
+        pool = [spawn() for _ in range(workers)]
+        pending = list(reversed(cases))
+        running: dict[int, tuple[Case, float, Path]] = {}
+
+        def feed(k: int) -> None:
+            if pending:
+                case = pending.pop()
+                folder = Path(tmp) / f"w{k}_{case.number}"
+                folder.mkdir()
+                path = mutate(case, folder)
+                pool[k][1].put((case, str(path)))
+                running[k] = (case, time.monotonic(), folder)
+
+        for k in range(workers):
+            feed(k)
+        while running:
+            try:
+                case, outcome, detail, rss = results.get(timeout=0.5)
+            except Exception:  # queue.Empty: look for hangs
+                now = time.monotonic()
+                for k, (case, since, folder) in list(running.items()):
+                    if now - since > timeout:
+                        pool[k][0].kill()
+                        counts["hang"] += 1
+                        found.append({"input": f"{case.seed_log}#{case.number}", "hang": "yes"})
+                        _keep(folder, crashes, case)
+                        del running[k]
+                        pool[k] = spawn()
+                        feed(k)
+                continue
+            k = next(k for k, (c, _, _) in running.items() if c == case)
+            folder = running.pop(k)[2]
+            counts[outcome] += 1
+            peak = max(peak, rss)
+            if outcome == "crash":
+                found.append({"input": f"{case.seed_log}#{case.number}", "error": detail})
+                _keep(folder, crashes, case)
+            shutil.rmtree(folder, ignore_errors=True)
+            feed(k)
+        for p, q in pool:
+            q.put(None)
+            p.join(timeout=10)
+    return {
+        "inputs": inputs,
+        "seeds": seeds,
+        "outcomes": counts,
+        "crashes": found,
+        "peak_worker_rss_mib": round(peak, 1),
+        "seconds": round(time.perf_counter() - start, 1),
+        "timeout_s": timeout,
+    }
+
+
+def _keep(folder: Path, crashes: Path | None, case: Case) -> None:
+    if crashes is not None and folder.exists():
+        shutil.copytree(folder, crashes / f"{case.seed_log}_{case.number}", dirs_exist_ok=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--inputs", type=int, default=10_000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--timeout", type=float, default=10.0)
+    parser.add_argument("--crashes", type=Path, default=None)
+    args = parser.parse_args()
+    summary = campaign(args.inputs, args.workers, args.timeout, args.crashes)
+    json.dump(summary, sys.stdout, indent=2)
+    print()
+
+
+if __name__ == "__main__":
+    main()
