@@ -93,10 +93,16 @@ def mutate(case: Case, folder: Path) -> Path:
     return dst
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory [MiB] since it started its program (VmHWM;
+    ``ru_maxrss`` would count the parent's memory that a forked child inherited)."""
+    with open("/proc/self/status") as f:
+        line = next(x for x in f if x.startswith("VmHWM:"))
+    return int(line.split()[1]) / 1024
+
+
 def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
     """Ingest each input; report ok / refused / crash with the worker's peak RSS."""
-    import resource
-
     from reachaudit.core.errors import ReachauditError
     from reachaudit.pipeline.ingest import ingest_one
     from reachaudit.pipeline.profiles import load_profile
@@ -115,8 +121,7 @@ def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
             where = traceback.extract_tb(exc.__traceback__)[-1]
             outcome = "crash"
             detail = f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        results.put((case, outcome, detail[:300], rss))
+        results.put((case, outcome, detail[:300], peak_rss_mib()))
 
 
 def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) -> dict:

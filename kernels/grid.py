@@ -6,12 +6,37 @@ for a periodic one (whose last node is one step before ``hi`` = ``lo`` again).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, LimitError
 from ..systems import System
+
+#: Peak memory of a kernel solve with its sampled-data kernel, per node and dimension
+#: plus one [bytes]: measured 580 B/node in 3-D (quadrotor, 41^3 against 81^3) and 715
+#: in 4-D (cart-pole, 21^4 against 31^4), ``fast``, with ``/usr/bin/time -f %M``.
+BYTES_PER_NODE_AND_DIM = 150
+#: ... plus what the process holds before the solve [bytes].
+BASE_BYTES = 300 << 20
+
+
+def memory_needed(shape: tuple[int, ...]) -> int:
+    """Estimated peak memory [bytes] of solving a kernel on a grid of ``shape``."""
+    return BASE_BYTES + BYTES_PER_NODE_AND_DIM * (len(shape) + 1) * int(np.prod(shape))
+
+
+def check_memory(shape: tuple[int, ...]) -> None:
+    """Refuse a grid whose kernel would not fit in this machine's memory."""
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    need = memory_needed(shape)
+    if need > total:
+        raise LimitError(
+            f"grid {'x'.join(map(str, shape))} ({np.prod(shape):.3g} nodes) needs about "
+            f"{need / 2**30:.1f} GiB for its kernel; this machine has {total / 2**30:.1f} "
+            "GiB: choose a coarser --grid"
+        )
 
 
 @dataclass(frozen=True)
@@ -38,6 +63,7 @@ class Grid:
         shape = tuple(shape) if shape is not None else system.grid_shape
         if len(shape) != system.nx:
             raise InputError(f"grid: {system.name} has {system.nx} states, not {len(shape)}")
+        check_memory(shape)
         return cls(
             system.grid_min.copy(), system.grid_max.copy(), shape, system.periodic.copy(),
             system.state_names,

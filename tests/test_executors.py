@@ -167,7 +167,7 @@ def test_dask_local_cluster_runs_and_retries_a_killed_worker(tmp_path: Path) -> 
     executor = make_executor("dask", jobs=2)
     try:
         got = _collect(executor, _square_or_fail, range(6))
-        assert got[2] == (4, None) and got[3][1] == "item 3 is a corrupt log"
+        assert got[2] == (4, None) and got[3][1] == "item 3: a corrupt log"
         # two deaths at most: Dask charges a death to every task its worker held, and
         # allows 2 per task (retries)
         items = [(str(tmp_path / f"m{i}"), i) for i in range(2)]

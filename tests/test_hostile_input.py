@@ -11,7 +11,6 @@ import fcntl
 import hashlib
 import json
 import os
-import resource
 import subprocess
 import sys
 from importlib import resources
@@ -32,6 +31,7 @@ from reachaudit.systems import SystemFileError, load_system
 from reachaudit.systems.codegen import cache_dir
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 GOOD = SAMPLE / "quadrotor" / "quadrotor_s7_f001.mcap"
 BAG = SAMPLE / "cartpole" / "cartpole_s7_f001.bag"
 QUAD_TEXT = (resources.files("reachaudit.data") / "systems" / "quadrotor.toml").read_text()
@@ -122,13 +122,12 @@ def _peak_rss_mib_of(code: str) -> tuple[float, str]:
 
     def peak(body: str) -> tuple[float, str]:
         script = (
-            "import resource\nimport numpy as np\n"
-            "from reachaudit.pipeline.containers import read_log\n"
+            "import numpy as np\nfrom reachaudit.pipeline.containers import read_log\n"
             f"{body}\n"
-            "print('peak', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+            "from fuzz_readers import peak_rss_mib\nprint('peak', peak_rss_mib())\n"
         )
         done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                              timeout=300)  # fmt: skip
+                              timeout=300, env=os.environ | {"PYTHONPATH": str(BENCH)})  # fmt: skip
         line = [x for x in done.stdout.splitlines() if x.startswith("peak")][-1]
         return float(line.split()[1]), done.stdout + done.stderr
 
@@ -170,6 +169,15 @@ def test_the_total_per_log_is_bounded(tmp_path: Path) -> None:
     with pytest.raises(LimitError, match="per log"):
         read_log(GOOD, {"/quad/pose": ["pose.position.z"]}, ReadLimits(log_bytes=100_000))
     assert read_log(GOOD, {"/quad/pose": ["pose.position.z"]}).topics["/quad/pose"]
+
+
+def test_a_grid_beyond_the_machines_memory_is_refused(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["kernel", "--grid", "2001,2001,2001",
+                              "--out", str(tmp_path / "k.npz")])  # fmt: skip
+    assert res.exit_code == 2 and "choose a coarser --grid" in _said(res)
+    res = runner.invoke(app, ["audit", str(GOOD), "--grid", "2001,2001,2001",
+                              "--out", str(tmp_path / "a")])  # fmt: skip
+    assert res.exit_code == 2 and "GiB" in _said(res)
 
 
 # --- crashes that were ----------------------------------------------------------------
@@ -373,4 +381,3 @@ def test_peak_rss_helper_measures(tmp_path: Path) -> None:
     """The memory assertions above can fail: a 300 MiB allocation is seen."""
     peak, out = _peak_rss_mib_of("x = np.ones(300 << 20, np.uint8)")
     assert peak > 250, out
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss > 0

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from reachaudit.core.errors import InputError
 from reachaudit.replay.simulator import simulate_flight
 from reachaudit.systems import load_system
 
@@ -205,7 +206,7 @@ def test_quadrotor_reference_leaves_k_towards_floor_and_ceiling() -> None:
 
 
 def test_unknown_effect_or_parameter_is_a_clear_error() -> None:
-    with pytest.raises(KeyError, match="no effect 'wind'"):
+    with pytest.raises(InputError, match="no effect 'wind'"):
         simulate_flight(QUAD, {"wind": 1.0}, duration=1.0)
-    with pytest.raises(KeyError, match="no parameter"):
+    with pytest.raises(InputError, match="no parameter"):
         simulate_flight(QUAD, {"ground_effect": {"radius": 0.3}}, duration=1.0)
