@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import platform
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 import polars as pl
 
 from . import __version__
-from .core.cache import Cache, digest
+from .core.cache import Cache, copy_out, digest
 from .core.errors import InputError
 from .core.outputs import finite, sha256_file, write_json, write_parquet
 from .executors import Done, Executor, SerialExecutor, every_value, run_stage
@@ -291,8 +290,7 @@ def _learn(
     for task, folder in zip(tasks, every_value(done, labels, "GP fitting"), strict=True):
         k = task[1]["batch"]
         target = out / "learn" / f"batch_{k}"
-        shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(Path(folder) / f"batch_{k}", target)
+        copy_out(Path(folder) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
@@ -367,8 +365,7 @@ def _kernels(
     folders = every_value(done, labels, "the kernel solve")
     for k, (table, folder) in enumerate(zip([None, *tables], folders, strict=True)):
         target = out / "kernels" / f"omega_{k}.npz"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(Path(folder) / "safe_set.npz", target)
+        copy_out(Path(folder) / "safe_set.npz", target)
         safe = SafeSet.load(target)
         source = "prior D0" if table is None else f"GP batch {k}"
         infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,
@@ -429,8 +426,7 @@ def _replays(
             continue
         flight = RecordedFlight.load(system, f.folder, str(f.log))
         target = out / "replay" / f.flight_id
-        shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(d.value, target)
+        copy_out(Path(d.value), target)
         metrics = json.loads((target / "metrics.json").read_text())
         traces = {k: pl.read_parquet(target / f"{k}.parquet") for k in SUPERVISORS}
         traces["recorded"] = pl.DataFrame(

@@ -906,7 +906,12 @@ def demo(
              ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False))  # fmt: skip
 
     def body() -> int:
+        from .core.runs import set_aside
+
         sample = Path(data.__file__).parent / "sample"
+        for _, folder, _, _ in cases:
+            if (out / folder).is_dir():
+                set_aside(out / folder)
         for system, folder, pattern, gap in cases:
             logs = sorted((sample / folder).glob(pattern))
             if not logs:

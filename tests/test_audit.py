@@ -205,3 +205,4 @@ def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
     assert cache["built"] == {"kernel": 1, "replay": 2}, cache
     clean = json.loads((audited / "replay.json").read_text())
     assert json.loads((out / "replay.json").read_text()) == clean
+    assert not list((out / "replay").rglob(".index.json"))  # the cache's, not an output

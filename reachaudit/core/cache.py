@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from .outputs import fsync_dir, fsync_tree, sha256_file
+from .outputs import fsync_dir, fsync_tree, sha256_file, write_with
 
 log = logging.getLogger("reachaudit")
 
@@ -72,6 +72,19 @@ def check(folder: Path) -> str | None:
         )
         return "files differ from the ones built: " + ", ".join(bad)
     return None
+
+
+def copy_out(entry: Path, target: Path) -> Path:
+    """Copy a cached file or folder to ``target`` (an output), atomically and without
+    the cache's index."""
+
+    def copy(tmp: Path) -> None:
+        if entry.is_dir():
+            shutil.copytree(entry, tmp, ignore=shutil.ignore_patterns(INDEX))
+        else:
+            shutil.copyfile(entry, tmp)
+
+    return write_with(target, copy)
 
 
 def _alive(pid: int) -> bool:

@@ -66,7 +66,7 @@ def run_folder(out: Path, command: str) -> Iterator[dict[str, int]]:
         note = f"pid {os.getpid()} on {socket.gethostname()}, `{command}`, since {started}"
         os.ftruncate(fd, 0)
         os.pwrite(fd, note.encode() + b"\n", 0)
-        _set_aside(out)
+        set_aside(out)
         outcome = {"exit_code": 0}
         yield outcome
         write_json(
@@ -79,8 +79,9 @@ def run_folder(out: Path, command: str) -> Iterator[dict[str, int]]:
         os.close(fd)  # releases the lock
 
 
-def _set_aside(out: Path) -> None:
-    """Move the last run's completion marker and verdict files into ``out/.previous``."""
+def set_aside(out: Path) -> None:
+    """Move the last run's completion marker and verdict files in ``out`` into
+    ``out/.previous`` (a run that writes into sub-folders calls it for each)."""
     (out / COMPLETE).unlink(missing_ok=True)
     found = [out / n for n in VERDICT_FILES if (out / n).is_file()]
     if not found:
