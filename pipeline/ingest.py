@@ -79,7 +79,7 @@ def ingest_one(
     system: System, profile: Profile, path: Path
 ) -> tuple[FlightTables, dict[str, str], dict[str, Any]]:
     """Read and process one log; raises :class:`LogError` with a specific reason."""
-    contents = read_log(path, profile.requests())
+    contents = read_log(path, profile.requests(), profile.limits)
     series = apply_profile(profile, contents)
     if not series:
         raise LogError(path, "the profile found none of its topics in the log")

@@ -45,7 +45,7 @@ class Budget:
             raise LimitError(
                 f"{self.path}: {what} claims {claimed / MiB:.1f} MiB decompressed, more than "
                 f"the limit of {self.limits.chunk_bytes / MiB:.0f} MiB per chunk (a damaged "
-                "or hostile file; a real one needs ReadLimits(chunk_bytes=...))"
+                "or hostile file; for a real one raise the profile's [limits] chunk_mib)"
             )
 
     def take(self, n: int) -> None:
@@ -54,7 +54,7 @@ class Budget:
         if self.used > self.limits.log_bytes:
             raise LimitError(
                 f"{self.path}: more than {self.limits.log_bytes / MiB:.0f} MiB decompressed, "
-                "the limit per log (ReadLimits(log_bytes=...))"
+                "the limit per log (the profile's [limits] log_mib)"
             )
 
     def decompress(self, what: str, kind: str, data: bytes, claimed: int | None) -> bytes:

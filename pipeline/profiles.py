@@ -17,6 +17,7 @@ import numpy as np
 
 from ..core.errors import InputError
 from .containers import LogContents, LogError
+from .limits import MiB, ReadLimits
 
 _KEYS = {
     "topic", "field", "reduce", "index", "select", "scale", "offset", "time", "hold",
@@ -69,6 +70,7 @@ class Profile:
     variables: dict[str, Variable]
     source: str
     text: str = field(repr=False, default="")
+    limits: ReadLimits = field(default_factory=ReadLimits)
 
     def requests(self) -> dict[str, list[str]]:
         """``{topic: [field paths]}`` to read."""
@@ -154,7 +156,20 @@ def load_profile(profile: str | Path) -> Profile:
         variables=variables,
         source=where,
         text=text,
+        limits=_limits(doc.get("limits", {}), where),
     )
+
+
+def _limits(table: Any, where: str) -> ReadLimits:
+    """``[limits] chunk_mib = ..., log_mib = ...``: what a log may decompress to."""
+    if not isinstance(table, dict) or set(table) - {"chunk_mib", "log_mib"}:
+        raise ProfileError(f"{where}: [limits] takes chunk_mib and log_mib (MiB)")
+    sizes = {}
+    for key, value in table.items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+            raise ProfileError(f"{where}: limits.{key} = {value!r}: must be a positive number")
+        sizes[key.removesuffix("_mib") + "_bytes"] = int(value * MiB)
+    return ReadLimits(**sizes)
 
 
 @dataclass

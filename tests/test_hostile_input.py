@@ -165,6 +165,17 @@ def test_a_ros1_bag_bomb_is_refused(tmp_path: Path, lie: bool) -> None:
         read_log(bomb, {"/bomb": ["data"]}, ReadLimits(chunk_bytes=8 * MiB))
 
 
+def test_a_profile_sets_the_limits(tmp_path: Path) -> None:
+    base = (resources.files("reachaudit.data") / "profiles" / "quadrotor.toml").read_text()
+    (tmp_path / "p.toml").write_text(base + "\n[limits]\nlog_mib = 0.05\n")
+    res = runner.invoke(app, ["ingest", str(GOOD), "--profile", str(tmp_path / "p.toml"),
+                              "--out", str(tmp_path / "o")])  # fmt: skip
+    assert res.exit_code == 2 and "log_mib" in _said(res)
+    (tmp_path / "q.toml").write_text(base + "\n[limits]\nchunk_mb = 1\n")
+    with pytest.raises(ProfileError, match="chunk_mib"):
+        load_profile(str(tmp_path / "q.toml"))
+
+
 def test_the_total_per_log_is_bounded(tmp_path: Path) -> None:
     with pytest.raises(LimitError, match="per log"):
         read_log(GOOD, {"/quad/pose": ["pose.position.z"]}, ReadLimits(log_bytes=100_000))
