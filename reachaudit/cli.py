@@ -35,7 +35,8 @@ err = Console(stderr=True)
 
 class _Guarded(TyperGroup):
     """The command group: takes ``--debug`` anywhere on the line, and turns every error
-    into its exit code (2 expected, 3 a bug, 130 interrupted) with one line on stderr."""
+    into its exit code (2 expected or an OS error on the user's files, 3 a bug, 130
+    interrupted) with one line on stderr."""
 
     def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
         end = args.index("--") if "--" in args else len(args)
@@ -53,6 +54,12 @@ class _Guarded(TyperGroup):
             if _debug(ctx):
                 err.print(escape(traceback.format_exc()))
             err.print(f"[red]error:[/] {escape(str(exc))}")
+            raise typer.Exit(2) from None
+        except OSError as exc:  # the user's files: not there, not writable, disk full
+            if _debug(ctx):
+                err.print(escape(traceback.format_exc()))
+            where = f"{exc.filename}: " if exc.filename else ""
+            err.print(f"[red]error:[/] {escape(where)}{escape(exc.strerror or str(exc))}")
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/]")
@@ -544,6 +551,7 @@ def kernel(
     def body() -> None:
         if out.is_dir():
             raise UsageError(f"--out {out} is a folder: name the safe-set file (omega.npz)")
+        out.parent.mkdir(parents=True, exist_ok=True)  # before the solve: fail fast
         sys_model = load_system(system)
         try:
             shape = tuple(int(v) for v in grid.split(",")) if grid else None

@@ -279,6 +279,11 @@ def test_a_bug_exits_3_with_one_line_and_debug_shows_the_traceback(monkeypatch) 
     assert res.exit_code == 3 and "Traceback" in _said(res)
 
 
+def test_an_output_that_cannot_be_written_exits_2() -> None:
+    res = runner.invoke(app, ["kernel", "--grid", "21,21,21", "--out", "/dev/null/k.npz"])
+    assert res.exit_code == 2 and "/dev/null" in _said(res) and "Traceback" not in res.output
+
+
 def test_bad_input_exits_2_and_never_1() -> None:
     res = runner.invoke(app, ["kernel", "--system", "nosuch", "--out", "/tmp/x.npz"])
     assert res.exit_code == 2 and "nosuch" in _said(res)
