@@ -4,11 +4,12 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 
 * **where**: the residual binned over the GP's input states, each bin's mean with a
   standard error from the *effective* sample count (samples over the residual's
-  correlation lag), significant where ``|mean| > z SE`` (z: 5% two-sided over all bins,
-  Bonferroni), above 10% of the residual's RMS, and of the same sign in every flight that
-  visits the bin (a systematic gap replicates; a chance one does not); and the
-  stretches of time where the online-validation margin would fall below ``lambda_L``
-  under the prior D0;
+  correlation lag), significant where ``|mean| > t SE`` (t: Student's, on the effective
+  samples, 5% two-sided over all bins, Bonferroni), above 10% of the residual's RMS,
+  and of the same sign in every flight that visits the bin (a systematic gap
+  replicates; a chance one does not), judged once the log's command timing is corrected;
+  and the stretches of time where the online-validation margin would fall below
+  ``lambda_L`` under the prior D0;
 * **which**: forward selection over the effect library (:mod:`.effects`), each
   candidate's parameters fitted by bounded least squares on the training flights and
   judged by its error on the **held-out** flight (leave one flight out; a single flight
@@ -230,8 +231,10 @@ def where(
                 for j, e, k in zip(which, edges, key, strict=True)
             }
             regions.append((box, np.all(idx == key, axis=1)))
-    # two-sided 5% over all bins at once (Bonferroni): about 3.6 SE for 100 bins
-    z = float(scipy.stats.norm.isf(0.025 / max(len(regions), 1)))
+    # two-sided 5% over all bins at once (Bonferroni), Student's t: a bin's standard
+    # error is itself estimated from its n_eff effective samples, and with a normal
+    # quantile a bin of a few dozen samples would raise 5-10 times the alarms it should
+    alpha = 0.025 / max(len(regions), 1)
     out = []
     for box, m in regions:
         n_eff = m.sum() / lag
@@ -239,6 +242,7 @@ def where(
             continue
         mean, sd = float(r[m].mean()), float(r[m].std())
         se = sd / np.sqrt(n_eff)
+        z = float(scipy.stats.t.isf(alpha, n_eff - 1))
         if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, lag):
             out.append(
                 {
@@ -365,7 +369,12 @@ def diagnose_channel(
     effects = [k for k in selected if k not in nuisance]
     # what is left counts if it is systematic and a fifth of the gap there was at first
     remaining = where(system, flights, c, final, floor=REMAINING * float(np.sqrt(nominal)))
-    nominal_where = where(system, flights, c, [f.D[:, c] for f in flights])
+    # the gap the model leaves once the log's command timing is corrected: a timing
+    # offset is the recorder's, not the robot's, and is reported as such
+    corrected = fit(nuisance, flights, c, all_rows)
+    nominal_where = where(
+        system, flights, c, [f.D[:, c] - prediction(nuisance, corrected, f) for f in flights]
+    )
     groups = []
     for cand in effects:
         group = [cand.name, *report[cand.name].get("tied_with", [])]
@@ -453,32 +462,60 @@ def diagnose(
     }
 
 
+def fitted_effects(
+    system: System, params: dict[str, dict[str, float]]
+) -> list[tuple[Candidate, np.ndarray]]:
+    """The selected effects of one channel (``gap.json``'s ``params``) with their
+    parameter vectors; a parameter the residual cannot identify (absent there) takes
+    its default, which the effect's feature does not depend on."""
+    by_name = {c.name: c for c in candidates(system)}
+    out = []
+    for name, values in params.items():
+        cand = by_name[name]
+        defaults = cand.defaults()
+        vector = [values.get(k, d) for k, d in zip(cand.param_names, defaults, strict=True)]
+        out.append((cand, np.asarray(vector, dtype=np.float64)))
+    return out
+
+
+def alarm(report: dict[str, Any]) -> bool:
+    """Whether a channel's diagnosis raises the alarm of a safety finding: a significant
+    gap that no selected effect explains, or one that remains once they are in."""
+    return bool(
+        report["unexplained_significant"] or (report["significant_gap"] and not report["selected"])
+    )
+
+
 def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
-    """The diagnosis in one sentence."""
+    """The diagnosis in one sentence: per channel "no significant gap", "explained by
+    ...", or "an unexplained gap" with its size against the noise floor and where."""
     parts = []
     for ch, rep in channels.items():
         timing = rep.get("timing_shift_s")
         note = f" (the command is logged {1000 * timing:+.1f} ms off)" if timing else ""
-        if not rep["significant_gap"] and not rep["selected"]:
-            parts.append(f"{ch}: no significant gap{note}")
-            continue
-        if not rep["selected"] and timing and not rep["unexplained_significant"]:
-            parts.append(f"{ch}: the gap is a timing fault{note}, not an effect")
-            continue
         if rep["selected"]:
-            text = (
-                f"{ch}: {', '.join(rep['selected'])} explain {100 * rep['explained_fraction']:.0f}%"
-            )
-            text += " of the held-out residual variance"
+            text = f"{ch}: explained by {' + '.join(rep['selected'])} "
+            text += f"({100 * rep['explained_fraction']:.0f}% of the held-out residual variance"
             if rep["indistinguishable"]:
-                text += (
-                    " (indistinguishable here: "
-                    + "; ".join(" / ".join(g) for g in rep["indistinguishable"])
-                    + ")"
+                text += ", indistinguishable here from " + "; ".join(
+                    " / ".join(g) for g in rep["indistinguishable"]
                 )
+            text += ")"
+            if rep["unexplained_significant"]:
+                text += "; and " + _gap_text(rep["where_after"], rep["noise_level"])
+        elif rep["significant_gap"]:
+            text = f"{ch}: " + _gap_text(rep["where"], rep["noise_level"])
+            text += ", which no effect of the library explains"
         else:
-            text = f"{ch}: a significant gap that no known effect explains (unknown effect)"
-        if rep["selected"] and rep["unexplained_significant"]:
-            text += "; a significant gap remains unexplained"
+            text = f"{ch}: no significant gap"
         parts.append(text + note)
     return "; ".join(parts) + "."
+
+
+def _gap_text(bins: list[dict[str, Any]], noise: float) -> str:
+    """``an unexplained gap of ... (k x the noise floor) at ...`` for the largest bin."""
+    top = max(bins, key=lambda b: abs(b["mean"]))
+    ratio = f" ({abs(top['mean']) / noise:.1f} x the noise floor)" if noise > 0 else ""
+    region = ", ".join(f"{k} in [{a:g}, {b:g}]" for k, (a, b) in top["region"].items())
+    more = f" and {len(bins) - 1} more region(s)" if len(bins) > 1 else ""
+    return f"an unexplained gap of {top['mean']:+.3g}{ratio} at {region}{more}"

@@ -1040,12 +1040,9 @@ def gap(
         if as_json:
             typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": doc["selected"],
                                    "verdict": doc["verdict"]}))  # fmt: skip
-        channels = doc["channels"].values()
-        unexplained = any(
-            c["unexplained_significant"] or (c["significant_gap"] and not c["selected"])
-            for c in channels
-        )
-        if unexplained:
+        from .pipeline.gap import alarm
+
+        if any(alarm(c) for c in doc["channels"].values()):
             return 1
         return 2 if result.failures else 0
 

@@ -19,7 +19,8 @@ from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
-from .pipeline.effects import Candidate, FlightData, candidates
+from .pipeline.effects import Candidate, FlightData
+from .pipeline.gap import fitted_effects
 from .pipeline.gp import DisturbanceGP
 from .pipeline.learn import TableGrid
 from .progress import Reporter
@@ -153,18 +154,13 @@ def safety_check(
     and, given the ``recorded`` flights, the validated supervisor's contractions when
     they are replayed on their recorded residual under each kernel and bound. One task
     per channel and side (before, after) on ``executor`` (default: here, in order)."""
-    by_name = {c.name: c for c in candidates(system)}
     dims = [system.state_index(n) for n in system.gp_inputs]
     tasks, labels, channels, kernel = [], [], [], {}
     for channel, rep in doc["channels"].items():
         if not rep["selected"] or channel not in system.learned_channels:
             continue
         c = system.channel_index(channel)
-        chosen = [
-            (by_name[n], np.array([rep["params"][n][k] for k in by_name[n].param_names]))
-            for n in rep["selected"]
-            if rep["params"].get(n)
-        ]
+        chosen = fitted_effects(system, {n: rep["params"][n] for n in rep["selected"]})
         kernel[channel] = all(_state_only(cd, system, p) for cd, p in chosen)
         raw = [f.D[:, c] for f in flights]
         rest = [

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.optimize
 
 from .executors import Executor, SerialExecutor, every_value, run_stage
-from .pipeline.gap import diagnose, load_flights
+from .pipeline.gap import alarm, diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
 from .progress import Reporter
@@ -129,13 +129,11 @@ def _case_task(task: tuple[Any, ...]) -> dict[str, Any]:
     named = selected == truth or any(
         truth <= g | selected and selected <= g | truth for g in groups
     )
-    # the channel where the plant's effects act (all channels for "none")
-    acting = {plant.effect(n).channel_name for n in names} or set(doc["channels"])
-    unexplained = any(
-        ch["unexplained_significant"] or (ch["significant_gap"] and not ch["selected"])
-        for name, ch in doc["channels"].items()
-        if name in acting
-    )
+    # an alarm is justified on a channel where the plant has an effect the model lacks
+    acting = {plant.effect(n).channel_name for n in names}
+    alarms = {name: alarm(ch) for name, ch in doc["channels"].items()}
+    unexplained = any(alarms[name] for name in acting if name in alarms)
+    false_alarms = sorted(name for name, a in alarms.items() if a and name not in acting)
     errors = {}
     for name in truth & selected:
         fitted = next(e["params"] for e in doc["effects"] if e["name"] == name)
@@ -145,8 +143,11 @@ def _case_task(task: tuple[Any, ...]) -> dict[str, Any]:
         "seed": seed,
         "effects": effects,
         "selected": sorted(selected),
-        "correct": named if case != "outside_library" else (unexplained and not _claims_most(doc)),
+        "correct": not false_alarms
+        and (named if case != "outside_library" else unexplained and not _claims_most(doc)),
+        "selection_correct": named,
         "unexplained": unexplained,
+        "false_alarms": false_alarms,
         "param_errors": errors,
         "rms": {
             ch: [r["heldout_rms_nominal"], r["heldout_rms_final"], r["noise_level"]]
@@ -186,6 +187,11 @@ def validate(
     rate = {
         case: float(np.mean([r["correct"] for r in rows if r["case"] == case])) for case in table
     }
+    false_alarms = {
+        case: {ch: sum(ch in r["false_alarms"] for r in rows if r["case"] == case)
+               for ch in system.learned_channels + _exact_channels(system)}
+        for case in table
+    }  # fmt: skip
     return {
         "system": system.name,
         "seeds": seeds,
@@ -193,8 +199,14 @@ def validate(
         "duration": duration,
         "confusion": table,
         "correct_fraction": rate,
+        "false_alarms": false_alarms,
         "runs": rows,
     }
+
+
+def _exact_channels(system: System) -> tuple[str, ...]:
+    """Channels the model says are exactly known (a prior of zero width)."""
+    return tuple(c for c in system.channel_names if c not in system.learned_channels)
 
 
 def _claims_most(doc: dict[str, Any]) -> bool:

@@ -18,8 +18,8 @@ import numpy as np
 from fpdf import FPDF
 
 from ..core.outputs import write_bytes
-from ..pipeline.effects import FlightData, candidates
-from ..pipeline.gap import prediction
+from ..pipeline.effects import FlightData
+from ..pipeline.gap import fitted_effects, prediction
 from ..systems import System
 from .audit_report import Figure, _latin1
 from .figures import png_bytes
@@ -29,10 +29,8 @@ def _prediction(
     system: System, flight: FlightData, params: dict[str, dict[str, float]]
 ) -> np.ndarray:
     """The selected effects' features summed (one channel's params)."""
-    by_name = {c.name: c for c in candidates(system)}
-    model = [by_name[n] for n in params]
-    values = [np.array([params[n][k] for k in by_name[n].param_names]) for n in params]
-    return prediction(model, values, flight)
+    chosen = fitted_effects(system, params)
+    return prediction([c for c, _ in chosen], [p for _, p in chosen], flight)
 
 
 def _map_figure(system: System, flights: list[FlightData], channel: str, params: dict) -> Figure:

@@ -13,7 +13,7 @@ from reachaudit.cli import app
 from reachaudit.gap_validate import validate
 from reachaudit.pipeline import derivatives
 from reachaudit.pipeline.effects import candidates
-from reachaudit.pipeline.gap import diagnose, load_flights
+from reachaudit.pipeline.gap import alarm, diagnose, load_flights
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
 from reachaudit.replay.campaign import simulate_campaign
@@ -37,9 +37,11 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     """The samples fly ground effect r = 0.4 m and linear drag c = 0.3 1/s."""
     logs = [str(p) for p in sorted((ROOT / "quadrotor").glob("*.mcap"))]
     res = CliRunner().invoke(app, ["gap", *logs, "--out", str(tmp_path), "--json"])
-    assert res.exit_code in (0, 1), res.output
+    assert res.exit_code == 0, res.output  # no alarm: the truth holds no other effect
     doc = json.loads((tmp_path / "gap.json").read_text())
     assert set(doc["selected"]) == {"ground_effect", "linear_drag"}
+    assert not any(alarm(ch) for ch in doc["channels"].values())
+    assert "rotor: no significant gap" in doc["verdict"]
     accel = doc["channels"]["accel"]
     assert accel["params"]["ground_effect"]["r"] == pytest.approx(0.4, abs=0.04)
     assert accel["params"]["linear_drag"]["c"] == pytest.approx(0.3, abs=0.04)
@@ -72,9 +74,10 @@ def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
     logs = [str(p) for p in sorted((ROOT / "cartpole").glob("*.bag"))]
     args = ["gap", *logs, "--system", "cartpole", "--no-safety", "--out", str(tmp_path)]
     res = CliRunner().invoke(app, args)
-    assert res.exit_code in (0, 1), res.output
+    assert res.exit_code == 0, res.output
     doc = json.loads((tmp_path / "gap.json").read_text())
     assert doc["selected"] == ["coulomb_friction"]
+    assert not any(alarm(ch) for ch in doc["channels"].values())
     assert doc["channels"]["force"]["params"]["coulomb_friction"]["mu"] == pytest.approx(
         1.5, abs=0.15
     )
@@ -219,3 +222,27 @@ def test_safety_check_reads_each_kernel_node_at_its_table_node(name: str) -> Non
     dims = [system.state_index(n) for n in system.gp_inputs]
     table = TableGrid.for_system(system).points()
     np.testing.assert_allclose(table[table_index(system, grid)], grid.points()[:, dims])
+
+
+EVERY_EFFECT = [(name, effect) for name in ("quadrotor", "cartpole")
+                for effect in load_system(name).effects]  # fmt: skip
+
+
+@pytest.mark.parametrize(("name", "effect"), EVERY_EFFECT)
+def test_gap_runs_end_to_end_with_every_effect_of_the_library(
+    name: str, effect: str, tmp_path: Path
+) -> None:
+    """Whatever is selected, parameters the residual cannot identify included (battery
+    sag's decay), gap writes gap.json, gap.html and gap.pdf and exits 0 or 1, never 2."""
+    system = load_system(name)
+    simulate_campaign(system, tmp_path / "logs", 2, 12.0, {effect: {}}, seed=5)
+    logs = sorted(str(p) for p in (tmp_path / "logs").iterdir() if p.name != "truth.json")
+    args = ["gap", *logs, "--system", name, "--no-safety", "--out", str(tmp_path / "gap")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code in (0, 1), res.output
+    for f in ("gap.json", "gap.html", "gap.pdf", "complete.json"):
+        assert (tmp_path / "gap" / f).is_file(), f
+    doc = json.loads((tmp_path / "gap" / "gap.json").read_text())
+    for e in doc["effects"]:
+        if e["selected"]:
+            assert set(e["params"]) <= {p.name for p in system.effect(e["name"]).params}
