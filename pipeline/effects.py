@@ -200,14 +200,11 @@ class TimingShift:
         return np.einsum("nj,njm->nm", np.linalg.pinv(gd)[:, c, :], g)
 
     def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
-        """The mistimed command's residual. ``data.U`` is the command as the residual saw
-        it, already through the residual's filter: shifting it is enough (smoothing it
-        again would blunt the feature at the command's steps, and leave a residual there
-        of the sign of the command's change, the same at every maneuver)."""
+        """The mistimed command's residual, smoothed like the residual."""
         shift = float(p[0])
         du = np.zeros_like(data.U)
         for s in np.unique(data.segment):
             rows = data.segment == s
             for j in range(data.U.shape[1]):
                 du[rows, j] = np.interp(data.t[rows] - shift, data.t[rows], data.U[rows, j])
-        return np.einsum("nm,nm->n", self.gain(data), du - data.U)
+        return data.smooth(np.einsum("nm,nm->n", self.gain(data), du - data.U))
