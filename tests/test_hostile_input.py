@@ -397,3 +397,9 @@ def test_peak_rss_helper_measures(tmp_path: Path) -> None:
     """The memory assertions above can fail: a 300 MiB allocation is seen."""
     peak, out = _peak_rss_mib_of("x = np.ones(300 << 20, np.uint8)")
     assert peak > 250, out
+
+
+def test_a_run_that_fails_at_once_leaves_no_new_folder(tmp_path: Path) -> None:
+    out = tmp_path / "new"
+    res = runner.invoke(app, ["paper", "fig2", "--out", str(out)])
+    assert res.exit_code == 2 and not out.exists()

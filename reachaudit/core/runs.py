@@ -48,6 +48,7 @@ def run_folder(out: Path, command: str) -> Iterator[dict[str, int]]:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out} is a file, not a folder: choose a folder")
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
@@ -68,7 +69,12 @@ def run_folder(out: Path, command: str) -> Iterator[dict[str, int]]:
         os.pwrite(fd, note.encode() + b"\n", 0)
         set_aside(out)
         outcome = {"exit_code": 0}
-        yield outcome
+        try:
+            yield outcome
+        except BaseException:
+            if created and {p.name for p in out.iterdir()} <= {LOCK}:
+                remove_tree(out)  # a run that failed before writing leaves no folder
+            raise
         write_json(
             out / COMPLETE,
             {"reachaudit": __version__, "command": command, "argv": sys.argv[1:],
