@@ -122,13 +122,13 @@ def _install(tmp: Path, final: Path) -> None:
 
 
 @contextmanager
-def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
-    """A fresh temporary path beside ``path`` (``suffix`` appended, for libraries that
-    insist on one) to write the new content to, a file or a folder; on success it
-    replaces ``path`` (:func:`_install`), on failure it is removed."""
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A fresh temporary path beside ``path`` to write the new content to, a file or a
+    folder; on success it replaces ``path`` (:func:`_install`), on failure it is
+    removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_name(path).with_name(_tmp_name(path).name + suffix)
+    tmp = _tmp_name(path)
     remove_tree(tmp)
     try:
         yield tmp
@@ -185,10 +185,10 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     return path
 
 
-def write_with(path: Path, writer: Callable[[Path], object], suffix: str = "") -> Path:
+def write_with(path: Path, writer: Callable[[Path], object]) -> Path:
     """Let ``writer(tmp)`` create ``path``'s new content (a library's own save; a file or
     a folder) at a fresh temporary path, then install it atomically."""
-    with atomic_path(path, suffix) as tmp:
+    with atomic_path(path) as tmp:
         writer(tmp)
     return path
 
