@@ -123,7 +123,11 @@ def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
         (folder / "read.json").write_text(json.dumps(doc, default=str))
 
     cache = Cache(root)
-    folder = cache.get_or_build("ingest", key, build)
+    return _load(cache.get_or_build("ingest", key, build), sha, bool(cache.built))
+
+
+def _load(folder: Path, sha: str, built: bool) -> dict[str, Any]:
+    """What :func:`_read_task` returns, from a finished cache folder."""
     doc = json.loads((folder / "read.json").read_text())
     residuals = folder / "residuals.parquet"
     tables = FlightTables(
@@ -132,7 +136,7 @@ def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
         doc["report"],
     )
     return {"tables": tables, "metadata": doc["metadata"], "info": doc["info"], "sha256": sha,
-            "built": bool(cache.built)}  # fmt: skip
+            "built": built}  # fmt: skip
 
 
 def ingest_logs(
@@ -177,9 +181,8 @@ def ingest_logs(
 
     def cached(i: int) -> dict[str, Any] | None:
         sha = tasks[i][-1]
-        if sha is None or cache.find("ingest", _read_key(system, profile, sha)) is None:
-            return None
-        return _read_task(tasks[i])
+        folder = None if sha is None else cache.find("ingest", _read_key(system, profile, sha))
+        return None if folder is None else _load(folder, sha, built=False)
 
     done = run_stage(executor, _read_task, tasks, "ingest", [str(p) for p in paths], reporter,
                      None if cache is None else cached)  # fmt: skip
