@@ -51,29 +51,30 @@ class _Guarded(TyperGroup):
         except (typer.Exit, typer.Abort, TyperException):
             raise
         except ReachauditError as exc:
-            if _debug(ctx):
-                err.print(escape(traceback.format_exc()))
-            err.print(f"[red]error:[/] {escape(str(exc))}")
-            raise typer.Exit(2) from None
+            _fail(ctx, f"[red]error:[/] {escape(str(exc))}", 2)
         except OSError as exc:  # the user's files: not there, not writable, disk full
-            if _debug(ctx):
-                err.print(escape(traceback.format_exc()))
             where = f"{exc.filename}: " if exc.filename else ""
-            err.print(f"[red]error:[/] {escape(where)}{escape(exc.strerror or str(exc))}")
-            raise typer.Exit(2) from None
+            _fail(ctx, f"[red]error:[/] {escape(where)}{escape(exc.strerror or str(exc))}", 2)
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/]")
             raise typer.Exit(130) from None
         except Exception as exc:
-            if _debug(ctx):
-                err.print(escape(traceback.format_exc()))
             where = traceback.extract_tb(exc.__traceback__)[-1]
-            err.print(
+            _fail(
+                ctx,
                 f"[red]internal error:[/] {type(exc).__name__}: {escape(str(exc))} "
                 f"({Path(where.filename).name}:{where.lineno}); this is a bug in reachaudit"
-                + ("" if _debug(ctx) else ": rerun with --debug for the traceback")
+                + ("" if _debug(ctx) else ": rerun with --debug for the traceback"),
+                3,
             )
-            raise typer.Exit(3) from None
+
+
+def _fail(ctx: Any, line: str, code: int) -> None:
+    """Print the traceback under ``--debug``, then ``line``; exit with ``code``."""
+    if _debug(ctx):
+        err.print(escape(traceback.format_exc()))
+    err.print(line)
+    raise typer.Exit(code) from None
 
 
 class _Warnings(logging.Handler):

@@ -149,15 +149,12 @@ def write_text(path: Path, text: str) -> Path:
     return write_bytes(path, text.encode())
 
 
-def json_text(doc: Any, sort_keys: bool = False, strict: bool = False) -> str:
-    """The house JSON format: 2-space indent, a final newline; ``strict`` refuses NaN and
-    infinities (pass the document through :func:`finite` first)."""
-    return json.dumps(doc, indent=2, sort_keys=sort_keys, allow_nan=not strict, default=str) + "\n"
-
-
 def write_json(path: Path, doc: Any, sort_keys: bool = False, strict: bool = False) -> Path:
-    """Write ``doc`` as JSON (:func:`json_text`) to ``path`` atomically."""
-    return write_text(path, json_text(doc, sort_keys, strict))
+    """Write ``doc`` to ``path`` atomically in the house JSON format: 2-space indent, a
+    final newline; ``strict`` refuses NaN and infinities (pass the document through
+    :func:`finite` first)."""
+    text = json.dumps(doc, indent=2, sort_keys=sort_keys, allow_nan=not strict, default=str)
+    return write_text(path, text + "\n")
 
 
 def finite(value: Any) -> Any:
