@@ -68,6 +68,12 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def _projection(system: System, X: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """The weighted pseudo-inverse ``P(x)`` (N, k, n) with ``P G_d = I`` at each state."""
+    _, _, GD = system.dynamics_batch(X)
+    return np.linalg.pinv(GD * weight[None, :, None]) * weight[None, None, :]
+
+
 def _measure(
     system: System,
     raw: dict[str, np.ndarray],
@@ -78,9 +84,14 @@ def _measure(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Raw and filtered states (N, n), derivatives, filtered controls (N, m), residuals (N, k).
 
-    With one smoothing kernel L: ``xdot = D(L x)`` and every model term is smoothed after
-    it is computed, ``L(h(x) + g(x) u)``, so ``xdot - L(h + g u) = L(G_d d)`` holds
-    for a constant ``G_d`` and nonlinear terms cannot create a residual.
+    The residual is the smoothed disturbance itself, ``L d`` with one kernel L, for
+    ``d = P(x) (xdot - h(x) - g(x) u)`` at every raw sample. The model terms are smoothed
+    after they are computed, ``L(P (h + g u))``, so nonlinear terms create no residual; the
+    unmeasured ``L(P xdot)`` is taken by the product rule, ``D L(P x) - L(Pdot x)``, so a
+    state-dependent ``G_d`` does not mix the channels where ``d`` changes fast within the
+    window (dry friction's switching under a spinning pole: ``G_d(Lx) L d`` differs from
+    ``L(G_d d)`` by the covariance of the two within the window). A state differentiated
+    from another (no raw samples of its own) enters as ``P(Lx) D^2 L x``.
     """
     filt = derivatives.filt
     n = system.nx
@@ -100,12 +111,34 @@ def _measure(
         var[i] = (noise * derivatives.noise_gain(sigma, dt, nu)) ** 2
     for i in np.flatnonzero(system.periodic):
         X_raw[:, i], X[:, i] = _wrap(X_raw[:, i]), _wrap(X[:, i])
-    H, G, _ = system.dynamics_batch(X_raw)
-    terms = filt(H + np.einsum("nij,nj->ni", G, u_bin), sigma, dt, 0)
-    _, _, GD = system.dynamics_batch(X)
     weight = 1.0 / np.sqrt(var + 1e-12 * (1.0 + var.max()))
-    A = GD * weight[None, :, None]
-    d = np.einsum("nij,nj->ni", np.linalg.pinv(A), (Xdot - terms) * weight[None, :])
+    H, G, GD = system.dynamics_batch(X_raw)
+    model = H + np.einsum("nij,nj->ni", G, u_bin)
+    # A state no disturbance acts on (a position) follows the model exactly; the others'
+    # rates are the filtered estimates.
+    rate = np.where(np.any(GD != 0.0, axis=2), Xdot, model)
+    P = _projection(system, X_raw, weight)
+    # Pdot = sum_k dP/dx_k xdot_k, the partial derivatives by central differences.
+    Pdot = np.zeros_like(P)
+    constant = bool(np.all(P[0] == P))
+    for k in () if constant else range(n):
+        step = 1e-6 * (1.0 + np.abs(X_raw[:, k]))
+        up, down = X_raw.copy(), X_raw.copy()
+        up[:, k] += step
+        down[:, k] -= step
+        dP = _projection(system, up, weight) - _projection(system, down, weight)
+        if np.any(dP):
+            Pdot += dP * (rate[:, k] / (2.0 * step))[:, None, None]
+    # The product rule needs the raw state; a differentiated state (D L x) has none, and
+    # its rows are taken as P(Lx) D^2 L x, exact where P is constant.
+    measured = np.array([name not in derived for name in system.state_names])
+    Xm = np.where(measured, X_raw, 0.0)
+    px = np.einsum("nji,ni->nj", P, Xm)
+    inner = np.einsum("nji,ni->nj", Pdot, Xm) + np.einsum("nji,ni->nj", P, model)
+    d = filt(px, sigma, dt, 1) - filt(inner, sigma, dt, 0)
+    if not measured.all():
+        P_filtered = _projection(system, X, weight)
+        d += np.einsum("nji,ni->nj", P_filtered, np.where(measured, 0.0, Xdot))
     return X_raw, X, Xdot, filt(u_bin, sigma, dt, 0), d
 
 

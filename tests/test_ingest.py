@@ -89,6 +89,21 @@ def test_noise_free_residuals_within_two_percent_of_filtered_truth(
     assert err < 0.10 * scale
 
 
+# Dry friction switches within the filter's window while a spinning pole turns G_d(x):
+# smoothing the rows first and solving at the smoothed state (G_d(Lx)^+ L(G_d d)) put
+# -0.025 / +0.067 rad/s^2 on the pivot channel at thetadot > 4 / < -4 rad/s (this seed,
+# default sensors; -0.15 / +0.10 at seed 0), a pivot "effect" the plant does not have;
+# measured as L(P(x) xdot) by the product rule: +0.004 / +0.005.
+def test_a_switching_force_does_not_leak_into_the_pivot_channel(tmp_path) -> None:
+    system = load_system("cartpole")
+    _rec, flight = _run(tmp_path, system, {"coulomb_friction": 2.1}, 30.0, noise=True)
+    table = pl.read_parquet(flight.folder / "residuals.parquet").filter(pl.col("valid"))
+    spin, pivot = table["thetadot"].to_numpy(), table["d_pivot"].to_numpy()
+    for side in (spin > 4.0, spin < -4.0):
+        assert side.sum() > 100
+        assert abs(pivot[side].mean()) < 0.03, pivot[side].mean()
+
+
 def test_cartpole_with_empty_velocities_is_differentiated(tmp_path) -> None:
     system = with_simulator_settings(load_system("cartpole"), {"joint_velocity": "empty"})
     rec, flight = _run(tmp_path, system, {"viscous_friction": 2.0}, 20.0, noise=True)
