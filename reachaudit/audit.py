@@ -37,11 +37,9 @@ from .pipeline.profiles import Profile
 from .progress import Reporter
 from .replay.batch import replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
-from .replay.supervisors import DisturbanceBound
+from .replay.supervisors import SUPERVISORS, DisturbanceBound
 from .systems import System
 from .systems.tables import DisturbanceTable
-
-SUPERVISORS = ("standard", "validated")
 
 
 @dataclass(frozen=True)

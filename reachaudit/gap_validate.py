@@ -24,7 +24,7 @@ from .pipeline.profiles import load_profile
 from .progress import Reporter
 from .replay.campaign import simulate_campaign
 from .systems import System
-from .systems.model import BUILTIN, _file_text, system_from_text
+from .systems.model import BUILTIN, system_file_text, system_from_text
 
 #: The effect outside every library: a smooth altitude-periodic force (quadrotor) or a
 #: position-dependent one (cart-pole) that no vocabulary effect has the shape of.
@@ -41,7 +41,7 @@ PAIRS = {
 def _outside_system(system: System) -> System:
     """The system file plus one effect the diagnoser's library does not hold."""
     channel, expr, param, value = OUTSIDE[system.name]
-    text, _ = _file_text(system.name if system.name in BUILTIN else system.source)
+    text, _ = system_file_text(system.name if system.name in BUILTIN else system.source)
     bounds = f'default = {value}, min = 0.0, max = {2 * value}, unit = "1"'
     text += (
         f'\n[effects.outside_library]\nchannel = "{channel}"\nexpr = "{expr}"\n'

@@ -24,7 +24,7 @@ from ..kernels.safeset import SafeSet
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .campaign import simulate_campaign
-from .counterfactual import _trace, metrics
+from .counterfactual import metrics, tick_trace
 from .loop import SupervisedLoop, state_noise
 from .paper import compute_kernel, learn_tables
 from .simulator import Adversary, simulate_flight
@@ -111,7 +111,7 @@ def stress(
     loop.reset()
     truth = simulate_flight(system, {}, duration=duration, seed=seed, noise=False,
                             supervise=loop, adversary=adversary)  # fmt: skip
-    return metrics(system, truth, _trace(system, truth, loop.decisions), sup, "truth")
+    return metrics(system, truth, tick_trace(system, truth, loop.decisions), sup, "truth")
 
 
 #: What a stress test's learned kernel is learned from: two simulated flights (of this

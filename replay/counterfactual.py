@@ -195,7 +195,7 @@ def truth_plant(truth_json: Path, flight_id: str) -> Plant:
     )
 
 
-class _Recorded:
+class RecordedCommands:
     """The recorded commands as the desired control (zero-order hold)."""
 
     def __init__(self, flight: RecordedFlight, reference: Controller | None) -> None:
@@ -263,11 +263,11 @@ def replay_flight(
         raise InputError("a learned policy replaces the task controller: desired 'controller'")
     if plant.name == "truth":
         # the simulated flight itself: from its start state at time 0, for its duration
-        controller = policy if desired == "controller" else _Recorded(flight, None)
+        controller = policy if desired == "controller" else RecordedCommands(flight, None)
         initial, start, duration = None, 0.0, plant.duration
     else:
         task = policy or _task_controller(system, flight, seed)
-        controller = task if desired == "controller" else _Recorded(flight, task)
+        controller = task if desired == "controller" else RecordedCommands(flight, task)
         initial, start, duration = flight.x[0], float(flight.t[0]), flight.duration
     noisy = plant.name == "truth" and plant.noise
     loop = None
@@ -293,13 +293,13 @@ def replay_flight(
         table=plant.table if plant.name in ("learned", "learned-mean") else None,
         adversary=adversary,
     )
-    trace = _trace(system, truth, [] if loop is None else loop.decisions)
+    trace = tick_trace(system, truth, [] if loop is None else loop.decisions)
     name = "none" if supervisor is None else supervisor.kind
     return Replay(flight.flight_id, name, plant.name, trace, truth,
                   metrics(system, truth, trace, supervisor, plant.name))  # fmt: skip
 
 
-def _trace(system: System, truth: Truth, decisions: list[Decision]) -> pl.DataFrame:
+def tick_trace(system: System, truth: Truth, decisions: list[Decision]) -> pl.DataFrame:
     """Per control tick: the true state at the tick, the controls and the supervisor."""
     per_tick = len(truth.t) // len(truth.cmd_t)
     X = truth.x[::per_tick][: len(truth.cmd_t)]

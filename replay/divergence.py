@@ -16,7 +16,7 @@ import numpy as np
 from ..executors import Executor, SerialExecutor, every_value, run_stage
 from ..progress import Reporter
 from ..systems import System
-from .counterfactual import Plant, RecordedFlight, _Recorded, replay_flight
+from .counterfactual import Plant, RecordedCommands, RecordedFlight, replay_flight
 from .simulator import simulate_flight
 
 
@@ -40,7 +40,7 @@ def open_loop(
             horizon,
             noise=False,
             start=float(flight.t[k]),
-            controller=_Recorded(flight, None),
+            controller=RecordedCommands(flight, None),
             initial=x0,
         )
         end = float(flight.t[k]) + horizon

@@ -24,7 +24,7 @@ import polars as pl
 from ..core.outputs import write_json
 from ..kernels.safeset import SafeSet
 from ..systems import System, load_system
-from .counterfactual import _trace, metrics
+from .counterfactual import metrics, tick_trace
 from .paper import compute_kernel, live_loop
 from .pgsd import LinearPolicy, PGSDLearner, PGSDSettings, cartpole_initial_theta
 from .simulator import simulate_flight
@@ -99,7 +99,7 @@ def learn_online(
     learner = PGSDLearner(start, pgsd, hook.decisions, settings.threshold)
     truth = simulate_flight(system, settings.effects, settings.duration, seed,
                             controller=learner, supervise=hook)  # fmt: skip
-    trace = _trace(system, truth, hook.decisions)
+    trace = tick_trace(system, truth, hook.decisions)
     X = trace.select(system.state_names).to_numpy()
     trace = trace.with_columns(pl.Series("cost", quadratic_cost(system, X)))
     m = metrics(system, truth, trace, supervisor, "truth")

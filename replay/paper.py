@@ -41,7 +41,7 @@ from ..pipeline.profiles import load_profile
 from ..systems import System, load_system
 from ..systems.tables import DisturbanceTable
 from .campaign import simulate_campaign
-from .counterfactual import _trace, metrics
+from .counterfactual import metrics, tick_trace
 from .loop import SupervisedLoop, state_noise
 from .simulator import Truth
 from .supervisors import DisturbanceBound, Supervisor
@@ -94,7 +94,7 @@ def fly(
     (record,) = simulate_campaign(
         system, out / name, 1, duration, effects, seed=seed, supervise=lambda _: hook
     )
-    trace = _trace(system, record.truth, hook.decisions)
+    trace = tick_trace(system, record.truth, hook.decisions)
     return Run(name, record.path, record.truth, trace,
                metrics(system, record.truth, trace, supervisor, "truth"))  # fmt: skip
 

@@ -224,7 +224,7 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def _latin1(text: Any) -> str:
+def latin1(text: Any) -> str:
     """Text the PDF core fonts can show (anything else becomes '?')."""
     return str(text).encode("latin-1", "replace").decode("latin-1")
 
@@ -235,24 +235,24 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
 
     pdf = FPDF(orientation="P", unit="mm", format="A4")
     pdf.set_auto_page_break(True, margin=15)
-    pdf.set_title(_latin1(f"reachaudit safety audit: {result.system.name}"))
+    pdf.set_title(latin1(f"reachaudit safety audit: {result.system.name}"))
     pdf.add_page()
 
     def heading(text: str, level: int = 0) -> None:
-        pdf.start_section(_latin1(text), level=level)
+        pdf.start_section(latin1(text), level=level)
         pdf.set_font("Helvetica", "B", 14 if level == 0 else 11)
-        pdf.multi_cell(0, 7, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.multi_cell(0, 7, latin1(text), new_x="LMARGIN", new_y="NEXT")
         pdf.set_font("Helvetica", "", 9)
 
     def para(text: str) -> None:
         pdf.set_font("Helvetica", "", 9)
-        pdf.multi_cell(0, 4.5, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.multi_cell(0, 4.5, latin1(text), new_x="LMARGIN", new_y="NEXT")
         pdf.ln(1)
 
     def figure(fig: Figure) -> None:
         pdf.image(io.BytesIO(fig.png), w=180)
         pdf.set_font("Helvetica", "I", 8)
-        pdf.multi_cell(0, 4, _latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT")
+        pdf.multi_cell(0, 4, latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT")
         pdf.ln(2)
         pdf.set_font("Helvetica", "", 9)
 
@@ -270,7 +270,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
             head.cell(h)
         for row, link in zip(rows, links, strict=True):
             r = table.row()
-            r.cell(_latin1(row["id"]), link=link)
+            r.cell(latin1(row["id"]), link=link)
             for s in row["supervisors"]:
                 r.cell(s["verdict"])
     for row, fig, link in zip(rows, figures["flights"], links, strict=True):
@@ -287,7 +287,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
                 r = table.row()
                 r.cell(name)
                 for s in row["supervisors"]:
-                    r.cell(_latin1(s["values"][j]))
+                    r.cell(latin1(s["values"][j]))
         for s in row["supervisors"]:
             para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
         events = [(s["kind"], e) for s in row["supervisors"] for e in s["events"]]
@@ -300,7 +300,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
                     r = table.row()
                     for v in (kind, e["kind"], f"{e['t']:.2f}", f"{e['depth']:.3f}", e["cause"],
                               e["detail"]):  # fmt: skip
-                        r.cell(_latin1(str(v)))
+                        r.cell(latin1(str(v)))
     pdf.add_page()
     heading("Safe sets")
     figure(figures["kernels"])
@@ -322,7 +322,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     heading("Provenance")
     pdf.set_font("Courier", "", 7)
     pdf.multi_cell(
-        0, 3.2, _latin1(json.dumps(result.manifest, indent=1)), new_x="LMARGIN", new_y="NEXT"
+        0, 3.2, latin1(json.dumps(result.manifest, indent=1)), new_x="LMARGIN", new_y="NEXT"
     )
     write_bytes(path, bytes(pdf.output()))
     return path

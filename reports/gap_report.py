@@ -21,7 +21,7 @@ from ..core.outputs import write_bytes
 from ..pipeline.effects import FlightData
 from ..pipeline.gap import fitted_effects, prediction
 from ..systems import System
-from .audit_report import Figure, _latin1
+from .audit_report import Figure, latin1
 from .figures import png_bytes
 
 
@@ -108,17 +108,17 @@ def write_gap_reports(
 
     pdf = FPDF(orientation="P", unit="mm", format="A4")
     pdf.set_auto_page_break(True, margin=15)
-    pdf.set_title(_latin1(f"reachaudit gap diagnosis: {system.name}"))
+    pdf.set_title(latin1(f"reachaudit gap diagnosis: {system.name}"))
     pdf.add_page()
 
     def heading(text: str) -> None:
-        pdf.start_section(_latin1(text))
+        pdf.start_section(latin1(text))
         pdf.set_font("Helvetica", "B", 14)
-        pdf.multi_cell(0, 7, _latin1(text), new_x="LMARGIN", new_y="NEXT")
+        pdf.multi_cell(0, 7, latin1(text), new_x="LMARGIN", new_y="NEXT")
         pdf.set_font("Helvetica", "", 9)
 
     heading("Verdict")
-    pdf.multi_cell(0, 5, _latin1(doc["verdict"]), new_x="LMARGIN", new_y="NEXT")
+    pdf.multi_cell(0, 5, latin1(doc["verdict"]), new_x="LMARGIN", new_y="NEXT")
     heading("Candidates")
     with pdf.table(text_align="LEFT", col_widths=(30, 14, 12, 12, 16, 16, 16)) as table:
         head = table.row()
@@ -143,19 +143,19 @@ def write_gap_reports(
                 e["heldout_rms_after"],
                 e["explained_fraction"],
             ):
-                row.cell(_latin1("-" if v is None else v))
+                row.cell(latin1("-" if v is None else v))
     for fig in figures:
         pdf.add_page()
         heading(fig.caption)
         pdf.image(io.BytesIO(fig.png), w=180)
         pdf.set_font("Helvetica", "I", 8)
-        pdf.multi_cell(0, 4, _latin1(fig.how), new_x="LMARGIN", new_y="NEXT")
+        pdf.multi_cell(0, 4, latin1(fig.how), new_x="LMARGIN", new_y="NEXT")
     if "trajectory" in doc:
         pdf.add_page()
         heading("Trajectories")
         pdf.set_font("Courier", "", 8)
         pdf.multi_cell(
-            0, 3.5, _latin1(json.dumps(doc["trajectory"], indent=1)), new_x="LMARGIN", new_y="NEXT"
+            0, 3.5, latin1(json.dumps(doc["trajectory"], indent=1)), new_x="LMARGIN", new_y="NEXT"
         )
     write_bytes(out / "gap.pdf", bytes(pdf.output()))
     return {"html": out / "gap.html", "pdf": out / "gap.pdf"}

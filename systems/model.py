@@ -227,7 +227,8 @@ def _check_matrix(rows: Any, n: int, k: int, key: str, where: str) -> tuple[tupl
     return tuple(tuple(str(v) for v in r) for r in rows)
 
 
-def _file_text(system: str | Path) -> tuple[str, str]:
+def system_file_text(system: str | Path) -> tuple[str, str]:
+    """The text of a built-in system (by name) or of a system file, and where it is from."""
     if isinstance(system, str) and system in BUILTIN:
         ref = resources.files("reachaudit.data") / "systems" / f"{system}.toml"
         return ref.read_text(), f"<builtin {system}>"
@@ -254,7 +255,7 @@ def load_system(system: str | Path, variant: str | None = None) -> System:
     """
     if variant is None and isinstance(system, str):
         system, variant = parse_system_spec(system)
-    text, where = _file_text(system)
+    text, where = system_file_text(system)
     return system_from_text(text, where, variant)
 
 

@@ -10,7 +10,7 @@ from reachaudit.kernels.safeset import SafeSet
 from reachaudit.kernels.sampled import SampledSettings
 from reachaudit.kernels.solver import SolverSettings, solve
 from reachaudit.replay.adversaries import BangBang
-from reachaudit.replay.counterfactual import _trace, metrics
+from reachaudit.replay.counterfactual import metrics, tick_trace
 from reachaudit.replay.estimation import CausalEstimate
 from reachaudit.replay.loop import SupervisedLoop, state_noise
 from reachaudit.replay.simulator import simulate_flight
@@ -103,7 +103,7 @@ def _validated_flight(omega0: SafeSet, effects: dict, tolerance: bool = True):
 
     sup.decide = spy  # type: ignore[method-assign]
     truth = simulate_flight(QUAD, effects, duration=20.0, seed=4, noise=False, supervise=loop)
-    m = metrics(QUAD, truth, _trace(QUAD, truth, loop.decisions), sup, "truth")
+    m = metrics(QUAD, truth, tick_trace(QUAD, truth, loop.decisions), sup, "truth")
     measured = [s for s in seen if s is not None]  # None: no full window seen yet
     assert len(measured) > 0.9 * len(seen)
     margins = np.array([s.margin for s in measured])
@@ -129,7 +129,7 @@ def _fly(omega0: SafeSet, rule: str, effects: dict, initial=None, seed: int = 0,
     loop.reset()
     truth = simulate_flight(QUAD, effects, duration=30.0, seed=seed, noise=False,
                             supervise=loop, initial=initial)  # fmt: skip
-    return metrics(QUAD, truth, _trace(QUAD, truth, loop.decisions), s, "truth")
+    return metrics(QUAD, truth, tick_trace(QUAD, truth, loop.decisions), s, "truth")
 
 
 def test_every_exit_and_collision_names_its_cause(omega0: SafeSet) -> None:
