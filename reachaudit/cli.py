@@ -45,6 +45,12 @@ class _Guarded(TyperGroup):
             args = [a for a in args[:end] if a != "--debug"] + args[end:]
         return super().parse_args(ctx, args)
 
+    def resolve_command(self, ctx: Any, args: list[str]) -> tuple[Any, Any, list[str]]:
+        """``gap validate`` is a command of its own (its own options and help)."""
+        if args[:2] == ["gap", "validate"]:
+            return "gap validate", self.get_command(ctx, "gap-validate"), args[2:]
+        return super().resolve_command(ctx, args)
+
     def invoke(self, ctx: Any) -> Any:
         try:
             return super().invoke(ctx)
@@ -981,20 +987,9 @@ def gap(
     out: OutOpt,
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
-    seeds: Annotated[int, typer.Option(min=1, help="gap validate: seeds per case.")] = 5,
-    flights: Annotated[int, typer.Option(min=1, help="gap validate: flights per run.")] = 3,
-    duration: Annotated[
-        float, typer.Option(min=5.0, help="gap validate: flight length in s.")
-    ] = 30.0,
     safety: Annotated[
         bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
     ] = True,
-    case: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="gap validate: only these cases (an effect, none, pair, outside_library)."
-        ),
-    ] = None,
     executor: ExecutorOpt = "processes",
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
@@ -1004,30 +999,10 @@ def gap(
 
     Example: reachaudit gap data/sample/quadrotor/*.mcap --system quadrotor --out gap/
 
-    `reachaudit gap validate --system S --out DIR` instead simulates flights with each effect
-    of the library withheld from the model (and none, a pair, one outside the library),
-    diagnoses them and writes the confusion table to DIR/validation.json.
+    `reachaudit gap validate --help`: the diagnosis judged on simulated flights.
     """
-    from .core.outputs import finite, write_json
-
-    def validation() -> int:
-        from .gap_validate import validate
-        from .systems import load_system
-
-        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
-            doc = validate(load_system(system), seeds, flights, duration, case, workers, reporter)
-        from .reports.gap_report import write_validation_html
-
-        write_json(out / "validation.json", finite(doc), sort_keys=True, strict=True)
-        write_validation_html(finite(doc), out)
-        for name, rate in doc["correct_fraction"].items():
-            err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
-        err.print(f"wrote {out / 'validation.json'}, {out / 'validation.html'}")
-        return 0
 
     def body() -> int:
-        if [str(p) for p in logs] == ["validate"]:
-            return validation()
         with _workers(executor, jobs, scheduler) as workers:
             sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
             if not result.flights:
@@ -1048,6 +1023,50 @@ def gap(
         return 2 if result.failures else 0
 
     raise typer.Exit(_run(body, out, "gap"))
+
+
+@app.command("gap-validate", hidden=True)
+def gap_validate(
+    out: OutOpt,
+    system: SystemOpt = "quadrotor",
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds per case.")] = 5,
+    flights: Annotated[int, typer.Option(min=1, help="Flights per run.")] = 3,
+    duration: Annotated[float, typer.Option(min=5.0, help="Flight length in s.")] = 30.0,
+    case: Annotated[
+        list[str] | None,
+        typer.Option(help="Only these cases (an effect, none, pair, outside_library)."),
+    ] = None,
+    executor: ExecutorOpt = "processes",
+    jobs: JobsOpt = None,
+    scheduler: SchedulerOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Judge the gap diagnosis on simulated flights whose truth is known.
+
+    Each effect of the library withheld from the model (and none, a pair,
+    one outside the library): per seed, simulated flights ingested and
+    diagnosed; the confusion table, false alarms per channel and parameter
+    errors in DIR/validation.json and DIR/validation.html.
+
+    Example: reachaudit gap validate --system cartpole --seeds 20 --out validation/
+    """
+    from .core.outputs import finite, write_json
+
+    def body() -> int:
+        from .gap_validate import validate
+        from .reports.gap_report import write_validation_html
+        from .systems import load_system
+
+        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+            doc = validate(load_system(system), seeds, flights, duration, case, workers, reporter)
+        write_json(out / "validation.json", finite(doc), sort_keys=True, strict=True)
+        write_validation_html(finite(doc), out)
+        for name, rate in doc["correct_fraction"].items():
+            err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
+        err.print(f"wrote {out / 'validation.json'}, {out / 'validation.html'}")
+        return 0
+
+    raise typer.Exit(_run(body, out, "gap validate"))
 
 
 if __name__ == "__main__":  # pragma: no cover

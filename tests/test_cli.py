@@ -29,6 +29,15 @@ def test_version_and_help() -> None:
     assert "Example:" in result.stdout and "--effect" in result.stdout
 
 
+def test_gap_validate_is_a_command_with_its_own_options() -> None:
+    gap = runner.invoke(app, ["gap", "--help"])
+    validate = runner.invoke(app, ["gap", "validate", "--help"])
+    assert gap.exit_code == 0 and validate.exit_code == 0
+    assert "--seeds" not in gap.stdout and "--safety" in gap.stdout
+    assert "--seeds" in validate.stdout and "gap validate" in validate.stdout
+    assert "--safety" not in validate.stdout
+
+
 def test_simulate_writes_logs_truth_and_json_summary(tmp_path) -> None:
     out = tmp_path / "logs"
     result = runner.invoke(
