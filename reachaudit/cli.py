@@ -934,10 +934,12 @@ def demo(
             with _workers(executor, jobs, None) as workers:
                 result, _ = _audit(logs, system, None, out / folder, AuditSettings(), workers)
                 if gap:
+                    from .diagnosis import run_gap
+
                     with _reporter(False) as reporter:
-                        doc = _gap_doc(result.system, out / folder / "ingest", out / folder,
-                                       workers, reporter)  # fmt: skip
-                    err.print(f"gap: {doc['verdict']}")
+                        diag = run_gap(result.system, out / folder / "ingest", out / folder,
+                                       executor=workers, reporter=reporter)  # fmt: skip
+                    err.print(f"gap: {diag.doc['verdict']}")
         err.print(
             "demo reports: "
             + ", ".join(str(out / folder / "report.html") for _, folder, _, _ in cases)
@@ -946,39 +948,6 @@ def demo(
         return 0
 
     raise typer.Exit(_run(body, out, "demo"))
-
-
-def _gap_doc(
-    sys_model: Any, ingest_dir: Path, out: Path, workers: Any, reporter: Any, safety: bool = True
-) -> dict[str, Any]:
-    """The gap diagnosis of an ingest folder, with the trajectory-level check of the
-    selected effects (open loop over 0.5, 1 and 5 s windows, closed loop; for a system
-    file with a ``[simulator]`` section, which flies the task) and, with ``safety``, the
-    D(x) width and kernel volume with and without them, written as
-    ``gap.json``, ``gap.html`` and ``gap.pdf`` into ``out``. Each stage runs on the
-    executor ``workers`` (one task per channel, flight, or side of the safety check)."""
-    from .core.outputs import finite, write_json
-    from .pipeline.gap import diagnose, load_flights
-    from .replay.counterfactual import RecordedFlight
-    from .replay.divergence import divergence
-    from .reports.gap_report import write_gap_reports
-
-    flights = load_flights(sys_model, ingest_dir)
-    doc = diagnose(sys_model, flights, workers, reporter)
-    effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
-    recorded = [RecordedFlight.load(sys_model, ingest_dir / fid) for fid in doc["logs"]]
-    if sys_model.simulator:
-        doc["trajectory"] = divergence(sys_model, recorded, effects, executor=workers,
-                                       reporter=reporter)  # fmt: skip
-    if safety:
-        from .gap_safety import safety_check
-
-        doc["safety"] = safety_check(sys_model, flights, doc, recorded=recorded,
-                                     executor=workers, reporter=reporter)  # fmt: skip
-    doc = finite(doc)
-    write_json(out / "gap.json", doc, sort_keys=True, strict=True)
-    write_gap_reports(sys_model, flights, doc, out)
-    return doc
 
 
 @app.command()
@@ -1002,23 +971,24 @@ def gap(
     `reachaudit gap validate --help`: the diagnosis judged on simulated flights.
     """
 
+    from .diagnosis import GapSettings, run_gap
+
     def body() -> int:
         with _workers(executor, jobs, scheduler) as workers:
             sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
             if not result.flights:
                 raise UsageError("no log could be read")
             with _reporter(as_json) as reporter:
-                doc = _gap_doc(sys_model, out / "ingest", out, workers, reporter, safety)
-        err.print(doc["verdict"])
-        err.print(f"wrote {out / 'gap.json'}, {out / 'gap.html'}, {out / 'gap.pdf'}")
+                diag = run_gap(sys_model, out / "ingest", out, GapSettings(safety), workers,
+                               reporter)  # fmt: skip
+        err.print(diag.doc["verdict"])
+        err.print(f"wrote {', '.join(map(str, diag.files))}")
         for fail in result.failures:
             err.print(f"[red]failed[/] {escape(fail['log'])}: {escape(fail['error'])}")
         if as_json:
-            typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": doc["selected"],
-                                   "verdict": doc["verdict"]}))  # fmt: skip
-        from .pipeline.gap import alarm
-
-        if any(alarm(c) for c in doc["channels"].values()):
+            typer.echo(json.dumps({"gap": str(out / "gap.json"), "selected": diag.doc["selected"],
+                                   "verdict": diag.doc["verdict"]}))  # fmt: skip
+        if diag.alarm:
             return 1
         return 2 if result.failures else 0
 

@@ -1,0 +1,75 @@
+"""``reachaudit gap``: the sim-to-real gap of ingested flights, composed end to end.
+
+The diagnosis (:mod:`reachaudit.pipeline.gap`), the trajectory-level check of the selected
+effects (:mod:`reachaudit.replay.divergence`, for a system file with a ``[simulator]``
+section, which flies the task), the D(x) and kernel comparison
+(:mod:`reachaudit.gap_safety`) and the reports, written as ``gap.json``, ``gap.html`` and
+``gap.pdf``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .core.outputs import finite, write_json
+from .executors import Executor, SerialExecutor
+from .gap_safety import safety_check
+from .pipeline.effects import FlightData
+from .pipeline.gap import alarm, diagnose, load_flights
+from .progress import Reporter
+from .replay.counterfactual import RecordedFlight
+from .replay.divergence import divergence
+from .reports.gap_report import write_gap_reports
+from .systems import System
+
+
+@dataclass(frozen=True)
+class GapSettings:
+    """What a gap run adds to the diagnosis: the safety comparison (a GP and a kernel per
+    side, the slow part) or not."""
+
+    safety: bool = True
+
+
+@dataclass(frozen=True)
+class GapResult:
+    """A gap run: ``doc`` is ``gap.json``'s content; ``files`` what was written."""
+
+    doc: dict[str, Any]
+    flights: list[FlightData]
+    files: tuple[Path, ...]
+
+    @property
+    def alarm(self) -> bool:
+        """Whether a channel holds a significant gap that no selected effect explains."""
+        return any(alarm(c) for c in self.doc["channels"].values())
+
+
+def run_gap(
+    system: System,
+    ingest_dir: Path,
+    out: Path,
+    settings: GapSettings = GapSettings(),
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
+) -> GapResult:
+    """Diagnose the flights of an ingest folder and write ``gap.json``, ``gap.html`` and
+    ``gap.pdf`` into ``out``; each stage runs on ``executor`` (one task per channel, flight,
+    or side of the safety check)."""
+    workers = executor or SerialExecutor()
+    flights = load_flights(system, ingest_dir)
+    doc = diagnose(system, flights, workers, reporter)
+    effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
+    recorded = [RecordedFlight.load(system, ingest_dir / fid) for fid in doc["logs"]]
+    if system.simulator:
+        doc["trajectory"] = divergence(system, recorded, effects, executor=workers,
+                                       reporter=reporter)  # fmt: skip
+    if settings.safety:
+        doc["safety"] = safety_check(system, flights, doc, recorded=recorded,
+                                     executor=workers, reporter=reporter)  # fmt: skip
+    doc = finite(doc)
+    write_json(out / "gap.json", doc, sort_keys=True, strict=True)
+    write_gap_reports(system, flights, doc, out)
+    return GapResult(doc, flights, (out / "gap.json", out / "gap.html", out / "gap.pdf"))
