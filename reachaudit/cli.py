@@ -17,6 +17,7 @@ import tomllib
 import traceback
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -199,6 +200,40 @@ def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
     return outcome["exit_code"]
 
 
+# The choices, as the library names them (tests/test_cli.py checks them against
+# EXECUTORS, RULES, SUPERVISORS, PLANTS, DESIRED and the solver's presets).
+ExecutorKind = StrEnum("ExecutorKind", [(v, v) for v in ("processes", "serial", "dask")])
+Rule = StrEnum("Rule", [(v, v) for v in ("sampled", "paper")])
+SupervisorChoice = StrEnum("SupervisorChoice", [(v, v) for v in ("standard", "validated", "both")])
+PlantKind = StrEnum(
+    "PlantKind",
+    [(v.replace("-", "_"), v) for v in ("learned", "learned-mean", "recorded", "truth")],
+)
+Desired = StrEnum("Desired", [(v, v) for v in ("controller", "recorded")])
+Accuracy = StrEnum("Accuracy", [(v, v) for v in ("fast", "accurate")])
+Precision = StrEnum("Precision", [(v, v) for v in ("float64", "float32")])
+BatchMode = StrEnum("BatchMode", [(v, v) for v in ("cumulative", "sliding")])
+
+
+class GridShape(tuple[int, ...]):
+    """Nodes per dimension of a grid (one value on the command line, ``N,N,...``)."""
+
+
+def grid_shape(text: str) -> GridShape:
+    """``--grid N,N,...``: nodes per dimension (at least 3 each)."""
+    try:
+        shape = GridShape(int(v) for v in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: write N,N,... with one integer per state") from None
+    if any(n < 3 for n in shape):
+        raise typer.BadParameter(f"{text!r}: at least 3 nodes per dimension")
+    return shape
+
+
+def _grid_option(help_text: str) -> Any:
+    return typer.Option(parser=grid_shape, metavar="N,N,...", help=help_text)
+
+
 SystemOpt = Annotated[
     str,
     typer.Option(
@@ -214,7 +249,7 @@ ProfileOpt = Annotated[
     typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
 ]
 ExecutorOpt = Annotated[
-    str,
+    ExecutorKind,
     typer.Option(
         "--executor",
         envvar="REACHAUDIT_EXECUTOR",
@@ -232,7 +267,7 @@ JsonOpt = Annotated[
     bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
 ]
 RuleOpt = Annotated[
-    str,
+    Rule,
     typer.Option(
         help="How the supervisors decide: sampled (for the control period, the default) or "
         "paper (the continuous-time rule of eqs. 4, 10-11)."
@@ -369,11 +404,7 @@ def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
 
 
 def _check_rule(rule: str, threshold: float) -> None:
-    """``--rule`` and ``--threshold`` of the supervisors, checked."""
-    from .replay.supervisors import RULES
-
-    if rule not in RULES:
-        raise UsageError(f"--rule {rule!r}: use one of {', '.join(RULES)}")
+    """``--threshold`` belongs to ``--rule paper``."""
     if rule == "sampled" and threshold != 0:
         raise UsageError("--threshold is for --rule paper: the sampled rule needs none")
 
@@ -405,13 +436,15 @@ def ingest(
     out: OutOpt,
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
-    batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
+    batch_mode: Annotated[
+        BatchMode, typer.Option(help="Batches of flights: cumulative (the paper) or sliding.")
+    ] = BatchMode.cumulative,
     batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
     max_samples: Annotated[
         int, typer.Option(min=10, help="Samples per GP batch after grid thinning.")
     ] = 4000,
     seed: Annotated[int, typer.Option(help="Seed of the batch thinning.")] = 0,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
@@ -457,7 +490,9 @@ def learn(
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
     m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
-    batch_mode: Annotated[str, typer.Option(help="cumulative (paper) or sliding.")] = "cumulative",
+    batch_mode: Annotated[
+        BatchMode, typer.Option(help="Batches of flights: cumulative (the paper) or sliding.")
+    ] = BatchMode.cumulative,
     batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
     max_samples: Annotated[int, typer.Option(min=10, help="Samples per GP batch.")] = 4000,
     restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
@@ -469,7 +504,7 @@ def learn(
             "sigma_f (it knows nothing there), e.g. 0.9; default: the paper's plain rule."
         ),
     ] = None,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
@@ -525,13 +560,14 @@ def kernel(
         float, typer.Option(min=0.0, help="Scale the width of the prior D0 about its centre.")
     ] = 1.0,
     grid: Annotated[
-        str | None, typer.Option(help="Nodes per dimension, e.g. 61,61,41 (default: system file).")
+        GridShape | None,
+        _grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
     ] = None,
     accuracy: Annotated[
-        str, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")
-    ] = "accurate",
+        Accuracy, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")
+    ] = Accuracy.accurate,
     tol: Annotated[float, typer.Option(help="Convergence: max |dV| per 0.1 s of tau.")] = 1e-4,
-    dtype: Annotated[str, typer.Option(help="float64 or float32.")] = "float64",
+    dtype: Annotated[Precision, typer.Option(help="Floating-point precision.")] = Precision.float64,
     period: Annotated[
         float | None,
         typer.Option(
@@ -560,15 +596,11 @@ def kernel(
             raise UsageError(f"--out {out} is a folder: name the safe-set file (omega.npz)")
         out.parent.mkdir(parents=True, exist_ok=True)  # before the solve: fail fast
         sys_model = load_system(system)
-        try:
-            shape = tuple(int(v) for v in grid.split(",")) if grid else None
-        except ValueError:
-            raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
         if period is None and "cmd" not in sys_model.rates:
             raise UsageError(f"{sys_model.name} has no command rate: give --period (0: none)")
         sampled = (SampledSettings.for_system(sys_model) if period is None
                    else SampledSettings(period) if period > 0 else None)  # fmt: skip
-        g = Grid.for_system(sys_model, shape)
+        g = Grid.for_system(sys_model, grid)
         settings = SolverSettings.with_accuracy(accuracy, tol=tol, dtype=dtype)
         if disturbance is not None:
             box = DisturbanceBox.from_table(disturbance, sys_model, g, prior_scale)
@@ -627,15 +659,17 @@ def replay(
     safe_set: Annotated[Path, typer.Option("--safe-set", help="A safe-set file (.npz).")],
     out: OutOpt,
     system: SystemOpt = "quadrotor",
-    supervisor: Annotated[str, typer.Option(help="standard, validated or both.")] = "both",
+    supervisor: Annotated[
+        SupervisorChoice, typer.Option(help="Which supervisors replay the flights.")
+    ] = SupervisorChoice.both,
     plant: Annotated[
-        str,
+        PlantKind,
         typer.Option(
             help="What moves the counterfactual state: learned (GP mean + the flight's "
             "innovation; without a model the recorded residual), learned-mean, recorded or "
             "truth."
         ),
-    ] = "learned",
+    ] = PlantKind.learned,
     plant_model: Annotated[
         Path | None,
         typer.Option(
@@ -653,8 +687,8 @@ def replay(
         ),
     ] = None,
     desired: Annotated[
-        str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
-    ] = "controller",
+        Desired, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
+    ] = Desired.controller,
     policy: Annotated[
         Path | None,
         typer.Option(
@@ -662,11 +696,11 @@ def replay(
             "controller, in place of the task controller."
         ),
     ] = None,
-    rule: RuleOpt = "sampled",
+    rule: RuleOpt = Rule.sampled,
     threshold: ThresholdOpt = 0.0,
     profile: ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
@@ -679,7 +713,7 @@ def replay(
     from .kernels.safeset import SafeSet
     from .kernels.sampled import SampledSettings
     from .replay.batch import replay_flights, unsafe
-    from .replay.counterfactual import PLANTS, Plant, RecordedFlight, learned_plant, truth_plant
+    from .replay.counterfactual import Plant, RecordedFlight, learned_plant, truth_plant
     from .replay.pgsd import LinearPolicy
     from .replay.supervisors import SUPERVISORS, DisturbanceBound
     from .systems.tables import DisturbanceTable
@@ -689,11 +723,7 @@ def replay(
             return replay_body(stack)
 
     def replay_body(stack: ExitStack) -> int:
-        kinds = SUPERVISORS if supervisor == "both" else (supervisor,)
-        if any(k not in SUPERVISORS for k in kinds):
-            raise UsageError(f"--supervisor {supervisor!r}: use standard, validated or both")
-        if plant not in PLANTS:
-            raise UsageError(f"--plant {plant!r}: use one of {', '.join(PLANTS)}")
+        kinds = SUPERVISORS if supervisor == "both" else (str(supervisor),)
         _check_rule(rule, threshold)
         if plant == "learned-mean" and plant_model is None and disturbance is None:
             raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
@@ -765,14 +795,14 @@ def paper(
     ],
     out: OutOpt,
     grid: Annotated[
-        str | None, typer.Option(help="Kernel grid, N,N,... (default 41^3; cart-pole: 21^4).")
+        GridShape | None, _grid_option("Kernel grid (default 41^3; cart-pole: 21^4).")
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the flights (fig1: the first).")] = None,
     seeds: Annotated[int, typer.Option(min=1, help="fig1: number of seeds.")] = 5,
     duration: Annotated[
         float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
     ] = None,
-    rule: RuleOpt = "sampled",
+    rule: RuleOpt = Rule.sampled,
     threshold: ThresholdOpt = 0.0,
     alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
     horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
@@ -788,21 +818,17 @@ def paper(
     from .reports.paper import write_fig1, write_fig5, write_fig34
 
     def body() -> int:
-        try:
-            shape = None if grid is None else tuple(int(v) for v in grid.split(","))
-        except ValueError:
-            raise UsageError(f"--grid {grid!r}: write N,N,...") from None
         _check_rule(rule, threshold)
         start = time.perf_counter()
         with err.status(f"paper {figure}: flights, GPs and kernels"):
             if figure in ("fig3", "fig4"):
                 first = 3 if seed is None else seed
-                result = experiments.fig34(out, shape or (41, 41, 41), first, duration or 60.0,
+                result = experiments.fig34(out, grid or (41, 41, 41), first, duration or 60.0,
                                            rule=rule, threshold=threshold)  # fmt: skip
                 files = write_fig34(result, out)
             elif figure == "fig5":
                 first = 5 if seed is None else seed
-                result = experiments.fig5(out, shape or (41, 41, 41), first, duration or 60.0,
+                result = experiments.fig5(out, grid or (41, 41, 41), first, duration or 60.0,
                                           rule=rule, threshold=threshold)  # fmt: skip
                 files = write_fig5(result, out)
             elif figure == "fig1":
@@ -810,7 +836,7 @@ def paper(
                 chosen = {} if duration is None else {"duration": duration}
                 settings = LearningSettings(alpha=alpha, horizon=horizon, rule=rule,
                                             threshold=threshold, **chosen)  # fmt: skip
-                result = learning_fig1(out, list(range(first, first + seeds)), shape, settings)
+                result = learning_fig1(out, list(range(first, first + seeds)), grid, settings)
                 files = write_fig1(result, out)
             else:
                 raise UsageError(f"unknown figure {figure!r}: use fig1, fig3, fig4 or fig5")
@@ -859,16 +885,16 @@ def audit(
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
     grid: Annotated[
-        str | None, typer.Option(help="Kernel grid, N,N,... (default: the system file's).")
+        GridShape | None, _grid_option("Kernel grid (default: the system file's).")
     ] = None,
-    accuracy: Annotated[str, typer.Option(help="Kernels: fast or accurate.")] = "fast",
+    accuracy: Annotated[Accuracy, typer.Option(help="Kernels: fast or accurate.")] = Accuracy.fast,
     desired: Annotated[
-        str, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
-    ] = "controller",
-    rule: RuleOpt = "sampled",
+        Desired, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
+    ] = Desired.controller,
+    rule: RuleOpt = Rule.sampled,
     threshold: ThresholdOpt = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
@@ -880,12 +906,8 @@ def audit(
     from .audit import AuditSettings
 
     def body() -> int:
-        try:
-            shape = tuple(int(v) for v in grid.split(",")) if grid else None
-        except ValueError:
-            raise UsageError(f"--grid {grid!r}: write N,N,... with one integer per state") from None
         _check_rule(rule, threshold)
-        settings = AuditSettings(accuracy=accuracy, grid=shape, seed=seed, desired=desired,
+        settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
                                  rule=rule, threshold=threshold)  # fmt: skip
         with _workers(executor, jobs, scheduler) as workers:
             result, files = _audit(logs, system, profile, out, settings, workers, as_json)
@@ -905,7 +927,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
         "reachaudit-demo"
     ),
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
@@ -959,7 +981,7 @@ def gap(
     safety: Annotated[
         bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
     ] = True,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
@@ -1006,7 +1028,7 @@ def gap_validate(
         list[str] | None,
         typer.Option(help="Only these cases (an effect, none, pair, outside_library)."),
     ] = None,
-    executor: ExecutorOpt = "processes",
+    executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from reachaudit import __version__
@@ -172,3 +173,29 @@ def test_console_script_is_installed() -> None:
         [sys.executable, "-m", "reachaudit", "--version"], capture_output=True, text=True
     )
     assert done.returncode == 0 and __version__ in done.stdout
+
+
+def test_the_choices_are_the_librarys_names() -> None:
+    """The CLI's choice Enums hold exactly the names the library accepts."""
+    from reachaudit import cli
+    from reachaudit.executors import EXECUTORS
+    from reachaudit.kernels.solver import SolverSettings
+    from reachaudit.replay.counterfactual import DESIRED, PLANTS
+    from reachaudit.replay.supervisors import RULES, SUPERVISORS
+
+    def values(enum) -> set[str]:
+        return {m.value for m in enum}
+
+    assert values(cli.ExecutorKind) == set(EXECUTORS)
+    assert values(cli.Rule) == set(RULES)
+    assert values(cli.SupervisorChoice) == {*SUPERVISORS, "both"}
+    assert values(cli.PlantKind) == set(PLANTS)
+    assert values(cli.Desired) == set(DESIRED)
+    for accuracy in cli.Accuracy:
+        SolverSettings.with_accuracy(accuracy)
+    for dtype in cli.Precision:
+        SolverSettings.with_accuracy("fast", dtype=dtype)
+    assert cli.grid_shape("41,41,31") == (41, 41, 31)
+    for bad in ("41,x", "2,41"):
+        with pytest.raises(typer.BadParameter):
+            cli.grid_shape(bad)
