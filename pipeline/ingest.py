@@ -48,6 +48,12 @@ class IngestResult:
 
     flights: list[IngestedFlight] = field(default_factory=list)
     failures: list[dict[str, str]] = field(default_factory=list)
+    #: The GP training batches as ``ingest.json`` lists them (``batch``, ``file``, ...).
+    batches: list[dict[str, Any]] = field(default_factory=list)
+
+    def residual_tables(self) -> list[tuple[str, pl.DataFrame]]:
+        """(flight id, residual table) of the flights that have residuals, in order."""
+        return [(f.flight_id, f.residuals) for f in self.flights if f.residuals is not None]
 
 
 def flight_name(path: Path, metadata: dict[str, str]) -> str:
@@ -219,6 +225,17 @@ def ingest_logs(
     with staged_folder(out / "batches") as batch_dir:
         for b in batches:
             b.table.write_parquet(batch_dir / f"batch_{b.index}.parquet")
+    result.batches = [
+        {
+            "batch": b.index,
+            "file": f"batches/batch_{b.index}.parquet",
+            "flights": list(b.flights),
+            "samples": b.table.height,
+            "samples_before_thinning": b.samples_before_thinning,
+            "time_thinning_lags": list(b.lags),
+        }
+        for b in batches
+    ]
     write_json(
         out / "ingest.json",
         {
@@ -236,17 +253,7 @@ def ingest_logs(
                 "inputs": list(system.gp_inputs),
                 "channels": learned,
                 "seed": seed,
-                "list": [
-                    {
-                        "batch": b.index,
-                        "file": f"batches/batch_{b.index}.parquet",
-                        "flights": list(b.flights),
-                        "samples": b.table.height,
-                        "samples_before_thinning": b.samples_before_thinning,
-                        "time_thinning_lags": list(b.lags),
-                    }
-                    for b in batches
-                ],
+                "list": result.batches,
             },
         },
     )

@@ -264,8 +264,7 @@ def _learn(
 ) -> tuple[list[Path], list[dict[str, Any]]]:
     """One GP per cumulative batch, each cached by its data (and the next flight's, which
     calibrates it); the table paths and the batch reports, in order."""
-    doc = json.loads((out / "ingest" / "ingest.json").read_text())
-    flights = [(f.flight_id, f.residuals) for f in ingested.flights if f.residuals is not None]
+    flights = ingested.residual_tables()
     hashes = {
         f.flight_id: sha256_file(f.folder / "residuals.parquet")
         for f in ingested.flights
@@ -273,7 +272,7 @@ def _learn(
     }
     order = [fid for fid, _ in flights]
     tasks = []
-    for entry in doc["batches"]["list"]:
+    for entry in ingested.batches:
         last = order.index(entry["flights"][-1])
         following = order[last + 1] if last + 1 < len(order) else None
         key = digest("learn", system.digest, sha256_file(out / "ingest" / entry["file"]),

@@ -525,12 +525,9 @@ def learn(
                 logs, system, profile, out / "ingest", workers, as_json, batch_mode=batch_mode,
                 batch_window=batch_window, max_samples=max_samples, seed=seed,
             )  # fmt: skip
-            doc = json.loads((out / "ingest" / "ingest.json").read_text())
-            flights = [(f.flight_id, f.residuals) for f in result.flights
-                       if f.residuals is not None]  # fmt: skip
             with _reporter(as_json) as reporter:
                 models = learn_batches(
-                    sys_model, doc["batches"]["list"], out / "ingest", out, flights,
+                    sys_model, result.batches, out / "ingest", out, result.residual_tables(),
                     m=m, seed=seed, restarts=restarts, fallback=fallback, executor=workers,
                     reporter=reporter,
                 )  # fmt: skip

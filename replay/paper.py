@@ -20,7 +20,6 @@ standard supervisor with the same Omega1.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -104,10 +103,8 @@ def learn_tables(system: System, logs: list[Path], out: Path, seed: int) -> list
     result = ingest_logs(logs, system, load_profile(system.name), out / "ingest", seed=seed)
     if result.failures:
         raise ReachauditError(f"ingest failed: {result.failures}")
-    doc = json.loads((out / "ingest" / "ingest.json").read_text())
-    flights = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
-    models = learn_batches(system, doc["batches"]["list"], out / "ingest", out, flights,
-                           seed=seed, restarts=1)  # fmt: skip
+    models = learn_batches(system, result.batches, out / "ingest", out,
+                           result.residual_tables(), seed=seed, restarts=1)  # fmt: skip
     return [out / f"batch_{b.index}" / "disturbance.npz" for b in models]
 
 
