@@ -3,11 +3,12 @@
 Per disturbance channel, on the valid residual samples of every ingested flight:
 
 * **where**: the residual binned over the GP's input states, each bin's mean with a
-  standard error from the *effective* sample count (samples over the residual's
-  correlation lag), significant where ``|mean| > t SE`` (t: Student's, on the effective
-  samples, 5% two-sided over all bins, Bonferroni), above 10% of the residual's RMS,
-  and of the same sign in every flight that visits the bin (a systematic gap
-  replicates; a chance one does not), judged once the log's command timing is corrected;
+  standard error, the larger of the one from the *effective* sample count (samples over
+  the residual's correlation lag) and the bin's own (its samples' correlation within the
+  bin), significant where ``|mean| > t SE`` (t: Student's, on the effective samples, 5%
+  two-sided over all bins, Bonferroni), above 10% of the residual's RMS, and of the same
+  sign in every flight that visits the bin (a systematic gap replicates; a chance one
+  does not), judged once the log's command timing is corrected (always, selected or not);
   and the stretches of time where the online-validation margin would fall below
   ``lambda_L`` under the prior D0;
 * **which**: forward selection over the effect library (:mod:`.effects`), each
@@ -52,6 +53,8 @@ TIE = 0.02
 REMAINING = 0.2
 #: Bins need this many effective samples to be judged.
 MIN_EFFECTIVE = 5.0
+#: A bin's own error sums the correlation of its samples out to this many lags.
+LOCAL_LAGS = 8
 
 
 @dataclass(frozen=True)
@@ -190,6 +193,25 @@ def _lag(flight: FlightData, values: np.ndarray) -> int:
     return correlation_lag(table.filter(pl.Series(flight.valid)), ["r"], 1.0 / flight.dt)
 
 
+def _local_error(r: np.ndarray, place: np.ndarray, window: int) -> float:
+    """Standard error of the mean of one bin's residuals ``r`` from their own correlation:
+    the Bartlett-weighted sum of products of pairs ``k <= window`` samples apart that are
+    both in the bin (``place``: each sample's position in time). Turbulence that grows
+    near the floor is correlated for longer than the channel's measurement noise, so the
+    channel's one correlation lag under-states the error of bins there."""
+    order = np.argsort(place, kind="stable")
+    e = r[order] - r.mean()
+    p = place[order]
+    n = len(e)
+    v = float(e @ e)
+    for k in range(1, window + 1):
+        j = np.searchsorted(p, p + k)
+        ok = j < n
+        ok[ok] = p[j[ok]] == p[ok] + k
+        v += 2.0 * (1.0 - k / (window + 1)) * float(e[ok] @ e[j[ok]])
+    return float(np.sqrt(max(v, 0.0))) / n
+
+
 def where(
     system: System,
     flights: list[FlightData],
@@ -211,6 +233,14 @@ def where(
     if r.size == 0:
         return []
     lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
+    span = max(len(f.t) for f in flights) + LOCAL_LAGS * lag + 1
+    place = np.concatenate(  # in time: neighbours in one flight and segment are 1 apart
+        [
+            (i * (int(f.segment.max(initial=0)) + 2) + f.segment[f.valid]) * span
+            + np.flatnonzero(f.valid)
+            for i, f in enumerate(flights)
+        ]
+    )
     floor = max(0.1 * float(np.sqrt(np.mean(r**2))) if floor is None else floor, 1e-9)
     groups = [(list(range(len(dims))), max(2, round(cells ** (1.0 / len(dims)))))]
     if len(dims) > 1:
@@ -237,12 +267,12 @@ def where(
     alpha = 0.025 / max(len(regions), 1)
     out = []
     for box, m in regions:
-        n_eff = m.sum() / lag
-        if n_eff < MIN_EFFECTIVE:
+        if m.sum() / lag < MIN_EFFECTIVE:
             continue
         mean, sd = float(r[m].mean()), float(r[m].std())
-        se = sd / np.sqrt(n_eff)
-        z = float(scipy.stats.t.isf(alpha, n_eff - 1))
+        se = max(sd / np.sqrt(m.sum() / lag), _local_error(r[m], place[m], LOCAL_LAGS * lag))
+        n_eff = min(float(m.sum()) / lag, (sd / se) ** 2)
+        z = float(scipy.stats.t.isf(alpha, max(n_eff - 1, 1.0)))
         if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, lag):
             out.append(
                 {
@@ -347,7 +377,6 @@ def diagnose_channel(
         current, current_folds = err, folds
     all_rows = [f.valid for f in flights]
     params = fit(selected, flights, c, all_rows)
-    final = [f.D[:, c] - prediction(selected, params, f) for f in flights]
     shift = None
     for cand, p in zip(selected, params, strict=True):
         if cand in nuisance:
@@ -367,14 +396,22 @@ def diagnose_channel(
         alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
         report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
     effects = [k for k in selected if k not in nuisance]
+    # Gaps are judged once the log's command timing is corrected, whether or not the
+    # correction earned a place in the model: a header-less command is stamped when it
+    # is received, a millisecond or two late, and where the turbulence dominates the
+    # error a timing error too small to select still leaves significant bins (where the
+    # command changes fast). A timing offset is the recorder's, not the robot's.
+    judged = [timing] if np.any(timing.gain(flights[0]) != 0) else []
+
+    def left(model: list[Any]) -> list[np.ndarray]:
+        p = fit(model, flights, c, all_rows)
+        return [f.D[:, c] - prediction(model, p, f) for f in flights]
+
     # what is left counts if it is systematic and a fifth of the gap there was at first
-    remaining = where(system, flights, c, final, floor=REMAINING * float(np.sqrt(nominal)))
-    # the gap the model leaves once the log's command timing is corrected: a timing
-    # offset is the recorder's, not the robot's, and is reported as such
-    corrected = fit(nuisance, flights, c, all_rows)
-    nominal_where = where(
-        system, flights, c, [f.D[:, c] - prediction(nuisance, corrected, f) for f in flights]
+    remaining = where(
+        system, flights, c, left([*judged, *effects]), floor=REMAINING * float(np.sqrt(nominal))
     )
+    nominal_where = where(system, flights, c, left(judged))
     groups = []
     for cand in effects:
         group = [cand.name, *report[cand.name].get("tied_with", [])]

@@ -94,6 +94,17 @@ def test_an_effect_outside_the_library_is_flagged_not_explained() -> None:
     assert run["correct"], run  # unexplained on its channel, no effect claims most of it
 
 
+def test_a_command_logged_a_millisecond_late_raises_no_alarm_under_turbulence() -> None:
+    """Cart-pole, pivot damping withheld (validation seed 0): the command's 1 ms transport
+    latency is too small a share of the turbulent force residual to be selected as a
+    timing shift, yet left in it put +-0.13 N bins where the command changes fast (pole
+    horizontal) and raised a false force alarm; gaps are judged after the correction."""
+    doc = validate(load_system("cartpole"), seeds=1, only=["pivot_damping"])
+    (run,) = doc["runs"]
+    assert run["selected"] == ["pivot_damping"]
+    assert run["false_alarms"] == [] and run["correct"], run
+
+
 def test_guard_command_logged_one_sample_late(tmp_path: Path) -> None:
     """A 10 ms (one sample) transport delay on every topic's log time, no effect: the
     diagnosis finds the shift and names no effect (not actuator lag, not delay)."""
@@ -190,10 +201,10 @@ def test_quadrotor_false_alarms_per_channel(validations) -> None:
     rates = _false_alarm_rates(validations["quadrotor"])
     assert rates["rotor"] <= 0.05, rates
     assert rates["accel"] <= 0.1, rates  # measured 7.5% (3 of 40); the issue asks 5%
+    # (the lowest-altitude bin: the closed loop's own conditional mean, see the README)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 18: a force-channel effect leaks into pivot")
 def test_cartpole_false_alarms_per_channel_are_at_most_5_percent(validations) -> None:
     rates = _false_alarm_rates(validations["cartpole"])
     assert max(rates.values()) <= 0.05, rates
