@@ -16,7 +16,7 @@ import time
 import tomllib
 import traceback
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -707,60 +707,21 @@ def replay(
     Example: reachaudit replay data/sample/quadrotor/*.mcap --system quadrotor
     --safe-set omega0.npz --plant truth --out replay/
     """
-    from .kernels.safeset import SafeSet
-    from .kernels.sampled import SampledSettings
-    from .replay.batch import replay_flights, unsafe
-    from .replay.counterfactual import Plant, RecordedFlight, learned_plant, truth_plant
-    from .replay.pgsd import LinearPolicy
-    from .replay.supervisors import SUPERVISORS, DisturbanceBound
-    from .systems.tables import DisturbanceTable
+    from .counterfactuals import ReplayInputs, ReplaySettings, run_replay
+    from .replay.batch import unsafe
+    from .replay.supervisors import SUPERVISORS
 
     def body() -> int:
-        with ExitStack() as stack:
-            return replay_body(stack)
-
-    def replay_body(stack: ExitStack) -> int:
-        kinds = SUPERVISORS if supervisor == "both" else (str(supervisor),)
         _check_rule(rule, threshold)
-        if plant == "learned-mean" and plant_model is None and disturbance is None:
-            raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
-        if policy is not None and desired != "controller":
-            raise UsageError("--policy replaces the task controller: use --desired controller")
-        workers = stack.enter_context(_workers(executor, jobs, scheduler))
-        sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
-        try:
-            safe = SafeSet.load(safe_set)
-            bound = DisturbanceBound(
-                sys_model,
-                None if disturbance is None else DisturbanceTable.load(disturbance, sys_model),
-            )
-            model_path = plant_model or disturbance
-            model = None if model_path is None else DisturbanceTable.load(model_path, sys_model)
-            learned = None if policy is None else LinearPolicy.load(policy, sys_model)
-        except (OSError, ValueError, KeyError) as exc:
-            raise UsageError(f"cannot read an input: {exc}") from None
-        wanted = SampledSettings.for_system(sys_model)
-        if rule == "sampled" and (safe.sampled is None or safe.sampled.period != wanted.period):
-            why = "has none" if safe.sampled is None else "has one for another control period"
-            with err.status(f"the safe set {why}: computing its sampled-data kernel"):
-                lo, hi = bound.at_many(safe.grid.points())
-                safe = safe.with_sampled(sys_model, lo, hi, wanted)
-        logs_of = {f.flight_id: f.log for f in result.flights}
-
-        def plant_for(flight: RecordedFlight) -> Plant:
-            if plant in ("learned", "learned-mean"):
-                return learned_plant(model, innovation=plant == "learned")
-            if plant == "truth":
-                return truth_plant(truth or Path(logs_of[flight.flight_id]).parent / "truth.json",
-                                   flight.flight_id)  # fmt: skip
-            return Plant("recorded")
-
-        flights = [RecordedFlight.load(sys_model, f.folder, str(f.log)) for f in result.flights]
-        with _reporter(as_json) as reporter:
-            doc = replay_flights(
-                sys_model, flights, safe, bound, plant_for, out, kinds, desired, seed, rule,
-                threshold, policy=learned, executor=workers, reporter=reporter,
-            )  # fmt: skip
+        kinds = SUPERVISORS if supervisor == "both" else (str(supervisor),)
+        settings = ReplaySettings(kinds, str(plant), str(desired), str(rule), threshold, seed)
+        inputs = ReplayInputs(safe_set, disturbance, plant_model, truth, policy)
+        inputs.check(settings)
+        with _workers(executor, jobs, scheduler) as workers:
+            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
+            with _reporter(as_json) as reporter:
+                doc = run_replay(sys_model, result, out, inputs, settings, workers, reporter,
+                                 status=err.status)  # fmt: skip
         findings = unsafe(doc)
         for fail in doc["failures"]:
             err.print(f"[red]failed[/] {escape(fail['flight'])}: {escape(fail['error'])}")
