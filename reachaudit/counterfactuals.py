@@ -51,11 +51,7 @@ class ReplayInputs:
 
     def check(self, settings: ReplaySettings) -> None:
         """Raise a :class:`UsageError` for inputs that do not go with ``settings``."""
-        if (
-            settings.plant == "learned-mean"
-            and self.plant_model is None
-            and (self.disturbance is None)
-        ):
+        if settings.plant == "learned-mean" and (self.plant_model or self.disturbance) is None:
             raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
         if self.policy is not None and settings.desired != "controller":
             raise UsageError("--policy replaces the task controller: use --desired controller")
@@ -74,14 +70,7 @@ def run_replay(
     """Replay the ingested flights and write ``replay.json`` and the traces into ``out``;
     ``replay.json``'s content. ``status(text)`` is a context manager shown while a safe
     set's sampled-data kernel is computed for this system's control period."""
-    if (
-        settings.plant == "learned-mean"
-        and inputs.plant_model is None
-        and (inputs.disturbance is None)
-    ):
-        raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
-    if inputs.policy is not None and settings.desired != "controller":
-        raise UsageError("--policy replaces the task controller: use --desired controller")
+    inputs.check(settings)
     try:
         safe = SafeSet.load(inputs.safe_set)
         given = inputs.disturbance

@@ -199,3 +199,21 @@ def test_the_choices_are_the_librarys_names() -> None:
     for bad in ("41,x", "2,41"):
         with pytest.raises(typer.BadParameter):
             cli.grid_shape(bad)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--plant", "learned-mean"], "needs --plant-model"),
+        (["--policy", "p.json", "--desired", "recorded"], "replaces the task controller"),
+        (["--rule", "sampled", "--threshold", "0.1"], "--threshold is for --rule paper"),
+    ],
+)
+def test_replay_inputs_that_do_not_go_together_exit_2_before_any_work(
+    tmp_path, extra: list[str], message: str
+) -> None:
+    log = next((DATA / "sample" / "quadrotor").glob("*.mcap"))
+    args = ["replay", str(log), "--safe-set", "none.npz", "--out", str(tmp_path / "r"), *extra]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not (tmp_path / "r" / "ingest").exists()  # refused before ingesting
