@@ -8,14 +8,12 @@ log goes through jinja2's autoescaping (HTML) or is reduced to Latin-1 text (PDF
 
 from __future__ import annotations
 
-import base64
 import json
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-import jinja2
 from fpdf import FPDF
 
 from ..core.outputs import write_bytes, write_json
@@ -30,6 +28,7 @@ from .figures import (
     slices_figure,
     trajectory_figure,
 )
+from .render import Figure, latin1, templates
 
 SUPERVISOR_ORDER = ("recorded", "standard", "validated")
 METRICS = (
@@ -56,20 +55,6 @@ def _fmt(value: Any, spec: str) -> str:
         return str(value)
 
 
-@dataclass
-class Figure:
-    """A rendered figure: PNG bytes, a caption and the sentence on how to read it."""
-
-    png: bytes
-    caption: str
-    how: str
-
-    @property
-    def uri(self) -> str:
-        """The PNG as a data URI."""
-        return "data:image/png;base64," + base64.b64encode(self.png).decode()
-
-
 #: At most this many safe sets or GP batches are drawn in one figure (a campaign has one
 #: per flight): the first, the last and evenly spaced ones between.
 MOST_CURVES = 6
@@ -82,9 +67,9 @@ def _spread(n: int, most: int = MOST_CURVES) -> list[int]:
     return sorted({round(i * (n - 1) / (most - 1)) for i in range(most)})
 
 
-def _flight_png(task: tuple[Any, ...]) -> bytes:
-    """Worker: one flight's trace figure as PNG bytes."""
-    system, traces, title = task
+def _flight_png(system: Any, item: tuple[str, dict[str, Any]]) -> bytes:
+    """Worker: one flight's trace figure, (title, traces per run), as PNG bytes."""
+    title, traces = item
     return png_bytes(trajectory_figure(system, traces, title, shade="validated"))
 
 
@@ -93,12 +78,12 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
     on ``executor``."""
     system = result.system
     tasks = [
-        (system, {k: f.traces[k] for k in ("recorded", "standard", "validated")},
-         f"{f.flight_id}: under Omega_{f.omega}")
+        (f"{f.flight_id}: under Omega_{f.omega}",
+         {k: f.traces[k] for k in ("recorded", "standard", "validated")})
         for f in result.flights
     ]  # fmt: skip
     labels = [f.flight_id for f in result.flights]
-    done = run_stage(executor, _flight_png, tasks, "figures", labels, reporter)
+    done = run_stage(executor, partial(_flight_png, system), tasks, "figures", labels, reporter)
     pngs = every_value(done, labels, "drawing the figures")
     flights = [
         Figure(
@@ -203,11 +188,7 @@ TEMPLATE = "audit.html.j2"
 
 def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
     """The self-contained HTML report, written atomically."""
-    env = jinja2.Environment(
-        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
-        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
-        undefined=jinja2.StrictUndefined,
-    )
+    env = templates()
     html = env.get_template(TEMPLATE).render(
         system=result.system.name,
         rows=_rows(result),
@@ -222,11 +203,6 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
     )
     write_bytes(path, html.encode())
     return path
-
-
-def latin1(text: Any) -> str:
-    """Text the PDF core fonts can show (anything else becomes '?')."""
-    return str(text).encode("latin-1", "replace").decode("latin-1")
 
 
 def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:

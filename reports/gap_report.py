@@ -12,7 +12,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import jinja2
 import matplotlib.pyplot as plt
 import numpy as np
 from fpdf import FPDF
@@ -21,8 +20,8 @@ from ..core.outputs import write_bytes
 from ..pipeline.effects import FlightData
 from ..pipeline.gap import fitted_effects, prediction
 from ..systems import System
-from .audit_report import Figure, latin1
 from .figures import png_bytes
+from .render import Figure, latin1, templates
 
 
 def _prediction(
@@ -96,11 +95,7 @@ def write_gap_reports(
     for channel, rep in doc["channels"].items():
         figures.append(_map_figure(system, flights, channel, rep["params"]))
         figures.append(_trace_figure(system, flights[0], channel, rep["params"]))
-    env = jinja2.Environment(
-        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
-        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
-        undefined=jinja2.StrictUndefined,
-    )
+    env = templates()
     html = env.get_template("gap.html.j2").render(
         doc=doc, figures=figures, raw=json.dumps(doc, indent=2)
     )
@@ -163,11 +158,7 @@ def write_gap_reports(
 
 def write_validation_html(doc: dict[str, Any], out: Path) -> Path:
     """``validation.html``: the confusion table and every run of ``gap validate``."""
-    env = jinja2.Environment(
-        loader=jinja2.PackageLoader("reachaudit.reports", "templates"),
-        autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
-        undefined=jinja2.StrictUndefined,
-    )
+    env = templates()
     path = out / "validation.html"
     write_bytes(path, env.get_template("validation.html.j2").render(doc=doc).encode())
     return path
