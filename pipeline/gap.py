@@ -436,10 +436,18 @@ def diagnose_channel(
     }
 
 
-def _channel_task(task: tuple[System, list[FlightData], str]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ChannelTask:
+    """One channel's diagnosis over these flights."""
+
+    system: System
+    flights: list[FlightData]
+    channel: str
+
+
+def _channel_task(task: ChannelTask) -> dict[str, Any]:
     """Worker: :func:`diagnose_channel` on one channel, over the whole library."""
-    system, flights, channel = task
-    return diagnose_channel(system, flights, channel, candidates(system))
+    return diagnose_channel(task.system, task.flights, task.channel, candidates(task.system))
 
 
 def diagnose(
@@ -457,7 +465,7 @@ def diagnose(
         for k, c in enumerate(system.channel_names)
         if any(np.any(f.D[f.valid, k] != 0) for f in flights)
     ]
-    tasks = [(system, flights, ch) for ch in measured]
+    tasks = [ChannelTask(system, flights, ch) for ch in measured]
     done = run_stage(executor or SerialExecutor(), _channel_task, tasks, "diagnose", measured,
                      reporter)  # fmt: skip
     channels = dict(zip(measured, every_value(done, measured, "the diagnosis"), strict=True))

@@ -108,10 +108,24 @@ def _read_key(system: System, profile: Profile, sha: str) -> str:
     return cache_digest("ingest", system.digest, profile_sha, sha)
 
 
-def _read_task(task: tuple[Any, ...]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ReadTask:
+    """One log to read: the cache's root (None: no cache) and the log's hash when the
+    caller has it (the cache key's input)."""
+
+    system: System
+    profile: Profile
+    path: Path
+    cache_root: Path | None = None
+    sha256: str | None = None
+
+
+def _read_task(task: ReadTask) -> dict[str, Any]:
     """Worker: one log's tables, metadata, report fields and hash (from the cache when a
     ``cache`` is given and holds them). Raises :class:`LogError` for a bad log."""
-    system, profile, path, root, sha = task
+    system, profile, path, root, sha = (
+        task.system, task.profile, task.path, task.cache_root, task.sha256
+    )  # fmt: skip
     check_log_path(path)  # before hashing: a FIFO would never end
     sha = sha or sha256_log(path)
     if root is None:
@@ -175,7 +189,7 @@ def ingest_logs(
     result = IngestResult()
     taken: set[str] = set()
     paths = [Path(p) for p in paths]
-    tasks = [(system, profile, p, None, None) for p in paths]
+    tasks = [ReadTask(system, profile, p) for p in paths]
     if cache is not None:
         for i, p in enumerate(paths):
             try:
@@ -183,10 +197,10 @@ def ingest_logs(
                 sha = sha256_log(p)
             except (LogError, OSError):  # the worker says what is wrong, as for any log
                 sha = None
-            tasks[i] = (system, profile, p, cache.root, sha)
+            tasks[i] = ReadTask(system, profile, p, cache.root, sha)
 
     def cached(i: int) -> dict[str, Any] | None:
-        sha = tasks[i][-1]
+        sha = tasks[i].sha256
         folder = None if sha is None else cache.find("ingest", _read_key(system, profile, sha))
         return None if folder is None else _load(folder, sha, built=False)
 

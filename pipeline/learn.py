@@ -89,9 +89,28 @@ def calibration(
     return out
 
 
-def _fit_batch(task: tuple[Any, ...]) -> BatchModel:
+@dataclass(frozen=True)
+class FitTask:
+    """One batch to fit: its entry of ``ingest.json``, the folders, the (id, residuals) of
+    its last flight and the one that calibrates it, and the fit's settings."""
+
+    system: System
+    entry: dict[str, Any]
+    ingest_dir: Path
+    out: Path
+    flights: list[tuple[str, pl.DataFrame]]
+    m: float
+    seed: int
+    restarts: int
+    fallback: float | None
+
+
+def _fit_batch(task: FitTask) -> BatchModel:
     """Worker: fit one batch's GPs and write its folder ``out/batch_<k>``."""
-    system, entry, ingest_dir, out, flights, m, seed, restarts, fallback = task
+    system, entry, ingest_dir, out, flights = (
+        task.system, task.entry, task.ingest_dir, task.out, task.flights
+    )  # fmt: skip
+    m, seed, restarts, fallback = task.m, task.seed, task.restarts, task.fallback
     channels = system.learned_channels
     inputs = system.gp_inputs
     periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
@@ -190,7 +209,7 @@ def learn_batches(
     for entry in batches:
         last = order.index(entry["flights"][-1])
         needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
-        tasks.append((system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
+        tasks.append(FitTask(system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
     labels = [f"batch {entry['batch']}" for entry in batches]
     done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
     results = every_value(done, labels, "GP fitting")

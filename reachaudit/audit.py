@@ -243,13 +243,32 @@ def run_audit(
     )
 
 
-def _learn_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+@dataclass(frozen=True)
+class _CachedTask:
+    """A worker's task whose result is a cache entry: the cache and the entry's key."""
+
+    system: System
+    cache_root: Path
+    key: str
+
+
+@dataclass(frozen=True)
+class LearnTask(_CachedTask):
+    """One batch's GP: its entry of ``ingest.json``, the ingest folder, and the (id,
+    residuals) of the batch's last flight and the one that calibrates it."""
+
+    entry: dict[str, Any]
+    ingest_dir: Path
+    flights: list[tuple[str, pl.DataFrame]]
+    settings: AuditSettings
+
+
+def _learn_task(task: LearnTask) -> tuple[str, bool]:
     """Worker: one batch's GP, from the cache or fitted into it."""
-    system, entry, ingest_dir, flights, settings, root, key = task
-    cache = Cache(root)
-    folder = cache.get_or_build("learn", key, lambda f: learn_batches(
-        system, [entry], ingest_dir, f, flights, m=settings.m, seed=settings.seed,
-        restarts=settings.restarts))  # fmt: skip
+    cache, s = Cache(task.cache_root), task.settings
+    folder = cache.get_or_build("learn", task.key, lambda f: learn_batches(
+        task.system, [task.entry], task.ingest_dir, f, task.flights, m=s.m, seed=s.seed,
+        restarts=s.restarts))  # fmt: skip
     return str(folder), bool(cache.built)
 
 
@@ -280,18 +299,18 @@ def _learn(
                      settings.restarts)  # fmt: skip
         # the batch's last flight and the one that calibrates it: all the fit needs
         needed = flights[last : last + 2]
-        tasks.append((system, entry, out / "ingest", needed, settings, cache.root, key))
-    labels = [f"GP batch {t[1]['batch']}" for t in tasks]
+        tasks.append(LearnTask(system, cache.root, key, entry, out / "ingest", needed, settings))
+    labels = [f"GP batch {t.entry['batch']}" for t in tasks]
     done = _run(executor, _learn_task, tasks, "learn", cache, reporter, labels)
     tables, reports = [], []
     for task, folder in zip(tasks, every_value(done, labels, "GP fitting"), strict=True):
-        k = task[1]["batch"]
+        k = task.entry["batch"]
         target = out / "learn" / f"batch_{k}"
         copy_out(Path(folder) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
-        reports.append({"batch": k, "flights": task[1]["flights"], "table": str(target), **meta})
+        reports.append({"batch": k, "flights": task.entry["flights"], "table": str(target), **meta})
     return tables, reports
 
 
@@ -302,18 +321,18 @@ CACHED_AS = {"learn": "learn", "kernels": "kernel", "replay": "replay"}
 def _run(
     executor: Executor,
     fn: Any,
-    tasks: list[Any],
+    tasks: list[_CachedTask],
     stage: str,
     cache: Cache,
     reporter: Reporter,
     labels: list[str],
 ) -> list[Done]:
-    """Run a stage's cached tasks (each a tuple whose last item is its cache key, returning
-    its cache folder and whether it built it); a :class:`Done` per task, in task order,
-    with the folder as its value. Folders already in the cache are taken here."""
+    """Run a stage's cached tasks (each returning its cache folder and whether it built
+    it); a :class:`Done` per task, in task order, with the folder as its value. Folders
+    already in the cache are taken here."""
 
     def cached(i: int) -> tuple[str, bool] | None:
-        folder = cache.find(CACHED_AS[stage], tasks[i][-1])
+        folder = cache.find(CACHED_AS[stage], tasks[i].key)
         return None if folder is None else (str(folder), False)
 
     done = run_stage(executor, fn, tasks, stage, labels, reporter, cached)
@@ -323,20 +342,28 @@ def _run(
     return [Done(d.index, d.value[0]) if d.ok else d for d in done]
 
 
-def _kernel_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+@dataclass(frozen=True)
+class KernelTask(_CachedTask):
+    """One safe set: the grid's shape, the solver preset and D(x)'s table (None: D0)."""
+
+    shape: tuple[int, ...]
+    accuracy: str
+    table: Path | None
+
+
+def _kernel_task(task: KernelTask) -> tuple[str, bool]:
     """Worker: one safe set, from the cache or solved into it."""
-    system, shape, accuracy, table, root, key = task
-    cache = Cache(root)
+    system, table, cache = task.system, task.table, Cache(task.cache_root)
 
     def build(folder: Path) -> None:
-        grid = Grid.for_system(system, shape)
+        grid = Grid.for_system(system, task.shape)
         box = (DisturbanceBox.prior(system) if table is None
                else DisturbanceBox.from_table(table, system, grid))  # fmt: skip
-        solution = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
+        solution = solve(system, grid, box, SolverSettings.with_accuracy(task.accuracy))
         sampled = SampledSettings.for_system(system)
         SafeSet.from_solution(system, solution, sampled=sampled).save(folder / "safe_set.npz")
 
-    return str(cache.get_or_build("kernel", key, build)), bool(cache.built)
+    return str(cache.get_or_build("kernel", task.key, build)), bool(cache.built)
 
 
 def _kernels(
@@ -355,7 +382,7 @@ def _kernels(
         key = digest("kernel", system.digest, list(grid.shape), settings.accuracy,
                      None if table is None else sha256_file(table),
                      SampledSettings.for_system(system).as_dict())  # fmt: skip
-        tasks.append((system, grid.shape, settings.accuracy, table, cache.root, key))
+        tasks.append(KernelTask(system, cache.root, key, grid.shape, settings.accuracy, table))
     labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
     done = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
     infos = []
@@ -371,25 +398,36 @@ def _kernels(
     return infos
 
 
-def _replay_task(task: tuple[Any, ...]) -> tuple[str, bool]:
+@dataclass(frozen=True)
+class ReplayTask(_CachedTask):
+    """One flight's replays: its ingest folder and log, the kernel it flies under, the
+    plant and the audit's settings."""
+
+    folder: Path
+    log: str
+    kernel: KernelInfo
+    plant: Plant
+    settings: AuditSettings
+
+
+def _replay_task(task: ReplayTask) -> tuple[str, bool]:
     """Worker: one flight's replays under both supervisors, from the cache or run."""
-    system, folder_in, log, info, plant, settings, root, key = task
-    cache = Cache(root)
+    system, info, cache = task.system, task.kernel, Cache(task.cache_root)
 
     def build(folder: Path) -> None:
-        flight = RecordedFlight.load(system, folder_in, log)
+        flight = RecordedFlight.load(system, task.folder, task.log)
         safe = SafeSet.load(info.path)
         bound = DisturbanceBound(
             system, None if info.table is None else DisturbanceTable.load(info.table, system)
         )
-        s = settings
-        metrics, replays = replay_one(system, flight, safe, bound, plant, SUPERVISORS,
+        s = task.settings
+        metrics, replays = replay_one(system, flight, safe, bound, task.plant, SUPERVISORS,
                                       s.desired, s.seed, s.rule, s.threshold)  # fmt: skip
         for kind, r in replays.items():
             write_parquet(folder / f"{kind}.parquet", r.trace)
         write_json(folder / "metrics.json", finite(metrics), sort_keys=True, strict=True)
 
-    return str(cache.get_or_build("replay", key, build)), bool(cache.built)
+    return str(cache.get_or_build("replay", task.key, build)), bool(cache.built)
 
 
 def _replays(
@@ -411,7 +449,8 @@ def _replays(
         key = digest("replay", system.digest, sha256_file(f.folder / "signals.parquet"),
                      sha256_file(info.path), plant.name, plant_key, settings.desired,
                      settings.seed, settings.rule, settings.threshold)  # fmt: skip
-        tasks.append((system, f.folder, str(f.log), info, plant, settings, cache.root, key))
+        tasks.append(ReplayTask(system, cache.root, key, f.folder, str(f.log), info, plant,
+                                settings))  # fmt: skip
         infos.append(info)
     labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in
               zip(ingested.flights, infos, strict=True)]  # fmt: skip

@@ -10,6 +10,7 @@ then the kernel comparison is left out (and said so).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ from .pipeline.gap import fitted_effects
 from .pipeline.gp import DisturbanceGP
 from .pipeline.learn import TableGrid
 from .progress import Reporter
-from .replay.counterfactual import Plant, replay_flight
+from .replay.counterfactual import Plant, RecordedFlight, replay_flight
 from .replay.supervisors import Supervisor
 from .systems import System
 
@@ -101,11 +102,30 @@ def table_index(system: System, grid: Grid) -> np.ndarray:
     return np.ravel_multi_index(idx, TableGrid.for_system(system).shape)
 
 
-def _side_task(task: tuple[Any, ...]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class SideTask:
+    """One channel's GP ``before`` or ``after`` the effects: its samples ``X`` (N, d) and
+    ``y`` (N,), the chosen (candidate, params) whose value is added to the centre, whether
+    to compare kernels, the recorded flights, ``m`` and the seed."""
+
+    system: System
+    channel: int
+    side: str
+    X: np.ndarray
+    y: np.ndarray
+    chosen: list[tuple[Any, np.ndarray]]
+    kernel: bool
+    recorded: list[RecordedFlight]
+    m: float
+    seed: int
+
+
+def _side_task(task: SideTask) -> dict[str, Any]:
     """Worker: one channel's GP ``before`` or ``after`` the effects: its mean D(x) width
     over the table grid and, with ``kernel``, the kernel under its box and the validated
     supervisor's contractions on the ``recorded`` flights."""
-    system, c, side, X, y, chosen, kernel, recorded, m, seed = task
+    system, c, side, X, y = task.system, task.channel, task.side, task.X, task.y
+    chosen, kernel, recorded, m, seed = task.chosen, task.kernel, task.recorded, task.m, task.seed
     gp = _fit(system, X, y, seed)
     mu_table, sd_table = gp.predict(TableGrid.for_system(system).points())
     out: dict[str, Any] = {f"mean_width_{side}": round(float(np.mean(2 * m * sd_table)), 5)}
@@ -169,18 +189,21 @@ def safety_check(
         ]
         for side, resid, extra in (("before", raw, []), ("after", rest, chosen)):
             X, y = _samples(flights, resid, dims, seed)
-            tasks.append((system, c, side, X, y, extra, kernel[channel], recorded, m, seed))
+            tasks.append(SideTask(system, c, side, X, y, extra, kernel[channel], recorded, m,
+                                  seed))  # fmt: skip
             labels.append(f"{channel} {side} the effects")
             channels.append(channel)
     done = run_stage(executor or SerialExecutor(), _side_task, tasks, "safety", labels,
                      reporter)  # fmt: skip
-    sides = every_value(done, labels, "the safety check")
+    merged: dict[str, dict[str, Any]] = {}
+    for channel, values in zip(channels, every_value(done, labels, "the safety check"),
+                               strict=True):  # fmt: skip
+        merged.setdefault(channel, {}).update(values)
     out: dict[str, Any] = {}
     order = ("mean_width_before", "mean_width_after", "kernel_volume_before",
              "kernel_converged_before", "contractions_before", "kernel_volume_after",
              "kernel_converged_after", "contractions_after")  # fmt: skip
-    for channel, before, after in zip(channels[::2], sides[::2], sides[1::2], strict=True):
-        both = {**before, **after}
+    for channel, both in merged.items():
         out[channel] = {key: both[key] for key in order if key in both}
         if not kernel[channel]:
             out[channel]["kernel"] = "not compared: a selected effect depends on the control"

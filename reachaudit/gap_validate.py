@@ -11,6 +11,7 @@ from __future__ import annotations
 import tempfile
 import time
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -110,10 +111,25 @@ def _magnitudes(
     return out
 
 
-def _case_task(task: tuple[Any, ...]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class CaseTask:
+    """One case and seed of a validation: the model's system, the plant's (the model's,
+    or with the effect outside the library), the effects in the plant, and the flights."""
+
+    system: System
+    plant: System
+    case: str
+    names: list[str]
+    seed: int
+    flights: int
+    duration: float
+
+
+def _case_task(task: CaseTask) -> dict[str, Any]:
     """Worker: one case and seed, simulated, ingested and diagnosed in a folder of its
     own; its row of the validation."""
-    system, plant, case, names, seed, flights, duration = task
+    system, plant, case, names, seed = task.system, task.plant, task.case, task.names, task.seed
+    flights, duration = task.flights, task.duration
     rng = np.random.default_rng([seed, zlib.crc32(case.encode())])
     effects = _magnitudes(plant, names, rng)
     start = time.perf_counter()
@@ -170,13 +186,13 @@ def validate(
     one task per case and seed on ``executor`` (default: here, in order)."""
     outside = _outside_system(system) if system.name in OUTSIDE else None
     tasks = [
-        (system, outside if case == "outside_library" else system, case, names, seed, flights,
-         duration)
+        CaseTask(system, outside if case == "outside_library" else system, case, names, seed,
+                 flights, duration)
         for case, names in cases(system)
         if not only or case in only
         for seed in range(seeds)
     ]  # fmt: skip
-    labels = [f"{t[2]} seed {t[4]}" for t in tasks]
+    labels = [f"{t.case} seed {t.seed}" for t in tasks]
     done = run_stage(executor or SerialExecutor(), _case_task, tasks, "validate", labels, reporter)
     rows = every_value(done, labels, "the validation")
     table: dict[str, dict[str, int]] = {}

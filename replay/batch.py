@@ -8,6 +8,8 @@ written atomically.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -48,13 +50,29 @@ def replay_one(
     return metrics, replays
 
 
-def _replay_task(task: tuple[Any, ...]) -> tuple[dict[str, Any], dict[str, pl.DataFrame]]:
+@dataclass(frozen=True)
+class ReplaySetup:
+    """What every flight of a replay shares: the safe set, the bound, the supervisors,
+    the desired control, the noise seed, the rule and threshold, and a learned policy."""
+
+    system: System
+    safe_set: SafeSet
+    bound: DisturbanceBound
+    supervisors: tuple[str, ...]
+    desired: str
+    seed: int
+    rule: str
+    threshold: float
+    policy: LinearPolicy | None
+
+
+def _replay_task(
+    setup: ReplaySetup, item: tuple[RecordedFlight, Plant]
+) -> tuple[dict[str, Any], dict[str, pl.DataFrame]]:
     """Worker: one flight's metrics and per-supervisor traces."""
-    system, flight, safe_set, bound, plant, supervisors, desired, seed, rule, threshold, policy = (
-        task
-    )
-    metrics, replays = replay_one(system, flight, safe_set, bound, plant, supervisors, desired,
-                                  seed, rule, threshold, policy)  # fmt: skip
+    (flight, plant), s = item, setup
+    metrics, replays = replay_one(s.system, flight, s.safe_set, s.bound, plant, s.supervisors,
+                                  s.desired, s.seed, s.rule, s.threshold, s.policy)  # fmt: skip
     return metrics, {kind: r.trace for kind, r in replays.items()}
 
 
@@ -99,10 +117,11 @@ def replay_flights(
         except (ReachauditError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
             continue
-        tasks.append((system, flight, safe_set, bound, plant, supervisors, desired, seed, rule,
-                      threshold, policy))  # fmt: skip
+        tasks.append((flight, plant))
         names.append((flight.flight_id, plant.name))
-    done = run_stage(executor or SerialExecutor(), _replay_task, tasks, "replay",
+    setup = ReplaySetup(system, safe_set, bound, tuple(supervisors), desired, seed, rule,
+                        threshold, policy)  # fmt: skip
+    done = run_stage(executor or SerialExecutor(), partial(_replay_task, setup), tasks, "replay",
                      [fid for fid, _ in names], reporter)  # fmt: skip
     for (fid, plant_name), d in zip(names, done, strict=True):
         if not d.ok:

@@ -9,6 +9,7 @@ flight with the task controller on the model and compare the tracked state throu
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -49,10 +50,14 @@ def open_loop(
     return np.asarray(errors)
 
 
-def _flight_errors(task: tuple[Any, ...]) -> dict[str, Any]:
+def _flight_errors(
+    system: System,
+    effects: dict[str, Any],
+    horizons: tuple[float, ...],
+    flight: RecordedFlight,
+) -> dict[str, Any]:
     """Worker: one flight's open-loop end errors per horizon and closed-loop tracked-state
     errors, under the nominal model and with the effects."""
-    system, flight, effects, horizons = task
     i = system.state_index(system.tracked or system.state_names[0])
     out: dict[str, Any] = {"open": {}, "closed": {}}
     for h in horizons:
@@ -79,8 +84,8 @@ def divergence(
     """Per horizon, the RMS open-loop end error under the nominal model and under the
     nominal model plus ``effects``; and the closed-loop RMS tracked-state error. One task
     per flight on ``executor`` (default: here, in order)."""
-    tasks = [(system, f, dict(effects), horizons) for f in flights]
-    done = run_stage(executor or SerialExecutor(), _flight_errors, tasks, "trajectories",
+    worker = partial(_flight_errors, system, dict(effects), tuple(horizons))
+    done = run_stage(executor or SerialExecutor(), worker, list(flights), "trajectories",
                      [f.flight_id for f in flights], reporter)  # fmt: skip
     per = every_value(done, [f.flight_id for f in flights], "the trajectory check")
     out: dict[str, Any] = {"state": system.tracked, "open_loop": {}, "closed_loop": {}}
