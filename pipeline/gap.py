@@ -350,8 +350,9 @@ def diagnose_channel(
     # the command's timing first: a shift that explains the residual is a logging fault
     nuisance: list[Any] = []
     timing = TimingShift(system, channel)
+    timed = bool(np.any(timing.gain(flights[0]) != 0))  # the command enters this channel
     nominal = base
-    if np.any(timing.gain(flights[0]) != 0):
+    if timed:
         err, folds, _ = heldout([timing], flights, c)
         if err < (1 - MIN_GAIN) * base and np.all(folds < base_folds):
             nuisance = [timing]
@@ -401,10 +402,10 @@ def diagnose_channel(
     # is received, a millisecond or two late, and where the turbulence dominates the
     # error a timing error too small to select still leaves significant bins (where the
     # command changes fast). A timing offset is the recorder's, not the robot's.
-    judged = [timing] if np.any(timing.gain(flights[0]) != 0) else []
+    judged = [timing] if timed else []
 
     def left(model: list[Any]) -> list[np.ndarray]:
-        p = fit(model, flights, c, all_rows)
+        p = params if model == selected else fit(model, flights, c, all_rows)
         return [f.D[:, c] - prediction(model, p, f) for f in flights]
 
     # what is left counts if it is systematic and a fifth of the gap there was at first
