@@ -68,9 +68,8 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _projection(system: System, X: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """The weighted pseudo-inverse ``P(x)`` (N, k, n) with ``P G_d = I`` at each state."""
-    _, _, GD = system.dynamics_batch(X)
+def _projection(GD: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """The weighted pseudo-inverse ``P`` (N, k, n) of ``G_d`` (N, n, k): ``P G_d = I``."""
     return np.linalg.pinv(GD * weight[None, :, None]) * weight[None, None, :]
 
 
@@ -117,7 +116,7 @@ def _measure(
     # A state no disturbance acts on (a position) follows the model exactly; the others'
     # rates are the filtered estimates.
     rate = np.where(np.any(GD != 0.0, axis=2), Xdot, model)
-    P = _projection(system, X_raw, weight)
+    P = _projection(GD, weight)
     # Pdot = sum_k dP/dx_k xdot_k, the partial derivatives by central differences.
     Pdot = np.zeros_like(P)
     constant = bool(np.all(P[0] == P))
@@ -126,7 +125,8 @@ def _measure(
         up, down = X_raw.copy(), X_raw.copy()
         up[:, k] += step
         down[:, k] -= step
-        dP = _projection(system, up, weight) - _projection(system, down, weight)
+        dP = (_projection(system.dynamics_batch(up)[2], weight)
+              - _projection(system.dynamics_batch(down)[2], weight))  # fmt: skip
         if np.any(dP):
             Pdot += dP * (rate[:, k] / (2.0 * step))[:, None, None]
     # The product rule needs the raw state; a differentiated state (D L x) has none, and
@@ -137,7 +137,7 @@ def _measure(
     inner = np.einsum("nji,ni->nj", Pdot, Xm) + np.einsum("nji,ni->nj", P, model)
     d = filt(px, sigma, dt, 1) - filt(inner, sigma, dt, 0)
     if not measured.all():
-        P_filtered = _projection(system, X, weight)
+        P_filtered = _projection(system.dynamics_batch(X)[2], weight)
         d += np.einsum("nji,ni->nj", P_filtered, np.where(measured, 0.0, Xdot))
     return X_raw, X, Xdot, filt(u_bin, sigma, dt, 0), d
 
