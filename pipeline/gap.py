@@ -36,8 +36,8 @@ import scipy.optimize
 import scipy.stats
 
 from ..core.errors import InputError
-from ..executors import Executor, SerialExecutor, every_value, run_stage
-from ..progress import Reporter
+from ..core.executors import Executor, SerialExecutor, every_value, run_stage
+from ..core.progress import Reporter
 from ..systems import System
 from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates

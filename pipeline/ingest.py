@@ -19,10 +19,10 @@ import polars as pl
 from .. import __version__
 from ..core.cache import Cache
 from ..core.cache import digest as cache_digest
+from ..core.executors import Executor, SerialExecutor, run_stage
 from ..core.outputs import safe_name, sha256_log, staged_folder, write_json
+from ..core.progress import Reporter
 from ..core.runs import RESERVED
-from ..executors import Executor, SerialExecutor, run_stage
-from ..progress import Reporter
 from ..systems import System
 from .batches import make_batches
 from .containers import LogError, check_log_path, read_log

@@ -22,9 +22,9 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
+from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_json, write_npz
-from ..executors import Executor, SerialExecutor, every_value, run_stage
-from ..progress import Reporter
+from ..core.progress import Reporter
 from ..systems import System
 from .gp import DisturbanceGP, GPError
 

@@ -7,7 +7,7 @@ GP mean of all flights at the counterfactual state plus each flight's own innova
 then write the reports. Read logs, GP fits, kernels and
 replays are cached by content (:mod:`reachaudit.cache`): a rerun with one more log, or
 after an interruption, computes only what is new or unfinished. Each stage's items run
-on an executor (:mod:`reachaudit.executors`).
+on an executor (:mod:`reachaudit.core.executors`).
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ import polars as pl
 from . import __version__
 from .core.cache import Cache, copy_out, digest
 from .core.errors import InputError
+from .core.executors import Done, Executor, SerialExecutor, every_value, run_stage
 from .core.outputs import finite, sha256_file, write_json, write_parquet
-from .executors import Done, Executor, SerialExecutor, every_value, run_stage
+from .core.progress import Reporter
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
@@ -34,7 +35,6 @@ from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import learn_batches
 from .pipeline.profiles import Profile
-from .progress import Reporter
 from .replay.batch import replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
 from .replay.supervisors import SUPERVISORS, DisturbanceBound

@@ -287,7 +287,7 @@ SchedulerOpt = Annotated[
 @contextmanager
 def _workers(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Any]:
     """The executor of a batch command, closed at the end (Ctrl-C included)."""
-    from .executors import make_executor
+    from .core.executors import make_executor
 
     try:
         executor = make_executor(kind, jobs, scheduler)
@@ -303,7 +303,7 @@ def _workers(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Any
 
 def _reporter(as_json: bool) -> Any:
     """Progress bars on stderr, or JSON lines there with ``--json``."""
-    from .progress import JsonReporter, RichReporter
+    from .core.progress import JsonReporter, RichReporter
 
     return JsonReporter() if as_json else RichReporter(err)
 

@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 from .core.errors import UsageError
-from .executors import Executor
+from .core.executors import Executor
+from .core.progress import Reporter
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .pipeline.ingest import IngestResult
-from .progress import Reporter
 from .replay.batch import replay_flights
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant, truth_plant
 from .replay.pgsd import LinearPolicy

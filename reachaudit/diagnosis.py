@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .core.executors import Executor, SerialExecutor
 from .core.outputs import finite, write_json
-from .executors import Executor, SerialExecutor
+from .core.progress import Reporter
 from .gap_safety import safety_check
 from .pipeline.effects import FlightData
 from .pipeline.gap import alarm, diagnose, load_flights
-from .progress import Reporter
 from .replay.counterfactual import RecordedFlight
 from .replay.divergence import divergence
 from .reports.gap_report import write_gap_reports

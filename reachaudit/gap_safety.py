@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .executors import Executor, SerialExecutor, every_value, run_stage
+from .core.executors import Executor, SerialExecutor, every_value, run_stage
+from .core.progress import Reporter
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
@@ -24,7 +25,6 @@ from .pipeline.effects import Candidate, FlightData
 from .pipeline.gap import fitted_effects
 from .pipeline.gp import DisturbanceGP
 from .pipeline.learn import TableGrid
-from .progress import Reporter
 from .replay.counterfactual import Plant, RecordedFlight, replay_flight
 from .replay.supervisors import Supervisor
 from .systems import System

@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from .executors import Executor, SerialExecutor, every_value, run_stage
+from .core.executors import Executor, SerialExecutor, every_value, run_stage
+from .core.progress import Reporter
 from .pipeline.gap import alarm, diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
-from .progress import Reporter
 from .replay.campaign import simulate_campaign
 from .systems import System
 from .systems.model import BUILTIN, system_file_text, system_from_text

@@ -16,10 +16,10 @@ from typing import Any
 import polars as pl
 
 from ..core.errors import ReachauditError
+from ..core.executors import Executor, SerialExecutor, run_stage
 from ..core.outputs import finite, write_json, write_parquet
-from ..executors import Executor, SerialExecutor, run_stage
+from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
-from ..progress import Reporter
 from ..systems import System
 from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
 from .pgsd import LinearPolicy

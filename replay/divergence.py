@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from ..executors import Executor, SerialExecutor, every_value, run_stage
-from ..progress import Reporter
+from ..core.executors import Executor, SerialExecutor, every_value, run_stage
+from ..core.progress import Reporter
 from ..systems import System
 from .counterfactual import Plant, RecordedCommands, RecordedFlight, replay_flight
 from .simulator import simulate_flight

@@ -16,10 +16,10 @@ from typing import Any
 
 from fpdf import FPDF
 
+from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_bytes, write_json
-from ..executors import Executor, SerialExecutor, every_value, run_stage
+from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
-from ..progress import Reporter
 from ..systems.tables import DisturbanceTable
 from .figures import (
     disturbance_figure,

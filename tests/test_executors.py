@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from reachaudit.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
+from reachaudit.core.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
+from reachaudit.core.progress import Reporter
 from reachaudit.pipeline.containers import LogError
-from reachaudit.progress import Reporter
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -118,7 +118,7 @@ def test_a_worker_killed_mid_task_is_replaced_and_the_task_retried(tmp_path: Pat
 _SLOW_CAMPAIGN = """
 import sys, os, time
 from pathlib import Path
-from reachaudit.executors import ProcessExecutor
+from reachaudit.core.executors import ProcessExecutor
 import polars as pl
 
 pl.DataFrame({"a": [1.0]}).sum()  # polars' threads running: a blocked wait misses Ctrl-C
@@ -304,7 +304,7 @@ def test_an_unreachable_scheduler_or_one_without_workers_is_a_clear_error() -> N
     pytest.importorskip("distributed")
     from distributed import LocalCluster
 
-    from reachaudit.executors import DaskExecutor, ExecutorError
+    from reachaudit.core.executors import DaskExecutor, ExecutorError
 
     with pytest.raises(ExecutorError, match=r"cannot reach the Dask scheduler at tcp://127\."):
         DaskExecutor("tcp://127.0.0.1:9", connect_s=2)

@@ -1,4 +1,5 @@
-"""The lowest layer: errors, the output layer and the result cache.
+"""The lowest layer: errors, the output layer, the result cache, the executors and
+progress reporting.
 
 Every stage folder may import from here; nothing here imports a stage or the application.
 """

@@ -33,7 +33,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
-from .core.errors import InputError, ReachauditError
+from .errors import InputError, ReachauditError
 from .progress import Reporter
 
 EXECUTORS = ("serial", "processes", "dask")
