@@ -7,6 +7,7 @@ for a periodic one (whose last node is one step before ``hi`` = ``lo`` again).
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,22 @@ class Grid:
         """All nodes, shape (size, ndim), in C order."""
         mesh = np.meshgrid(*(self.axis(i) for i in range(self.ndim)), indexing="ij")
         return np.stack([m.ravel() for m in mesh], axis=1)
+
+    def section(self, names: Sequence[str]) -> Grid:
+        """The grid over the named dimensions alone (a disturbance table's grid is the
+        system grid over the GP's input states)."""
+        dims = [self.names.index(n) for n in names]
+        return Grid(
+            self.lo[dims], self.hi[dims], tuple(self.shape[i] for i in dims),
+            self.periodic[dims], tuple(names),
+        )  # fmt: skip
+
+    def section_index(self, names: Sequence[str]) -> np.ndarray:
+        """For each node (size,), in C order, the flat index of the node of
+        ``section(names)`` at its coordinates in those dimensions."""
+        dims = [self.names.index(n) for n in names]
+        idx = np.indices(self.shape).reshape(self.ndim, -1)[dims]
+        return np.ravel_multi_index(idx, tuple(self.shape[i] for i in dims))
 
     def interior(self, margin: int) -> np.ndarray:
         """Mask (shape) of nodes at least ``margin`` cells from a non-periodic face.

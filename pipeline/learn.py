@@ -25,6 +25,7 @@ from .. import __version__
 from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_json, write_npz
 from ..core.progress import Reporter
+from ..kernels.grid import Grid
 from ..systems import System
 from .gp import DisturbanceGP, GPError
 
@@ -38,36 +39,6 @@ class BatchModel:
     index: int
     models: dict[str, DisturbanceGP]
     report: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class TableGrid:
-    """The grid of a disturbance table: the system's grid over the GP's input states
-    (node i at ``lo + i (hi - lo) / (n - 1)``, or ``/ n`` on a periodic axis, as CLI.md)."""
-
-    lo: np.ndarray
-    hi: np.ndarray
-    shape: tuple[int, ...]
-    periodic: np.ndarray
-    names: tuple[str, ...]
-
-    @classmethod
-    def for_system(cls, system: System) -> TableGrid:
-        """The system grid restricted to ``system.gp_inputs``."""
-        dims = [system.state_index(n) for n in system.gp_inputs]
-        return cls(
-            system.grid_min[dims], system.grid_max[dims],
-            tuple(system.grid_shape[i] for i in dims), system.periodic[dims], system.gp_inputs,
-        )  # fmt: skip
-
-    def points(self) -> np.ndarray:
-        """All nodes (N, len(names)) in C order."""
-        axes = [
-            lo + np.arange(n) * (hi - lo) / (n if per else n - 1)
-            for lo, hi, n, per in zip(self.lo, self.hi, self.shape, self.periodic, strict=True)
-        ]
-        mesh = np.meshgrid(*axes, indexing="ij")
-        return np.stack([g.ravel() for g in mesh], axis=1)
 
 
 def calibration(
@@ -114,7 +85,7 @@ def _fit_batch(task: FitTask) -> BatchModel:
     channels = system.learned_channels
     inputs = system.gp_inputs
     periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
-    grid = TableGrid.for_system(system)
+    grid = Grid.for_system(system).section(inputs)
     points = grid.points()
     order = [fid for fid, _ in flights]
     k = entry["batch"]

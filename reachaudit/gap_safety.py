@@ -24,7 +24,6 @@ from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.effects import Candidate, FlightData
 from .pipeline.gap import fitted_effects
 from .pipeline.gp import DisturbanceGP
-from .pipeline.learn import TableGrid
 from .replay.counterfactual import Plant, RecordedFlight, replay_flight
 from .replay.supervisors import Supervisor
 from .systems import System
@@ -94,14 +93,6 @@ def _state_only(cand: Candidate, system: System, p: np.ndarray) -> bool:
     return bool(np.allclose(a, b))
 
 
-def table_index(system: System, grid: Grid) -> np.ndarray:
-    """For each node of ``grid`` (the system's, C order), the index of the table node at
-    its GP inputs (a node of :meth:`TableGrid.for_system`'s points)."""
-    dims = [system.state_index(n) for n in system.gp_inputs]
-    idx = np.indices(grid.shape).reshape(grid.ndim, -1)[dims]
-    return np.ravel_multi_index(idx, TableGrid.for_system(system).shape)
-
-
 @dataclass(frozen=True)
 class SideTask:
     """One channel's GP ``before`` or ``after`` the effects: its samples ``X`` (N, d) and
@@ -127,13 +118,13 @@ def _side_task(task: SideTask) -> dict[str, Any]:
     system, c, side, X, y = task.system, task.channel, task.side, task.X, task.y
     chosen, kernel, recorded, m, seed = task.chosen, task.kernel, task.recorded, task.m, task.seed
     gp = _fit(system, X, y, seed)
-    mu_table, sd_table = gp.predict(TableGrid.for_system(system).points())
+    grid = Grid.for_system(system)
+    mu_table, sd_table = gp.predict(grid.section(system.gp_inputs).points())
     out: dict[str, Any] = {f"mean_width_{side}": round(float(np.mean(2 * m * sd_table)), 5)}
     if not kernel:
         return out
-    grid = Grid.for_system(system)
     nodes = grid.points()
-    at = table_index(system, grid)
+    at = grid.section_index(system.gp_inputs)
     mu, sd = mu_table[at], sd_table[at]
     centre = mu.copy()
     zeros = np.zeros((len(nodes), system.nu))

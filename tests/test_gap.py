@@ -260,19 +260,6 @@ def test_gap_validate_command_writes_the_confusion_table(tmp_path: Path) -> None
     assert "Confusion table" in html and "bias" in html
 
 
-@pytest.mark.parametrize("name", ["quadrotor", "cartpole"])
-def test_safety_check_reads_each_kernel_node_at_its_table_node(name: str) -> None:
-    from reachaudit.gap_safety import table_index
-    from reachaudit.kernels.grid import Grid
-    from reachaudit.pipeline.learn import TableGrid
-
-    system = load_system(name)
-    grid = Grid.for_system(system)
-    dims = [system.state_index(n) for n in system.gp_inputs]
-    table = TableGrid.for_system(system).points()
-    np.testing.assert_allclose(table[table_index(system, grid)], grid.points()[:, dims])
-
-
 EVERY_EFFECT = [(name, effect) for name in ("quadrotor", "cartpole")
                 for effect in load_system(name).effects]  # fmt: skip
 

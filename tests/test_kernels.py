@@ -287,3 +287,17 @@ def test_stage_matches_an_independent_numpy_hamiltonian(scheme: str) -> None:
     alpha = np.abs(centre) + np.abs(g) @ uh + np.einsum("nij,nj->ni", np.abs(gd), dhalf)
     want = np.minimum(0.0, H + 0.5 * np.sum(alpha * (Dp - Dm), 1))
     np.testing.assert_allclose(problem.rate(V, scheme).ravel(), want, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["quadrotor", "cartpole"])
+def test_a_grid_section_indexes_each_node_at_its_coordinates(name: str) -> None:
+    """The disturbance table's grid is the system grid over the GP inputs: each kernel
+    node reads the table node at its own coordinates (periodic axes included)."""
+    system = load_system(name)
+    grid = Grid.for_system(system)
+    dims = [system.state_index(n) for n in system.gp_inputs]
+    table = grid.section(system.gp_inputs)
+    assert table.shape == tuple(system.grid_shape[i] for i in dims)
+    np.testing.assert_allclose(
+        table.points()[grid.section_index(system.gp_inputs)], grid.points()[:, dims]
+    )
