@@ -42,27 +42,34 @@ from ..systems import System
 from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates
 
-#: A candidate must lower the pooled held-out MSE by this fraction to be selected.
-MIN_GAIN = 0.05
-#: ... and by this fraction of the nominal model's held-out MSE: an effect must explain a
-#: share of the gap, not a sliver of what the effects before it left.
-MIN_SHARE = 0.02
-#: Held-out MSE within this fraction of a selected model's: indistinguishable.
-TIE = 0.02
-#: A leftover bin mean counts as unexplained above this fraction of the nominal RMS.
-REMAINING = 0.2
-#: Bins need this many effective samples to be judged.
-MIN_EFFECTIVE = 5.0
-#: A bin's own error sums the correlation of its samples out to this many lags.
-LOCAL_LAGS = 8
-
 
 @dataclass(frozen=True)
-class Model:
-    """Selected candidates of one channel and their parameters."""
+class SelectionSettings:
+    """The thresholds of the effect selection and of the gap test; recorded whole in
+    ``gap.json`` (``settings``) and ``validation.json``."""
 
-    names: tuple[str, ...]
-    params: dict[str, np.ndarray]
+    #: a candidate must lower the pooled held-out MSE by this fraction ...
+    min_gain: float = 0.05
+    #: ... and by this fraction of the nominal model's held-out MSE: an effect must
+    #: explain a share of the gap, not a sliver of what the effects before it left
+    min_share: float = 0.02
+    #: held-out MSE within this fraction of a selected model's: indistinguishable
+    tie: float = 0.02
+    #: a leftover bin mean counts as unexplained above this fraction of the nominal RMS
+    remaining: float = 0.2
+    #: bins need this many effective samples to be judged
+    min_effective: float = 5.0
+    #: a bin's own error sums the correlation of its samples out to this many lags
+    local_lags: int = 8
+    #: joint bins over the GP inputs, and bins along each input alone
+    cells: int = 64
+    marginal: int = 16
+    #: two-sided level of the gap test over all bins of a channel (Bonferroni)
+    alpha: float = 0.05
+
+    def as_dict(self) -> dict[str, float]:
+        """JSON-able form."""
+        return dict(self.__dict__)
 
 
 def load_flights(system: System, ingest_dir: Path) -> list[FlightData]:
@@ -217,15 +224,14 @@ def where(
     flights: list[FlightData],
     channel: int,
     residual: list[np.ndarray],
-    cells: int = 64,
-    marginal: int = 16,
+    settings: SelectionSettings,
     floor: float | None = None,
 ) -> list[dict[str, Any]]:
     """Significant bins of the residual over the GP's input states (see the module doc):
-    about ``cells`` joint bins (8 x 8 over two states, 3 x 3 x 3 x 3 over four) and
-    ``marginal`` bins along each state alone (a gap that varies quickly along one state
-    averages out in coarse joint bins), by quantiles, Bonferroni over all of them;
-    ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
+    about ``settings.cells`` joint bins (8 x 8 over two states, 3 x 3 x 3 x 3 over four)
+    and ``settings.marginal`` bins along each state alone (a gap that varies quickly along
+    one state averages out in coarse joint bins), by quantiles, Bonferroni over all of
+    them; ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
     dims = [system.state_index(n) for n in system.gp_inputs]
     X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
     r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
@@ -233,7 +239,8 @@ def where(
     if r.size == 0:
         return []
     lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
-    span = max(len(f.t) for f in flights) + LOCAL_LAGS * lag + 1
+    window = settings.local_lags * lag
+    span = max(len(f.t) for f in flights) + window + 1
     place = np.concatenate(  # in time: neighbours in one flight and segment are 1 apart
         [
             (i * (int(f.segment.max(initial=0)) + 2) + f.segment[f.valid]) * span
@@ -242,9 +249,9 @@ def where(
         ]
     )
     floor = max(0.1 * float(np.sqrt(np.mean(r**2))) if floor is None else floor, 1e-9)
-    groups = [(list(range(len(dims))), max(2, round(cells ** (1.0 / len(dims)))))]
+    groups = [(list(range(len(dims))), max(2, round(settings.cells ** (1.0 / len(dims)))))]
     if len(dims) > 1:
-        groups += [([j], marginal) for j in range(len(dims))]
+        groups += [([j], settings.marginal) for j in range(len(dims))]
     regions = []
     for which, bins in groups:
         edges = [np.quantile(X[:, j], np.linspace(0, 1, bins + 1)) for j in which]
@@ -264,16 +271,17 @@ def where(
     # two-sided 5% over all bins at once (Bonferroni), Student's t: a bin's standard
     # error is itself estimated from its n_eff effective samples, and with a normal
     # quantile a bin of a few dozen samples would raise 5-10 times the alarms it should
-    alpha = 0.025 / max(len(regions), 1)
+    alpha = 0.5 * settings.alpha / max(len(regions), 1)
     out = []
     for box, m in regions:
-        if m.sum() / lag < MIN_EFFECTIVE:
+        if m.sum() / lag < settings.min_effective:
             continue
         mean, sd = float(r[m].mean()), float(r[m].std())
-        se = max(sd / np.sqrt(m.sum() / lag), _local_error(r[m], place[m], LOCAL_LAGS * lag))
+        se = max(sd / np.sqrt(m.sum() / lag), _local_error(r[m], place[m], window))
         n_eff = min(float(m.sum()) / lag, (sd / se) ** 2)
         z = float(scipy.stats.t.isf(alpha, max(n_eff - 1, 1.0)))
-        if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, lag):
+        enough = settings.min_effective / 2 * lag
+        if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, enough):
             out.append(
                 {
                     "channel": system.channel_names[channel],
@@ -288,14 +296,11 @@ def where(
     return out
 
 
-def _replicates(r: np.ndarray, who: np.ndarray, mean: float, lag: int) -> bool:
-    """A systematic gap shows in every flight that visits the bin enough: each such
-    flight's mean there has the sign of the pooled mean (with one flight: True)."""
-    signs = [
-        np.sign(r[who == i].mean())
-        for i in np.unique(who)
-        if (who == i).sum() / lag >= MIN_EFFECTIVE / 2
-    ]
+def _replicates(r: np.ndarray, who: np.ndarray, mean: float, enough: float) -> bool:
+    """A systematic gap shows in every flight that visits the bin enough (``enough``
+    samples): each such flight's mean there has the sign of the pooled mean (with one
+    flight: True)."""
+    signs = [np.sign(r[who == i].mean()) for i in np.unique(who) if (who == i).sum() >= enough]
     return len(signs) < 2 or all(sg == np.sign(mean) for sg in signs)
 
 
@@ -326,115 +331,156 @@ def time_segments(
     return out
 
 
-def diagnose_channel(
-    system: System, flights: list[FlightData], channel: str, library: list[Candidate]
-) -> dict[str, Any]:
-    """Forward selection on one channel; every candidate's held-out numbers."""
-    c = system.channel_index(channel)
-    pool = [k for k in library if k.channel == channel]
-    noise = noise_level(flights, c)
-    base, base_folds, _ = heldout([], flights, c)
-    report: dict[str, dict[str, Any]] = {}
-    excited = {}
-    for cand in pool:
-        ok, rms = _excited(cand, flights, noise)
-        excited[cand.name] = ok
-        err, folds, params = heldout([cand], flights, c) if ok else (np.nan, None, None)
-        report[cand.name] = {
-            "name": cand.name,
-            "channel": channel,
-            "excited": ok,
-            "feature_spread_at_bounds": round(rms, 5),
-            "heldout_rms_alone": None if not ok else round(float(np.sqrt(err)), 5),
-        }
-    # the command's timing first: a shift that explains the residual is a logging fault
-    nuisance: list[Any] = []
-    timing = TimingShift(system, channel)
-    timed = bool(np.any(timing.gain(flights[0]) != 0))  # the command enters this channel
-    nominal = base
-    if timed:
-        err, folds, _ = heldout([timing], flights, c)
-        if err < (1 - MIN_GAIN) * base and np.all(folds < base_folds):
-            nuisance = [timing]
-            base, base_folds = err, folds
-    selected: list[Any] = list(nuisance)
-    current, current_folds = base, base_folds
-    while True:
-        trials = []
+class EffectSelector:
+    """Forward selection of one channel's effects, in the shape of scikit-learn's
+    ``SequentialFeatureSelector``: the library and settings in the constructor, then
+    :meth:`fit` on flights; ``selected_`` (the chosen candidates), ``params_`` (their
+    fitted parameter vectors), ``timing_shift_`` [s] (the command's logging offset, or
+    None), :meth:`predict` and :meth:`to_json` (the channel's entry of ``gap.json``)."""
+
+    def __init__(
+        self,
+        system: System,
+        channel: str,
+        library: list[Candidate] | None = None,
+        settings: SelectionSettings = SelectionSettings(),
+    ) -> None:
+        self.system = system
+        self.channel = channel
+        self.library = [k for k in (library or candidates(system)) if k.channel == channel]
+        self.settings = settings
+
+    def fit(self, flights: list[FlightData]) -> EffectSelector:
+        """Select and fit the effects on ``flights``; every candidate's held-out numbers
+        and the significant regions before and after go into :meth:`to_json`."""
+        s, c, pool = self.settings, self.system.channel_index(self.channel), self.library
+        noise = noise_level(flights, c)
+        base, base_folds, _ = heldout([], flights, c)
+        report: dict[str, dict[str, Any]] = {}
+        excited = {}
         for cand in pool:
-            if cand in selected or not excited[cand.name]:
+            ok, rms = _excited(cand, flights, noise)
+            excited[cand.name] = ok
+            err, folds, params = heldout([cand], flights, c) if ok else (np.nan, None, None)
+            report[cand.name] = {
+                "name": cand.name,
+                "channel": self.channel,
+                "excited": ok,
+                "feature_spread_at_bounds": round(rms, 5),
+                "heldout_rms_alone": None if not ok else round(float(np.sqrt(err)), 5),
+            }
+        # the command's timing first: a shift that explains the residual is a logging fault
+        nuisance: list[Any] = []
+        timing = TimingShift(self.system, self.channel)
+        timed = bool(np.any(timing.gain(flights[0]) != 0))  # the command enters this channel
+        nominal = base
+        if timed:
+            err, folds, _ = heldout([timing], flights, c)
+            if err < (1 - s.min_gain) * base and np.all(folds < base_folds):
+                nuisance = [timing]
+                base, base_folds = err, folds
+        selected: list[Any] = list(nuisance)
+        current, current_folds = base, base_folds
+        while True:
+            trials = []
+            for cand in pool:
+                if cand in selected or not excited[cand.name]:
+                    continue
+                err, folds, _ = heldout([*selected, cand], flights, c)
+                trials.append((err, folds, cand))
+            if not trials:
+                break
+            err, folds, cand = min(trials, key=lambda x: x[0])
+            needed = max(s.min_gain * current, s.min_share * nominal)
+            if not (err < current - needed and np.all(folds < current_folds)):
+                break
+            ties = [k.name for e, _, k in trials if k is not cand and e <= err * (1 + s.tie)]
+            selected.append(cand)
+            report[cand.name]["tied_with"] = ties
+            current, current_folds = err, folds
+        all_rows = [f.valid for f in flights]
+        params = fit(selected, flights, c, all_rows)
+        self.timing_shift_ = None
+        for cand, p in zip(selected, params, strict=True):
+            if cand in nuisance:
+                self.timing_shift_ = round(float(p[0]), 5)
                 continue
-            err, folds, _ = heldout([*selected, cand], flights, c)
-            trials.append((err, folds, cand))
-        if not trials:
-            break
-        err, folds, cand = min(trials, key=lambda x: x[0])
-        needed = max(MIN_GAIN * current, MIN_SHARE * nominal)
-        if not (err < current - needed and np.all(folds < current_folds)):
-            break
-        ties = [k.name for e, _, k in trials if k is not cand and e <= err * (1 + TIE)]
-        selected.append(cand)
-        report[cand.name]["tied_with"] = ties
-        current, current_folds = err, folds
-    all_rows = [f.valid for f in flights]
-    params = fit(selected, flights, c, all_rows)
-    shift = None
-    for cand, p in zip(selected, params, strict=True):
-        if cand in nuisance:
-            shift = round(float(p[0]), 5)
-            continue
-        # a parameter the feature does not depend on (a battery's decay, when the
-        # residual is a function of the logged voltage) cannot be estimated from it
-        f0 = flights[0]
-        lo, hi = cand.bounds
-        fixed = np.allclose(cand.feature(f0, lo), cand.feature(f0, hi))
-        report[cand.name]["identifiable"] = not fixed
-        report[cand.name]["params"] = (
-            {}
-            if fixed
-            else {n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)}
-        )
-        alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
-        report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
-    effects = [k for k in selected if k not in nuisance]
-    # Gaps are judged once the log's command timing is corrected, whether or not the
-    # correction earned a place in the model: a header-less command is stamped when it
-    # is received, a millisecond or two late, and where the turbulence dominates the
-    # error a timing error too small to select still leaves significant bins (where the
-    # command changes fast). A timing offset is the recorder's, not the robot's.
-    judged = [timing] if timed else []
+            # a parameter the feature does not depend on (a battery's decay, when the
+            # residual is a function of the logged voltage) cannot be estimated from it
+            lo, hi = cand.bounds
+            fixed = np.allclose(cand.feature(flights[0], lo), cand.feature(flights[0], hi))
+            report[cand.name]["identifiable"] = not fixed
+            report[cand.name]["params"] = (
+                {}
+                if fixed
+                else {n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)}
+            )
+            alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
+            report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
+        self.selected_ = [k for k in selected if k not in nuisance]
+        self.params_ = [p for k, p in zip(selected, params, strict=True) if k not in nuisance]
+        # Gaps are judged once the log's command timing is corrected, whether or not the
+        # correction earned a place in the model: a header-less command is stamped when it
+        # is received, a millisecond or two late, and where the turbulence dominates the
+        # error a timing error too small to select still leaves significant bins (where
+        # the command changes fast). A timing offset is the recorder's, not the robot's.
+        judged = [timing] if timed else []
 
-    def left(model: list[Any]) -> list[np.ndarray]:
-        p = params if model == selected else fit(model, flights, c, all_rows)
-        return [f.D[:, c] - prediction(model, p, f) for f in flights]
+        def left(model: list[Any]) -> list[np.ndarray]:
+            p = params if model == selected else fit(model, flights, c, all_rows)
+            return [f.D[:, c] - prediction(model, p, f) for f in flights]
 
-    # what is left counts if it is systematic and a fifth of the gap there was at first
-    remaining = where(
-        system, flights, c, left([*judged, *effects]), floor=REMAINING * float(np.sqrt(nominal))
-    )
-    nominal_where = where(system, flights, c, left(judged))
-    groups = []
-    for cand in effects:
-        group = [cand.name, *report[cand.name].get("tied_with", [])]
-        if len(group) > 1:
-            groups.append(sorted(group))
-    return {
-        "selected": [k.name for k in effects],
-        "params": {k.name: report[k.name]["params"] for k in effects},
-        "effects": report,
-        "timing_shift_s": shift,
-        "heldout_rms_nominal": round(float(np.sqrt(nominal)), 5),
-        "heldout_rms_timing_corrected": round(float(np.sqrt(base)), 5),
-        "heldout_rms_final": round(float(np.sqrt(current)), 5),
-        "explained_fraction": round(1.0 - current / nominal, 4) if nominal > 0 else 0.0,
-        "noise_level": round(noise, 5),
-        "significant_gap": bool(nominal_where),
-        "unexplained_significant": bool(remaining),
-        "indistinguishable": groups,
-        "where": nominal_where,
-        "where_after": remaining,
-        "time_segments": time_segments(system, flights, c),
-    }
+        # what is left counts if it is systematic and a fifth of the gap there was at first
+        floor = s.remaining * float(np.sqrt(nominal))
+        remaining = where(self.system, flights, c, left([*judged, *self.selected_]), s, floor)
+        nominal_where = where(self.system, flights, c, left(judged), s)
+        groups = []
+        for cand in self.selected_:
+            group = [cand.name, *report[cand.name].get("tied_with", [])]
+            if len(group) > 1:
+                groups.append(sorted(group))
+        self.report_ = {
+            "selected": [k.name for k in self.selected_],
+            "params": {k.name: report[k.name]["params"] for k in self.selected_},
+            "effects": report,
+            "timing_shift_s": self.timing_shift_,
+            "heldout_rms_nominal": round(float(np.sqrt(nominal)), 5),
+            "heldout_rms_timing_corrected": round(float(np.sqrt(base)), 5),
+            "heldout_rms_final": round(float(np.sqrt(current)), 5),
+            "explained_fraction": round(1.0 - current / nominal, 4) if nominal > 0 else 0.0,
+            "noise_level": round(noise, 5),
+            "significant_gap": bool(nominal_where),
+            "unexplained_significant": bool(remaining),
+            "indistinguishable": groups,
+            "where": nominal_where,
+            "where_after": remaining,
+            "time_segments": time_segments(self.system, flights, c),
+        }
+        return self
+
+    def fitted(self) -> list[tuple[Candidate, np.ndarray]]:
+        """The selected effects with their fitted parameter vectors."""
+        return list(zip(self.selected_, self.params_, strict=True))
+
+    def predict(self, data: FlightData) -> np.ndarray:
+        """The selected effects' value on this channel along a flight (N,)."""
+        return prediction(self.selected_, self.params_, data)
+
+    def effect_params(self) -> dict[str, dict[str, float]]:
+        """The selected effects by name with their parameters by name, as the simulator
+        takes them; a parameter the residual cannot identify is left to its default."""
+        out = {}
+        for cand, p in self.fitted():
+            known = self.report_["effects"][cand.name]["identifiable"]
+            out[cand.name] = (
+                dict(zip(cand.param_names, map(float, p), strict=True)) if known else {}
+            )
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        """The channel's diagnosis (``gap.json``'s ``channels[channel]`` plus every
+        candidate's numbers under ``effects``)."""
+        return self.report_
 
 
 @dataclass(frozen=True)
@@ -444,20 +490,41 @@ class ChannelTask:
     system: System
     flights: list[FlightData]
     channel: str
+    settings: SelectionSettings
 
 
-def _channel_task(task: ChannelTask) -> dict[str, Any]:
-    """Worker: :func:`diagnose_channel` on one channel, over the whole library."""
-    return diagnose_channel(task.system, task.flights, task.channel, candidates(task.system))
+def _channel_task(task: ChannelTask) -> EffectSelector:
+    """Worker: one channel's selector, fitted over the whole library."""
+    selector = EffectSelector(task.system, task.channel, settings=task.settings)
+    return selector.fit(task.flights)
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """The diagnosis of a set of flights: ``doc`` is ``gap.json``'s diagnosis part, and
+    each measured channel's fitted :class:`EffectSelector`."""
+
+    doc: dict[str, Any]
+    selectors: dict[str, EffectSelector]
+
+    def effect_params(self) -> dict[str, dict[str, float]]:
+        """Every channel's selected effects (:meth:`EffectSelector.effect_params`)."""
+        return {k: v for sel in self.selectors.values() for k, v in sel.effect_params().items()}
+
+    @property
+    def alarm(self) -> bool:
+        """Whether a channel holds a significant gap that no selected effect explains."""
+        return any(alarm(c) for c in self.doc["channels"].values())
 
 
 def diagnose(
     system: System,
     flights: list[FlightData],
+    settings: SelectionSettings = SelectionSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
-) -> dict[str, Any]:
-    """The whole diagnosis as ``gap.json`` (CLI.md), every channel with residuals; one
+) -> Diagnosis:
+    """The whole diagnosis (``gap.json``, CLI.md), every channel with residuals; one
     task per channel on ``executor`` (default: here, in order)."""
     if not flights:
         raise InputError("no flight with residuals to diagnose")
@@ -466,10 +533,11 @@ def diagnose(
         for k, c in enumerate(system.channel_names)
         if any(np.any(f.D[f.valid, k] != 0) for f in flights)
     ]
-    tasks = [ChannelTask(system, flights, ch) for ch in measured]
+    tasks = [ChannelTask(system, flights, ch, settings) for ch in measured]
     done = run_stage(executor or SerialExecutor(), _channel_task, tasks, "diagnose", measured,
                      reporter)  # fmt: skip
-    channels = dict(zip(measured, every_value(done, measured, "the diagnosis"), strict=True))
+    selectors = dict(zip(measured, every_value(done, measured, "the diagnosis"), strict=True))
+    channels = {ch: sel.to_json() for ch, sel in selectors.items()}
     effects = []
     for ch, rep in channels.items():
         base = rep["heldout_rms_nominal"]
@@ -492,12 +560,11 @@ def diagnose(
             )
     effects.sort(key=lambda e: (not e["selected"], e["heldout_rms_after"] or np.inf))
     selected = [n for rep in channels.values() for n in rep["selected"]]
-    verdict = _verdict(channels, selected)
-    return {
+    doc = {
         "system": system.name,
         "logs": [f.flight_id for f in flights],
         "selected": selected,
-        "verdict": verdict,
+        "verdict": _verdict(channels, selected),
         "effects": effects,
         "channels": {
             ch: {k: v for k, v in rep.items() if k not in ("effects",)}
@@ -506,22 +573,7 @@ def diagnose(
         "where": [b for rep in channels.values() for b in rep["where"]]
         + [s for rep in channels.values() for s in rep["time_segments"]],
     }
-
-
-def fitted_effects(
-    system: System, params: dict[str, dict[str, float]]
-) -> list[tuple[Candidate, np.ndarray]]:
-    """The selected effects of one channel (``gap.json``'s ``params``) with their
-    parameter vectors; a parameter the residual cannot identify (absent there) takes
-    its default, which the effect's feature does not depend on."""
-    by_name = {c.name: c for c in candidates(system)}
-    out = []
-    for name, values in params.items():
-        cand = by_name[name]
-        defaults = cand.defaults()
-        vector = [values.get(k, d) for k, d in zip(cand.param_names, defaults, strict=True)]
-        out.append((cand, np.asarray(vector, dtype=np.float64)))
-    return out
+    return Diagnosis(doc, selectors)
 
 
 def alarm(report: dict[str, Any]) -> bool:

@@ -18,7 +18,7 @@ from .core.outputs import finite, write_json
 from .core.progress import Reporter
 from .gap_safety import safety_check
 from .pipeline.effects import FlightData
-from .pipeline.gap import alarm, diagnose, load_flights
+from .pipeline.gap import Diagnosis, SelectionSettings, diagnose, load_flights
 from .replay.counterfactual import RecordedFlight
 from .replay.divergence import divergence
 from .reports.gap_report import write_gap_reports
@@ -27,24 +27,32 @@ from .systems import System
 
 @dataclass(frozen=True)
 class GapSettings:
-    """What a gap run adds to the diagnosis: the safety comparison (a GP and a kernel per
-    side, the slow part) or not."""
+    """A gap run's settings, recorded whole in ``gap.json`` (``settings``): the effect
+    selection's and the gap test's thresholds, and whether to add the safety comparison
+    (a GP and a kernel per side, the slow part)."""
 
     safety: bool = True
+    selection: SelectionSettings = SelectionSettings()
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        return {"safety": self.safety, "selection": self.selection.as_dict()}
 
 
 @dataclass(frozen=True)
 class GapResult:
-    """A gap run: ``doc`` is ``gap.json``'s content; ``files`` what was written."""
+    """A gap run: ``doc`` is ``gap.json``'s content, ``diagnosis`` the fitted selectors,
+    ``files`` what was written."""
 
     doc: dict[str, Any]
+    diagnosis: Diagnosis
     flights: list[FlightData]
     files: tuple[Path, ...]
 
     @property
     def alarm(self) -> bool:
         """Whether a channel holds a significant gap that no selected effect explains."""
-        return any(alarm(c) for c in self.doc["channels"].values())
+        return self.diagnosis.alarm
 
 
 def run_gap(
@@ -60,16 +68,16 @@ def run_gap(
     or side of the safety check)."""
     workers = executor or SerialExecutor()
     flights = load_flights(system, ingest_dir)
-    doc = diagnose(system, flights, workers, reporter)
-    effects = {n: p for ch in doc["channels"].values() for n, p in ch["params"].items()}
+    diagnosis = diagnose(system, flights, settings.selection, workers, reporter)
+    doc = dict(diagnosis.doc) | {"settings": settings.as_dict()}
     recorded = [RecordedFlight.load(system, ingest_dir / fid) for fid in doc["logs"]]
     if system.simulator:
-        doc["trajectory"] = divergence(system, recorded, effects, executor=workers,
-                                       reporter=reporter)  # fmt: skip
+        doc["trajectory"] = divergence(system, recorded, diagnosis.effect_params(),
+                                       executor=workers, reporter=reporter)  # fmt: skip
     if settings.safety:
-        doc["safety"] = safety_check(system, flights, doc, recorded=recorded,
+        doc["safety"] = safety_check(system, flights, diagnosis.selectors, recorded=recorded,
                                      executor=workers, reporter=reporter)  # fmt: skip
     doc = finite(doc)
     write_json(out / "gap.json", doc, sort_keys=True, strict=True)
-    write_gap_reports(system, flights, doc, out)
-    return GapResult(doc, flights, (out / "gap.json", out / "gap.html", out / "gap.pdf"))
+    write_gap_reports(system, flights, doc, diagnosis.selectors, out)
+    return GapResult(doc, diagnosis, flights, (out / "gap.json", out / "gap.html", out / "gap.pdf"))

@@ -22,7 +22,7 @@ from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.effects import Candidate, FlightData
-from .pipeline.gap import fitted_effects
+from .pipeline.gap import EffectSelector
 from .pipeline.gp import DisturbanceGP
 from .replay.counterfactual import Plant, RecordedFlight, replay_flight
 from .replay.supervisors import Supervisor
@@ -153,25 +153,25 @@ def _side_task(task: SideTask) -> dict[str, Any]:
 def safety_check(
     system: System,
     flights: list[FlightData],
-    doc: dict[str, Any],
+    selectors: dict[str, EffectSelector],
     m: float = 2.0,
     seed: int = 0,
     recorded: list[Any] | None = None,
     executor: Executor | None = None,
     reporter: Reporter | None = None,
 ) -> dict[str, Any]:
-    """Per channel with selected effects: mean D(x) width over the table grid before and
-    after, the kernel volumes under both (when the effects depend on the state only),
-    and, given the ``recorded`` flights, the validated supervisor's contractions when
+    """Per channel whose fitted selector chose effects: mean D(x) width over the table
+    grid before and after, the kernel volumes under both (when the effects depend on the
+    state only), and, given the ``recorded`` flights, the validated supervisor's contractions when
     they are replayed on their recorded residual under each kernel and bound. One task
     per channel and side (before, after) on ``executor`` (default: here, in order)."""
     dims = [system.state_index(n) for n in system.gp_inputs]
     tasks, labels, channels, kernel = [], [], [], {}
-    for channel, rep in doc["channels"].items():
-        if not rep["selected"] or channel not in system.learned_channels:
+    for channel, selector in selectors.items():
+        if not selector.selected_ or channel not in system.learned_channels:
             continue
         c = system.channel_index(channel)
-        chosen = fitted_effects(system, {n: rep["params"][n] for n in rep["selected"]})
+        chosen = selector.fitted()
         kernel[channel] = all(_state_only(cd, system, p) for cd, p in chosen)
         raw = [f.D[:, c] for f in flights]
         rest = [

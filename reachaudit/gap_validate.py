@@ -20,7 +20,7 @@ import scipy.optimize
 
 from .core.executors import Executor, SerialExecutor, every_value, run_stage
 from .core.progress import Reporter
-from .pipeline.gap import alarm, diagnose, load_flights
+from .pipeline.gap import SelectionSettings, alarm, diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
 from .replay.campaign import simulate_campaign
@@ -123,6 +123,7 @@ class CaseTask:
     seed: int
     flights: int
     duration: float
+    selection: SelectionSettings
 
 
 def _case_task(task: CaseTask) -> dict[str, Any]:
@@ -138,7 +139,7 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
         simulate_campaign(plant, folder / "logs", flights, duration, effects, seed=1000 + seed)
         logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
         ingest_logs(logs, system, load_profile(system.name), folder / "ingest", seed=seed)
-        doc = diagnose(system, load_flights(system, folder / "ingest"))
+        doc = diagnose(system, load_flights(system, folder / "ingest"), task.selection).doc
     truth = set(names) - {"outside_library"}
     selected = set(doc["selected"])
     groups = [set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]]
@@ -181,13 +182,15 @@ def validate(
     only: list[str] | None = None,
     executor: Executor | None = None,
     reporter: Reporter | None = None,
+    selection: SelectionSettings = SelectionSettings(),
 ) -> dict[str, Any]:
-    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case;
-    one task per case and seed on ``executor`` (default: here, in order)."""
+    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case,
+    the diagnosis run with ``selection``; one task per case and seed on ``executor``
+    (default: here, in order)."""
     outside = _outside_system(system) if system.name in OUTSIDE else None
     tasks = [
         CaseTask(system, outside if case == "outside_library" else system, case, names, seed,
-                 flights, duration)
+                 flights, duration, selection)
         for case, names in cases(system)
         if not only or case in only
         for seed in range(seeds)
@@ -213,6 +216,7 @@ def validate(
         "seeds": seeds,
         "flights": flights,
         "duration": duration,
+        "settings": selection.as_dict(),
         "confusion": table,
         "correct_fraction": rate,
         "false_alarms": false_alarms,

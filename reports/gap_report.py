@@ -18,27 +18,20 @@ from fpdf import FPDF
 
 from ..core.outputs import write_bytes
 from ..pipeline.effects import FlightData
-from ..pipeline.gap import fitted_effects, prediction
+from ..pipeline.gap import EffectSelector
 from ..systems import System
 from .figures import png_bytes
 from .render import Figure, latin1, templates
 
 
-def _prediction(
-    system: System, flight: FlightData, params: dict[str, dict[str, float]]
-) -> np.ndarray:
-    """The selected effects' features summed (one channel's params)."""
-    chosen = fitted_effects(system, params)
-    return prediction([c for c, _ in chosen], [p for _, p in chosen], flight)
-
-
-def _map_figure(system: System, flights: list[FlightData], channel: str, params: dict) -> Figure:
+def _map_figure(system: System, flights: list[FlightData], selector: EffectSelector) -> Figure:
     """Mean residual over the first two GP inputs, before and after the selected effects."""
+    channel = selector.channel
     c = system.channel_index(channel)
     dims = [system.state_index(n) for n in system.gp_inputs[:2]]
     X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
     before = np.concatenate([f.D[f.valid, c] for f in flights])
-    after = before - np.concatenate([_prediction(system, f, params)[f.valid] for f in flights])
+    after = before - np.concatenate([selector.predict(f)[f.valid] for f in flights])
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2), layout="constrained", sharey=True)
     edges = [np.quantile(X[:, j], np.linspace(0, 1, 13)) for j in range(2)]
     vmax = float(np.quantile(np.abs(before), 0.95)) or 1.0
@@ -62,19 +55,16 @@ def _map_figure(system: System, flights: list[FlightData], channel: str, params:
     )
 
 
-def _trace_figure(system: System, flight: FlightData, channel: str, params: dict) -> Figure:
+def _trace_figure(system: System, flight: FlightData, selector: EffectSelector) -> Figure:
+    """One flight's residual against the selected effects' prediction."""
+    channel = selector.channel
     c = system.channel_index(channel)
     fig, ax = plt.subplots(figsize=(8.0, 2.8), layout="constrained")
     d = np.where(flight.valid, flight.D[:, c], np.nan)
     ax.plot(flight.t, d, lw=0.6, color="0.4", label="residual (valid samples)")
-    if params:
-        ax.plot(
-            flight.t,
-            _prediction(system, flight, params),
-            lw=1.0,
-            color="tab:red",
-            label=" + ".join(params),
-        )
+    if selector.selected_:
+        names = " + ".join(k.name for k in selector.selected_)
+        ax.plot(flight.t, selector.predict(flight), lw=1.0, color="tab:red", label=names)
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"d_{channel}")
     ax.legend(loc="upper right", fontsize=7)
@@ -88,13 +78,18 @@ def _trace_figure(system: System, flight: FlightData, channel: str, params: dict
 
 
 def write_gap_reports(
-    system: System, flights: list[FlightData], doc: dict[str, Any], out: Path
+    system: System,
+    flights: list[FlightData],
+    doc: dict[str, Any],
+    selectors: dict[str, EffectSelector],
+    out: Path,
 ) -> dict[str, Path]:
-    """``gap.html`` and ``gap.pdf`` into ``out``, atomically."""
+    """``gap.html`` and ``gap.pdf`` of ``doc`` (``gap.json``'s content) into ``out``,
+    atomically; the figures draw each channel's fitted ``selectors``."""
     figures = []
-    for channel, rep in doc["channels"].items():
-        figures.append(_map_figure(system, flights, channel, rep["params"]))
-        figures.append(_trace_figure(system, flights[0], channel, rep["params"]))
+    for selector in selectors.values():
+        figures.append(_map_figure(system, flights, selector))
+        figures.append(_trace_figure(system, flights[0], selector))
     env = templates()
     html = env.get_template("gap.html.j2").render(
         doc=doc, figures=figures, raw=json.dumps(doc, indent=2)

@@ -30,7 +30,7 @@ def _diagnose(system, root: Path, flights: int, effects: dict, seed: int, **kw) 
     logs = sorted(p for p in (root / "logs").iterdir() if p.name != "truth.json")
     base = load_system(system.name)
     ingest_logs(logs, base, load_profile(base.name), root / "ingest")
-    return diagnose(base, load_flights(base, root / "ingest"))
+    return diagnose(base, load_flights(base, root / "ingest")).doc
 
 
 def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: Path) -> None:
@@ -158,7 +158,7 @@ def test_guard_an_effect_in_a_region_never_flown_is_not_excited(tmp_path: Path) 
         msgs = SENSORS["quadrotor_default"](QUAD, truth, rng, EPOCH_NS + i * 10**12)
         logs.append(write_log(msgs, tmp_path / f"hover{i}.mcap", "mcap", {}))
     ingest_logs(logs, QUAD, load_profile("quadrotor"), tmp_path / "ingest")
-    doc = diagnose(QUAD, load_flights(QUAD, tmp_path / "ingest"))
+    doc = diagnose(QUAD, load_flights(QUAD, tmp_path / "ingest")).doc
     ground = next(e for e in doc["effects"] if e["name"] == "ground_effect")
     assert not ground["excited"] and "ground_effect" not in doc["selected"]
 
