@@ -117,6 +117,19 @@ def thin_by_bins(
     return table[keep]
 
 
+@dataclass(frozen=True)
+class BatchSettings:
+    """How flights become GP training batches (recorded in ``ingest.json``'s
+    ``batches``): ``mode`` cumulative (the paper: flights 1..k) or sliding (the last
+    ``window`` flights), at most ``max_samples`` per batch after grid thinning, drawn with
+    ``seed``."""
+
+    mode: str = "cumulative"
+    window: int = 3
+    max_samples: int = 4000
+    seed: int = 0
+
+
 def make_batches(
     flights: Sequence[tuple[str, pl.DataFrame]],
     inputs: Sequence[str],

@@ -24,7 +24,7 @@ from ..core.outputs import safe_name, sha256_log, staged_folder, write_json
 from ..core.progress import Reporter
 from ..core.runs import RESERVED
 from ..systems import System
-from .batches import make_batches
+from .batches import BatchSettings, make_batches
 from .containers import LogError, check_log_path, read_log
 from .profiles import Profile, ProfileError, apply_profile
 from .residuals import FlightTables, flight_tables
@@ -50,6 +50,8 @@ class IngestResult:
     failures: list[dict[str, str]] = field(default_factory=list)
     #: The GP training batches as ``ingest.json`` lists them (``batch``, ``file``, ...).
     batches: list[dict[str, Any]] = field(default_factory=list)
+    #: The ingest folder the flights and batch files are in.
+    folder: Path | None = None
 
     def residual_tables(self) -> list[tuple[str, pl.DataFrame]]:
         """(flight id, residual table) of the flights that have residuals, in order."""
@@ -164,10 +166,7 @@ def ingest_logs(
     system: System,
     profile: Profile,
     out: Path,
-    batch_mode: str = "cumulative",
-    batch_window: int = 3,
-    max_samples: int = 4000,
-    seed: int = 0,
+    batching: BatchSettings = BatchSettings(),
     executor: Executor | None = None,
     cache: Cache | None = None,
     reporter: Reporter | None = None,
@@ -186,7 +185,7 @@ def ingest_logs(
         )
     out.mkdir(parents=True, exist_ok=True)
     executor = executor or SerialExecutor()
-    result = IngestResult()
+    result = IngestResult(folder=out)
     taken: set[str] = set()
     paths = [Path(p) for p in paths]
     tasks = [ReadTask(system, profile, p) for p in paths]
@@ -233,7 +232,8 @@ def ingest_logs(
     with_residuals = [(f.flight_id, f.residuals) for f in result.flights if f.residuals is not None]
     learned = list(system.learned_channels)
     batches = make_batches(
-        with_residuals, system.gp_inputs, batch_mode, batch_window, max_samples, seed,
+        with_residuals, system.gp_inputs, batching.mode, batching.window, batching.max_samples,
+        batching.seed,
         channels=learned, rate=profile.rate,
     )  # fmt: skip
     with staged_folder(out / "batches") as batch_dir:
@@ -261,12 +261,12 @@ def ingest_logs(
             "flights": [f.report for f in result.flights],
             "failures": result.failures,
             "batches": {
-                "mode": batch_mode,
-                "window": batch_window if batch_mode == "sliding" else None,
-                "max_samples": max_samples,
+                "mode": batching.mode,
+                "window": batching.window if batching.mode == "sliding" else None,
+                "max_samples": batching.max_samples,
                 "inputs": list(system.gp_inputs),
                 "channels": learned,
-                "seed": seed,
+                "seed": batching.seed,
                 "list": result.batches,
             },
         },

@@ -22,14 +22,37 @@ import numpy as np
 import polars as pl
 
 from .. import __version__
+from ..core.errors import InputError
 from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_json, write_npz
 from ..core.progress import Reporter
 from ..kernels.grid import Grid
 from ..systems import System
 from .gp import DisturbanceGP, GPError
+from .ingest import IngestResult
 
 CHUNK = 50_000
+
+
+@dataclass(frozen=True)
+class LearnSettings:
+    """How each batch's GPs are fitted and tabulated; recorded whole in ``learn.json``.
+
+    ``m``: D(x) = mu +/- m sigma. ``restarts``: optimiser restarts per GP. ``seed``: of
+    k-means and the restarts (batch k uses seed + k). ``fallback``: where the GP's latent
+    standard deviation exceeds this fraction of ``sigma_f`` (it knows nothing there), the
+    table holds the prior D0 instead (as ``mu`` = its centre, ``sigma`` = its half-width
+    / m); None keeps the paper's plain ``mu +/- m sigma`` everywhere.
+    """
+
+    m: float = 2.0
+    seed: int = 0
+    restarts: int = 2
+    fallback: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        return dict(self.__dict__)
 
 
 @dataclass(frozen=True)
@@ -70,10 +93,7 @@ class FitTask:
     ingest_dir: Path
     out: Path
     flights: list[tuple[str, pl.DataFrame]]
-    m: float
-    seed: int
-    restarts: int
-    fallback: float | None
+    settings: LearnSettings
 
 
 def _fit_batch(task: FitTask) -> BatchModel:
@@ -81,7 +101,9 @@ def _fit_batch(task: FitTask) -> BatchModel:
     system, entry, ingest_dir, out, flights = (
         task.system, task.entry, task.ingest_dir, task.out, task.flights
     )  # fmt: skip
-    m, seed, restarts, fallback = task.m, task.seed, task.restarts, task.fallback
+    m, seed, restarts, fallback = (
+        task.settings.m, task.settings.seed, task.settings.restarts, task.settings.fallback
+    )  # fmt: skip
     channels = system.learned_channels
     inputs = system.gp_inputs
     periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
@@ -157,30 +179,25 @@ def learn_batches(
     ingest_dir: Path,
     out: Path,
     flights: list[tuple[str, pl.DataFrame]],
-    m: float = 2.0,
-    seed: int = 0,
-    restarts: int = 2,
-    fallback: float | None = None,
+    settings: LearnSettings = LearnSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
 ) -> list[BatchModel]:
-    """Fit every batch listed in ``ingest.json`` and write its files into ``out``.
+    """Fit the ``batches`` (entries of ``ingest.json``, files in ``ingest_dir``) and write
+    each one's files and ``learn.json`` into ``out``.
 
-    ``flights`` are the (id, residual table) of all flights in order, for calibration.
-    ``fallback``: where the GP's latent standard deviation exceeds this fraction of
-    ``sigma_f`` (it knows nothing there), the table holds the prior D0 instead (as
-    ``mu`` = its centre, ``sigma`` = its half-width / m); None keeps the paper's plain
-    ``mu +/- m sigma`` everywhere. The batches are fitted on ``executor`` (default: here,
-    in order); a batch that fails raises after the others are done.
+    ``flights`` are the (id, residual table) of the flights in order, at least each
+    batch's last and the one after it (its calibration). The batches are fitted on
+    ``executor`` (default: here, in order); a batch that fails raises after the others
+    are done.
     """
     out.mkdir(parents=True, exist_ok=True)
-    inputs = system.gp_inputs
     order = [fid for fid, _ in flights]
     tasks = []
     for entry in batches:
         last = order.index(entry["flights"][-1])
         needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
-        tasks.append(FitTask(system, entry, ingest_dir, out, needed, m, seed, restarts, fallback))
+        tasks.append(FitTask(system, entry, ingest_dir, out, needed, settings))
     labels = [f"batch {entry['batch']}" for entry in batches]
     done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
     results = every_value(done, labels, "GP fitting")
@@ -190,11 +207,27 @@ def learn_batches(
             "reachaudit": __version__,
             "system": system.name,
             "system_digest": system.digest,
-            "m": m,
-            "fallback": fallback,
-            "inputs": list(inputs),
-            "seed": seed,
+            "m": settings.m,
+            "fallback": settings.fallback,
+            "inputs": list(system.gp_inputs),
+            "seed": settings.seed,
+            "settings": settings.as_dict(),
             "batches": [r.report for r in results],
         },
     )
     return results
+
+
+def learn(
+    system: System,
+    ingested: IngestResult,
+    out: Path,
+    settings: LearnSettings = LearnSettings(),
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
+) -> list[BatchModel]:
+    """Every batch of an ingest run (its result, not its files re-read) into ``out``."""
+    if ingested.folder is None:
+        raise InputError("the ingest result names no folder: ingest with ingest_logs")
+    return learn_batches(system, ingested.batches, ingested.folder, out,
+                         ingested.residual_tables(), settings, executor, reporter)  # fmt: skip

@@ -32,8 +32,9 @@ from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
+from .pipeline.batches import BatchSettings
 from .pipeline.ingest import IngestResult, ingest_logs
-from .pipeline.learn import learn_batches
+from .pipeline.learn import LearnSettings, learn_batches
 from .pipeline.profiles import Profile
 from .replay.batch import replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
@@ -59,6 +60,11 @@ class AuditSettings:
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+    @property
+    def learn(self) -> LearnSettings:
+        """The GP fits' settings."""
+        return LearnSettings(m=self.m, seed=self.seed, restarts=self.restarts)
 
 
 @dataclass
@@ -178,8 +184,9 @@ def run_audit(
 
     t = time.perf_counter()
     ingested = ingest_logs(
-        logs, system, profile, out / "ingest", seed=settings.seed,
-        max_samples=settings.max_samples, executor=executor, cache=cache, reporter=reporter,
+        logs, system, profile, out / "ingest",
+        BatchSettings(max_samples=settings.max_samples, seed=settings.seed),
+        executor=executor, cache=cache, reporter=reporter,
     )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
     if not ingested.flights:
@@ -265,10 +272,12 @@ class LearnTask(_CachedTask):
 
 def _learn_task(task: LearnTask) -> tuple[str, bool]:
     """Worker: one batch's GP, from the cache or fitted into it."""
-    cache, s = Cache(task.cache_root), task.settings
-    folder = cache.get_or_build("learn", task.key, lambda f: learn_batches(
-        task.system, [task.entry], task.ingest_dir, f, task.flights, m=s.m, seed=s.seed,
-        restarts=s.restarts))  # fmt: skip
+    cache, t = Cache(task.cache_root), task
+
+    def build(folder: Path) -> None:
+        learn_batches(t.system, [t.entry], t.ingest_dir, folder, t.flights, t.settings.learn)
+
+    folder = cache.get_or_build("learn", task.key, build)
     return str(folder), bool(cache.built)
 
 

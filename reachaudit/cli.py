@@ -17,7 +17,6 @@ import tomllib
 import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -30,6 +29,30 @@ from typer.exceptions import TyperException
 
 from . import __version__
 from .core.errors import ReachauditError, UsageError
+from .options import (
+    Accuracy,
+    BatchModeOpt,
+    BatchWindowOpt,
+    Desired,
+    ExecutorKind,
+    ExecutorOpt,
+    GridShape,
+    JobsOpt,
+    JsonOpt,
+    LogsArg,
+    MaxSamplesOpt,
+    OutOpt,
+    PlantKind,
+    Precision,
+    ProfileOpt,
+    Rule,
+    RuleOpt,
+    SchedulerOpt,
+    SupervisorChoice,
+    SystemOpt,
+    ThresholdOpt,
+    grid_option,
+)  # fmt: skip
 
 err = Console(stderr=True)
 
@@ -162,15 +185,9 @@ def main(
 
 def _parse_effects(items: list[str], gap_file: Path | None) -> dict[str, dict[str, float] | float]:
     """``NAME=VALUE`` or ``NAME.PARAM=VALUE`` items, plus the effects a gap.json selected."""
-    effects: dict[str, Any] = {}
-    if gap_file is not None:
-        try:
-            doc = json.loads(gap_file.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise UsageError(f"cannot read {gap_file}: {exc}") from None
-        by_name = {e["name"]: e for e in doc.get("effects", [])}
-        for name in doc.get("selected", []):
-            effects[name] = dict(by_name.get(name, {}).get("params", {}))
+    from .jobs import selected_effects
+
+    effects: dict[str, Any] = dict(selected_effects(gap_file)) if gap_file is not None else {}
     for item in items:
         if "=" not in item:
             raise UsageError(f"--effect {item!r}: write NAME=VALUE or NAME.PARAM=VALUE")
@@ -198,90 +215,6 @@ def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
     with run_folder(out, command) as outcome:
         outcome["exit_code"] = int(fn() or 0)
     return outcome["exit_code"]
-
-
-# The choices, as the library names them (tests/test_cli.py checks them against
-# EXECUTORS, RULES, SUPERVISORS, PLANTS, DESIRED and the solver's presets).
-ExecutorKind = StrEnum("ExecutorKind", [(v, v) for v in ("processes", "serial", "dask")])
-Rule = StrEnum("Rule", [(v, v) for v in ("sampled", "paper")])
-SupervisorChoice = StrEnum("SupervisorChoice", [(v, v) for v in ("standard", "validated", "both")])
-PlantKind = StrEnum(
-    "PlantKind",
-    [(v.replace("-", "_"), v) for v in ("learned", "learned-mean", "recorded", "truth")],
-)
-Desired = StrEnum("Desired", [(v, v) for v in ("controller", "recorded")])
-Accuracy = StrEnum("Accuracy", [(v, v) for v in ("fast", "accurate")])
-Precision = StrEnum("Precision", [(v, v) for v in ("float64", "float32")])
-BatchMode = StrEnum("BatchMode", [(v, v) for v in ("cumulative", "sliding")])
-
-
-class GridShape(tuple[int, ...]):
-    """Nodes per dimension of a grid (one value on the command line, ``N,N,...``)."""
-
-
-def grid_shape(text: str) -> GridShape:
-    """``--grid N,N,...``: nodes per dimension (at least 3 each)."""
-    try:
-        shape = GridShape(int(v) for v in text.split(","))
-    except ValueError:
-        raise typer.BadParameter(f"{text!r}: write N,N,... with one integer per state") from None
-    if any(n < 3 for n in shape):
-        raise typer.BadParameter(f"{text!r}: at least 3 nodes per dimension")
-    return shape
-
-
-def _grid_option(help_text: str) -> Any:
-    return typer.Option(parser=grid_shape, metavar="N,N,...", help=help_text)
-
-
-SystemOpt = Annotated[
-    str,
-    typer.Option(
-        "--system",
-        "-s",
-        help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file.",
-    ),
-]
-LogsArg = Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")]
-OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.")]
-ProfileOpt = Annotated[
-    str | None,
-    typer.Option(help="Profile file mapping topics to variables (default: the system's)."),
-]
-ExecutorOpt = Annotated[
-    ExecutorKind,
-    typer.Option(
-        "--executor",
-        envvar="REACHAUDIT_EXECUTOR",
-        help="Where the per-log and per-grid work runs: processes, serial or dask.",
-    ),
-]
-JobsOpt = Annotated[
-    int | None,
-    typer.Option(
-        "--jobs", "-j", min=1, envvar="REACHAUDIT_JOBS",
-        help="Worker processes (default: the usable cores).",
-    ),
-]  # fmt: skip
-JsonOpt = Annotated[
-    bool, typer.Option("--json", help="JSON summary on stdout, progress as JSON lines.")
-]
-RuleOpt = Annotated[
-    Rule,
-    typer.Option(
-        help="How the supervisors decide: sampled (for the control period, the default) or "
-        "paper (the continuous-time rule of eqs. 4, 10-11)."
-    ),
-]
-ThresholdOpt = Annotated[
-    float, typer.Option(help="--rule paper: apply u* once V - V_L <= threshold (0: as written).")
-]
-SchedulerOpt = Annotated[
-    str | None,
-    typer.Option(
-        help="A Dask scheduler, tcp://host:port (--executor dask; default: a LocalCluster)."
-    ),
-]
 
 
 @contextmanager
@@ -349,58 +282,28 @@ def simulate(
     Example: reachaudit simulate --system quadrotor --flights 3 --effect ground_effect=0.4
     --effect linear_drag=0.3 --format mcap --seed 7 --out logs/
     """
-    from .replay.campaign import simulate_campaign
-    from .replay.simulator import with_simulator_settings
-    from .systems import load_system
+    from .jobs import SimulateSettings, run_simulate
 
     def body() -> None:
-        sys_model = load_system(system)
-        if mocap_latency is not None:
-            sys_model = with_simulator_settings(sys_model, {"latency": {"pose": mocap_latency}})
-        if bag_compression not in ("none", "lz4", "bz2"):
-            raise UsageError(f"--bag-compression {bag_compression!r}: use none, lz4 or bz2")
-        effects = _parse_effects(effect or [], effects_from)
+        settings = SimulateSettings(flights, duration, _parse_effects(effect or [], effects_from),
+                                    fmt, seed, noise, mocap_latency, bag_compression)  # fmt: skip
         start = time.perf_counter()
-        with err.status(f"simulating {flights} {sys_model.name} flight(s)") as status:
-            records = simulate_campaign(
-                sys_model,
-                out,
-                flights=flights,
-                duration=duration,
-                effects=effects,
-                fmt=fmt,
-                seed=seed,
-                noise=noise,
-                progress=lambda i, fid: status.update(f"wrote {fid} ({i}/{flights})"),
-                bag_compression=bag_compression,
-            )
-        seconds = time.perf_counter() - start
-        for r in records:
-            err.print(f"wrote [bold]{r.path}[/]")
-        err.print(f"{len(records)} flight(s) in {seconds:.1f} s; truth in {out / 'truth.json'}")
+        with err.status(f"simulating {flights} {system} flight(s)") as status:
+
+            def wrote(i: int, fid: str) -> None:
+                status.update(f"wrote {fid} ({i}/{flights})")
+
+            done = run_simulate(system, out, settings, wrote)
+        seconds, logs = time.perf_counter() - start, [str(r.path) for r in done.records]
+        for log in logs:
+            err.print(f"wrote [bold]{log}[/]")
+        err.print(f"{len(logs)} flight(s) in {seconds:.1f} s; truth in {out / 'truth.json'}")
         if as_json:
-            summary = {
-                "system": sys_model.name,
-                "format": fmt,
-                "logs": [str(r.path) for r in records],
-                "truth": str(out / "truth.json"),
-                "seconds": round(seconds, 3),
-            }
+            summary = {"system": done.system.name, "format": fmt, "logs": logs,
+                       "truth": str(out / "truth.json"), "seconds": round(seconds, 3)}  # fmt: skip
             typer.echo(json.dumps(summary, indent=2))
 
     _run(body, out, "simulate")
-
-
-def _system_and_profile(system: str, profile: str | None) -> tuple[Any, Any]:
-    """The system model and its profile (the named file, or the system's default)."""
-    from .pipeline.profiles import ProfileError, load_profile
-    from .systems import load_system
-
-    sys_model = load_system(system)
-    try:
-        return sys_model, load_profile(profile or sys_model.name)
-    except ProfileError as exc:
-        raise UsageError(str(exc)) from None
 
 
 def _check_rule(rule: str, threshold: float) -> None:
@@ -410,24 +313,15 @@ def _check_rule(rule: str, threshold: float) -> None:
 
 
 def _ingest(
-    logs: list[Path],
-    system: str,
-    profile: str | None,
-    out: Path,
-    executor: Any = None,
-    as_json: bool = False,
-    **batching: Any,
+    logs: list[Path], system: str, profile: str | None, out: Path, executor: Any, as_json: bool
 ) -> tuple[Any, Any]:
-    """Load the system and its profile and ingest ``logs`` into ``out`` on ``executor``
-    with a progress bar (failures printed as they happen). Returns the system and the
-    ingest result."""
-    from .pipeline.ingest import ingest_logs
+    """Ingest ``logs`` into ``out`` with the default batches and a progress bar; the
+    system and the ingest result."""
+    from .jobs import run_ingest, system_and_profile
 
-    sys_model, prof = _system_and_profile(system, profile)
+    model, prof = system_and_profile(system, profile)
     with _reporter(as_json) as reporter:
-        result = ingest_logs(logs, sys_model, prof, out, executor=executor, reporter=reporter,
-                             **batching)  # fmt: skip
-    return sys_model, result
+        return model, run_ingest(logs, model, prof, out, executor=executor, reporter=reporter)
 
 
 @app.command()
@@ -436,13 +330,9 @@ def ingest(
     out: OutOpt,
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
-    batch_mode: Annotated[
-        BatchMode, typer.Option(help="Batches of flights: cumulative (the paper) or sliding.")
-    ] = BatchMode.cumulative,
-    batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
-    max_samples: Annotated[
-        int, typer.Option(min=10, help="Samples per GP batch after grid thinning.")
-    ] = 4000,
+    batch_mode: BatchModeOpt = "cumulative",
+    batch_window: BatchWindowOpt = 3,
+    max_samples: MaxSamplesOpt = 4000,
     seed: Annotated[int, typer.Option(help="Seed of the batch thinning.")] = 0,
     executor: ExecutorOpt = ExecutorKind.processes,
     jobs: JobsOpt = None,
@@ -458,12 +348,14 @@ def ingest(
     listed with the reason and the others go on; the exit code is then 2.
     """
 
+    from .jobs import run_ingest, system_and_profile
+    from .pipeline.batches import BatchSettings
+
     def body() -> int:
-        with _workers(executor, jobs, scheduler) as workers:
-            _, result = _ingest(
-                logs, system, profile, out, workers, as_json, batch_mode=batch_mode,
-                batch_window=batch_window, max_samples=max_samples, seed=seed,
-            )  # fmt: skip
+        model, prof = system_and_profile(system, profile)
+        batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
+        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+            result = run_ingest(logs, model, prof, out, batching, workers, reporter)
         for f in result.flights:
             rows = f.report["rows"]
             nwarn = len(f.report["warnings"])
@@ -490,11 +382,9 @@ def learn(
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
     m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
-    batch_mode: Annotated[
-        BatchMode, typer.Option(help="Batches of flights: cumulative (the paper) or sliding.")
-    ] = BatchMode.cumulative,
-    batch_window: Annotated[int, typer.Option(min=1, help="Flights per sliding batch.")] = 3,
-    max_samples: Annotated[int, typer.Option(min=10, help="Samples per GP batch.")] = 4000,
+    batch_mode: BatchModeOpt = "cumulative",
+    batch_window: BatchWindowOpt = 3,
+    max_samples: MaxSamplesOpt = 4000,
     restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
     fallback: Annotated[
@@ -517,21 +407,18 @@ def learn(
     OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts and
     the calibration of batch k on flight k + 1).
     """
-    from .pipeline.learn import learn_batches
+    from .jobs import run_learn, system_and_profile
+    from .pipeline.batches import BatchSettings
+    from .pipeline.learn import LearnSettings
 
     def body() -> int:
-        with _workers(executor, jobs, scheduler) as workers:
-            sys_model, result = _ingest(
-                logs, system, profile, out / "ingest", workers, as_json, batch_mode=batch_mode,
-                batch_window=batch_window, max_samples=max_samples, seed=seed,
-            )  # fmt: skip
-            with _reporter(as_json) as reporter:
-                models = learn_batches(
-                    sys_model, result.batches, out / "ingest", out, result.residual_tables(),
-                    m=m, seed=seed, restarts=restarts, fallback=fallback, executor=workers,
-                    reporter=reporter,
-                )  # fmt: skip
-        for b in models:
+        model, prof = system_and_profile(system, profile)
+        batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
+        settings = LearnSettings(m, seed, restarts, fallback)
+        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+            done = run_learn(logs, model, prof, out, batching, settings, workers, reporter)
+        result = done.ingested
+        for b in done.models:
             cal = b.report.get("calibration")
             text = ", ".join(
                 f"{c}: {v['inside_m_sigma']:.0%} of {cal['flight']} inside mu +/- {m:g} sigma"
@@ -558,7 +445,7 @@ def kernel(
     ] = 1.0,
     grid: Annotated[
         GridShape | None,
-        _grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
+        grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
     ] = None,
     accuracy: Annotated[
         Accuracy, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")
@@ -580,74 +467,49 @@ def kernel(
 
     Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from .kernels.grid import Grid
-    from .kernels.safeset import SafeSet
-    from .kernels.sampled import SampledSettings
-    from .kernels.solver import DisturbanceBox, SolverSettings, solve
-    from .systems import load_system
+    from .jobs import KernelSettings, run_kernel
 
     def body() -> None:
-        if out.is_dir():
-            raise UsageError(f"--out {out} is a folder: name the safe-set file (omega.npz)")
-        out.parent.mkdir(parents=True, exist_ok=True)  # before the solve: fail fast
-        sys_model = load_system(system)
-        if period is None and "cmd" not in sys_model.rates:
-            raise UsageError(f"{sys_model.name} has no command rate: give --period (0: none)")
-        sampled = (SampledSettings.for_system(sys_model) if period is None
-                   else SampledSettings(period) if period > 0 else None)  # fmt: skip
-        g = Grid.for_system(sys_model, grid)
-        settings = SolverSettings.with_accuracy(accuracy, tol=tol, dtype=dtype)
-        if disturbance is not None:
-            box = DisturbanceBox.from_table(disturbance, sys_model, g, prior_scale)
-        else:
-            box = DisturbanceBox.prior(sys_model, prior_scale)
-        columns = (
-            TextColumn("[progress.description]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(),
-        )
-        with Progress(*columns, console=err) as bar:
-            task = bar.add_task(f"kernel {'x'.join(map(str, g.shape))}", total=1.0, status="")
-            scale = np.log10(max(tol, 1e-300))
-
-            def progress(tau: float, residual: float, iterations: int) -> None:
-                # the bar fills as log10(residual) falls from 1 towards log10(tol)
-                done = (1 - np.log10(max(residual, tol))) / (1 - scale) if residual > 0 else 1
-                status = f"tau {tau:5.2f} s  residual {residual:.2e}  steps {iterations}"
-                bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
-
-            solution = solve(sys_model, g, box, settings, progress)
-        with err.status("sampled-data kernel"):
-            safe = SafeSet.from_solution(sys_model, solution, sampled=sampled)
-        safe.save(out)
-        state = "converged" if solution.converged else "[yellow]NOT converged[/]"
-        err.print(
-            f"{state} after {solution.iterations} steps (tau {solution.tau:.2f} s, residual "
-            f"{solution.residual:.2e}) in {solution.seconds:.1f} s; kernel volume "
-            f"{safe.volume_fraction:.3f} of the grid; wrote {out}"
-        )
-        summary = {
-            "safe_set": str(out), "converged": solution.converged,
-            "iterations": solution.iterations, "residual": solution.residual,
-            "volume_fraction": safe.volume_fraction, "seconds": solution.seconds,
-            "disturbance": box.source,
-        }  # fmt: skip
-        if sampled is not None:
+        settings = KernelSettings(grid, accuracy, tol, dtype, period, disturbance, prior_scale)
+        with _solve_bar(f"kernel {system}", tol) as progress:
+            done = run_kernel(system, out, settings, progress, err.status)
+        sol, safe = done.solution, done.safe
+        state = "converged" if sol.converged else "[yellow]NOT converged[/]"
+        err.print(f"{state} after {sol.iterations} steps (tau {sol.tau:.2f} s, residual "
+                  f"{sol.residual:.2e}) in {sol.seconds:.1f} s; kernel volume "
+                  f"{safe.volume_fraction:.3f} of the grid; wrote {out}")  # fmt: skip
+        if done.sampled is not None:
             info = safe.meta["sampled"]
             err.print(
-                f"sampled-data kernel for a {sampled.period:.4g} s control period: volume "
+                f"sampled-data kernel for a {done.sampled.period:.4g} s control period: volume "
                 f"{info['volume_fraction']:.3f} of the grid (the eroded margin left out "
                 f"{info['eroded_fraction']:.1%} of the kernel, the one-period game "
                 f"{info['lowered_fraction']:.2%} more) in {info['seconds']:.1f} s"
             )
-            summary["sampled"] = info
         if as_json:
-            typer.echo(json.dumps(summary, indent=2))
+            typer.echo(json.dumps(done.summary(out), indent=2))
 
     _run(body)
+
+
+@contextmanager
+def _solve_bar(label: str, tol: float) -> Iterator[Any]:
+    """A progress bar that fills as log10(residual) falls from 1 towards log10(tol);
+    yields the solver's progress callback."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("[progress.description]{task.description}"), BarColumn(),
+               TextColumn("{task.fields[status]}"), TimeElapsedColumn())  # fmt: skip
+    scale = np.log10(max(tol, 1e-300))
+    with Progress(*columns, console=err) as bar:
+        task = bar.add_task(label, total=1.0, status="")
+
+        def progress(tau: float, residual: float, iterations: int) -> None:
+            done = (1 - np.log10(max(residual, tol))) / (1 - scale) if residual > 0 else 1
+            status = f"tau {tau:5.2f} s  residual {residual:.2e}  steps {iterations}"
+            bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
+
+        yield progress
 
 
 @app.command()
@@ -753,7 +615,7 @@ def paper(
     ],
     out: OutOpt,
     grid: Annotated[
-        GridShape | None, _grid_option("Kernel grid (default 41^3; cart-pole: 21^4).")
+        GridShape | None, grid_option("Kernel grid (default 41^3; cart-pole: 21^4).")
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the flights (fig1: the first).")] = None,
     seeds: Annotated[int, typer.Option(min=1, help="fig1: number of seeds.")] = 5,
@@ -770,34 +632,14 @@ def paper(
 
     Example: reachaudit paper fig5 --out paper/
     """
-    from .replay import paper as experiments
-    from .replay.learning import LearningSettings
-    from .replay.learning import fig1 as learning_fig1
-    from .reports.paper import write_fig1, write_fig5, write_fig34
+    from .jobs import PaperSettings, run_paper
 
     def body() -> int:
         _check_rule(rule, threshold)
+        settings = PaperSettings(grid, seed, seeds, duration, rule, threshold, alpha, horizon)
         start = time.perf_counter()
         with err.status(f"paper {figure}: flights, GPs and kernels"):
-            if figure in ("fig3", "fig4"):
-                first = 3 if seed is None else seed
-                result = experiments.fig34(out, grid or (41, 41, 41), first, duration or 60.0,
-                                           rule=rule, threshold=threshold)  # fmt: skip
-                files = write_fig34(result, out)
-            elif figure == "fig5":
-                first = 5 if seed is None else seed
-                result = experiments.fig5(out, grid or (41, 41, 41), first, duration or 60.0,
-                                          rule=rule, threshold=threshold)  # fmt: skip
-                files = write_fig5(result, out)
-            elif figure == "fig1":
-                first = 0 if seed is None else seed
-                chosen = {} if duration is None else {"duration": duration}
-                settings = LearningSettings(alpha=alpha, horizon=horizon, rule=rule,
-                                            threshold=threshold, **chosen)  # fmt: skip
-                result = learning_fig1(out, list(range(first, first + seeds)), grid, settings)
-                files = write_fig1(result, out)
-            else:
-                raise UsageError(f"unknown figure {figure!r}: use fig1, fig3, fig4 or fig5")
+            files = run_paper(figure, out, settings)
         err.print(f"paper {figure} in {time.perf_counter() - start:.0f} s: "
                   + ", ".join(str(f) for f in files))  # fmt: skip
         return 0
@@ -816,9 +658,10 @@ def _audit(
 ) -> tuple[Any, dict[str, Path]]:
     """Run one audit on ``executor`` with a progress bar per stage; write its reports."""
     from .audit import run_audit
+    from .jobs import system_and_profile
     from .reports.audit_report import write_reports
 
-    sys_model, prof = _system_and_profile(system, profile)
+    sys_model, prof = system_and_profile(system, profile)
     start = time.perf_counter()
     with _reporter(as_json) as reporter:
         result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
@@ -843,7 +686,7 @@ def audit(
     system: SystemOpt = "quadrotor",
     profile: ProfileOpt = None,
     grid: Annotated[
-        GridShape | None, _grid_option("Kernel grid (default: the system file's).")
+        GridShape | None, grid_option("Kernel grid (default: the system file's).")
     ] = None,
     accuracy: Annotated[Accuracy, typer.Option(help="Kernels: fast or accurate.")] = Accuracy.fast,
     desired: Annotated[
@@ -1000,17 +843,13 @@ def gap_validate(
 
     Example: reachaudit gap validate --system cartpole --seeds 20 --out validation/
     """
-    from .core.outputs import finite, write_json
+    from .gap_validate import run_gap_validation
+    from .systems import load_system
 
     def body() -> int:
-        from .gap_validate import validate
-        from .reports.gap_report import write_validation_html
-        from .systems import load_system
-
         with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
-            doc = validate(load_system(system), seeds, flights, duration, case, workers, reporter)
-        write_json(out / "validation.json", finite(doc), sort_keys=True, strict=True)
-        write_validation_html(finite(doc), out)
+            doc = run_gap_validation(load_system(system), out, seeds, flights, duration, case,
+                                     workers, reporter)  # fmt: skip
         for name, rate in doc["correct_fraction"].items():
             err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
         err.print(f"wrote {out / 'validation.json'}, {out / 'validation.html'}")

@@ -19,7 +19,9 @@ import numpy as np
 import scipy.optimize
 
 from .core.executors import Executor, SerialExecutor, every_value, run_stage
+from .core.outputs import finite, write_json
 from .core.progress import Reporter
+from .pipeline.batches import BatchSettings
 from .pipeline.gap import SelectionSettings, alarm, diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
@@ -138,7 +140,8 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
         folder = Path(tmp)
         simulate_campaign(plant, folder / "logs", flights, duration, effects, seed=1000 + seed)
         logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
-        ingest_logs(logs, system, load_profile(system.name), folder / "ingest", seed=seed)
+        ingest_logs(logs, system, load_profile(system.name), folder / "ingest",
+                    BatchSettings(seed=seed))  # fmt: skip
         doc = diagnose(system, load_flights(system, folder / "ingest"), task.selection).doc
     truth = set(names) - {"outside_library"}
     selected = set(doc["selected"])
@@ -222,6 +225,25 @@ def validate(
         "false_alarms": false_alarms,
         "runs": rows,
     }
+
+
+def run_gap_validation(
+    system: System,
+    out: Path,
+    seeds: int = 5,
+    flights: int = 3,
+    duration: float = 30.0,
+    only: list[str] | None = None,
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
+) -> dict[str, Any]:
+    """:func:`validate`, written as ``out/validation.json`` and ``out/validation.html``."""
+    from .reports.gap_report import write_validation_html  # matplotlib: not in the workers
+
+    doc = finite(validate(system, seeds, flights, duration, only, executor, reporter))
+    write_json(out / "validation.json", doc, sort_keys=True, strict=True)
+    write_validation_html(doc, out)
+    return doc
 
 
 def _exact_channels(system: System) -> tuple[str, ...]:

@@ -34,8 +34,9 @@ from ..kernels.grid import Grid
 from ..kernels.safeset import SafeSet
 from ..kernels.sampled import SampledSettings
 from ..kernels.solver import DisturbanceBox, SolverSettings, solve
+from ..pipeline.batches import BatchSettings
 from ..pipeline.ingest import ingest_logs
-from ..pipeline.learn import learn_batches
+from ..pipeline.learn import LearnSettings, learn
 from ..pipeline.profiles import load_profile
 from ..systems import System, load_system
 from ..systems.tables import DisturbanceTable
@@ -100,11 +101,11 @@ def fly(
 
 def learn_tables(system: System, logs: list[Path], out: Path, seed: int) -> list[Path]:
     """Ingest ``logs`` and learn one GP batch per flight (cumulative); the table paths."""
-    result = ingest_logs(logs, system, load_profile(system.name), out / "ingest", seed=seed)
+    result = ingest_logs(logs, system, load_profile(system.name), out / "ingest",
+                         BatchSettings(seed=seed))  # fmt: skip
     if result.failures:
         raise ReachauditError(f"ingest failed: {result.failures}")
-    models = learn_batches(system, result.batches, out / "ingest", out,
-                           result.residual_tables(), seed=seed, restarts=1)  # fmt: skip
+    models = learn(system, result, out, LearnSettings(seed=seed, restarts=1))
     return [out / f"batch_{b.index}" / "disturbance.npz" for b in models]
 
 

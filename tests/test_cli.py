@@ -177,7 +177,7 @@ def test_console_script_is_installed() -> None:
 
 def test_the_choices_are_the_librarys_names() -> None:
     """The CLI's choice Enums hold exactly the names the library accepts."""
-    from reachaudit import cli
+    from reachaudit import options as cli
     from reachaudit.core.executors import EXECUTORS
     from reachaudit.kernels.solver import SolverSettings
     from reachaudit.replay.counterfactual import DESIRED, PLANTS
