@@ -5,12 +5,12 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 * **where**: the residual binned over the GP's input states, each bin's mean with a
   standard error, the larger of the one from the *effective* sample count (samples over
   the residual's correlation lag) and the bin's own (its samples' correlation within the
-  bin), significant where ``|mean| > t SE`` (t: Student's, on the effective samples, 5%
-  two-sided over all bins, Bonferroni), above 10% of the residual's RMS, and of the same
-  sign in every flight that visits the bin (a systematic gap replicates; a chance one
-  does not), judged once the log's command timing is corrected (always, selected or not);
-  and the stretches of time where the online-validation margin would fall below
-  ``lambda_L`` under the prior D0;
+  bin), significant where ``|mean| > t SE`` (t: Student's, on the degrees of freedom of
+  the less certain error estimate, 5% two-sided over all bins, Bonferroni), above 10% of
+  the residual's RMS, and of the same sign in every flight that visits the bin (a
+  systematic gap replicates; a chance one does not), judged once the log's command
+  timing is corrected (always, selected or not); and the stretches of time where the
+  online-validation margin would fall below ``lambda_L`` under the prior D0;
 * **which**: forward selection over the effect library (:mod:`.effects`), each
   candidate's parameters fitted by bounded least squares on the training flights and
   judged by its error on the **held-out** flight (leave one flight out; a single flight
@@ -269,8 +269,11 @@ def where(
             }
             regions.append((box, np.all(idx == key, axis=1)))
     # two-sided 5% over all bins at once (Bonferroni), Student's t: a bin's standard
-    # error is itself estimated from its n_eff effective samples, and with a normal
-    # quantile a bin of a few dozen samples would raise 5-10 times the alarms it should
+    # error is itself estimated, and with a normal quantile a bin of a few dozen
+    # effective samples would raise 5-10 times the alarms it should. Its degrees of
+    # freedom are those of the less certain of the two error estimates: n_eff - 1 for
+    # the one from effective samples, 3 n / window for the Bartlett-weighted one (the
+    # equivalent degrees of freedom of a Bartlett lag window, Priestley 1981, 6.2.4)
     alpha = 0.5 * settings.alpha / max(len(regions), 1)
     out = []
     for box, m in regions:
@@ -279,7 +282,8 @@ def where(
         mean, sd = float(r[m].mean()), float(r[m].std())
         se = max(sd / np.sqrt(m.sum() / lag), _local_error(r[m], place[m], window))
         n_eff = min(float(m.sum()) / lag, (sd / se) ** 2)
-        z = float(scipy.stats.t.isf(alpha, max(n_eff - 1, 1.0)))
+        df = max(min(n_eff - 1, 3.0 * float(m.sum()) / window), 1.0)
+        z = float(scipy.stats.t.isf(alpha, df))
         enough = settings.min_effective / 2 * lag
         if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, enough):
             out.append(
