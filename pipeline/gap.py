@@ -25,9 +25,7 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,6 +39,7 @@ from ..core.progress import Reporter
 from ..systems import System
 from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates
+from .ingest import IngestResult
 
 
 @dataclass(frozen=True)
@@ -72,23 +71,14 @@ class SelectionSettings:
         return dict(self.__dict__)
 
 
-def load_flights(system: System, ingest_dir: Path) -> list[FlightData]:
-    """Every ingested flight with residuals, in the order of ``ingest.json``."""
-    doc = json.loads((Path(ingest_dir) / "ingest.json").read_text())
+def load_flights(system: System, ingested: IngestResult) -> list[FlightData]:
+    """Every ingested flight with residuals, in flight order (its signals table read
+    from the ingest folder)."""
     out = []
-    for report in doc["flights"]:
-        folder = Path(ingest_dir) / report["flight_id"]
-        if not report.get("residuals") or not (folder / "residuals.parquet").exists():
-            continue
-        out.append(
-            FlightData.from_tables(
-                system,
-                report["flight_id"],
-                pl.read_parquet(folder / "residuals.parquet"),
-                pl.read_parquet(folder / "signals.parquet"),
-                report,
-            )
-        )
+    for f in ingested.flights:
+        if f.residuals is not None:
+            signals = pl.read_parquet(f.folder / "signals.parquet")
+            out.append(FlightData.from_tables(system, f.flight_id, f.residuals, signals, f.report))
     return out
 
 

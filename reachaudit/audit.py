@@ -107,6 +107,7 @@ class AuditResult:
     failures: list[dict[str, str]]
     manifest: dict[str, Any]
     plant: str
+    ingested: IngestResult
 
     @property
     def unsafe(self) -> bool:
@@ -247,6 +248,7 @@ def run_audit(
         ingested.failures + failures,
         manifest,
         plant.name,
+        ingested,
     )
 
 

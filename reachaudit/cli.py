@@ -20,7 +20,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -28,31 +27,10 @@ from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
 from . import __version__
+from . import options as opt
 from .core.errors import ReachauditError, UsageError
-from .options import (
-    Accuracy,
-    BatchModeOpt,
-    BatchWindowOpt,
-    Desired,
-    ExecutorKind,
-    ExecutorOpt,
-    GridShape,
-    JobsOpt,
-    JsonOpt,
-    LogsArg,
-    MaxSamplesOpt,
-    OutOpt,
-    PlantKind,
-    Precision,
-    ProfileOpt,
-    Rule,
-    RuleOpt,
-    SchedulerOpt,
-    SupervisorChoice,
-    SystemOpt,
-    ThresholdOpt,
-    grid_option,
-)  # fmt: skip
+from .core.executors import open_executor
+from .core.progress import reporter_for
 
 err = Console(stderr=True)
 
@@ -159,50 +137,14 @@ def _load_config(ctx: typer.Context, path: Path | None) -> None:
 def main(
     ctx: typer.Context,
     version: Annotated[
-        bool,
-        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
     ] = False,
-    config: Annotated[
-        Path | None,
-        typer.Option(
-            "--config",
-            help="TOML file of options, one table per command (\\[simulate] seed = 3).",
-            exists=False,
-        ),
-    ] = None,
-    debug: Annotated[
-        bool,
-        typer.Option(
-            "--debug",
-            help="Show the traceback of an error (also after the command, or REACHAUDIT_DEBUG=1).",
-        ),
-    ] = False,
+    config: opt.ConfigOpt = None,
+    debug: opt.DebugOpt = False,
 ) -> None:
     """reachaudit: was this flight safe, would it have been under a learned supervisor?"""
     ctx.meta["debug"] = ctx.meta.get("debug", False) or debug
     _load_config(ctx, config)
-
-
-def _parse_effects(items: list[str], gap_file: Path | None) -> dict[str, dict[str, float] | float]:
-    """``NAME=VALUE`` or ``NAME.PARAM=VALUE`` items, plus the effects a gap.json selected."""
-    from .jobs import selected_effects
-
-    effects: dict[str, Any] = dict(selected_effects(gap_file)) if gap_file is not None else {}
-    for item in items:
-        if "=" not in item:
-            raise UsageError(f"--effect {item!r}: write NAME=VALUE or NAME.PARAM=VALUE")
-        key, raw = item.split("=", 1)
-        try:
-            value = float(raw)
-        except ValueError:
-            raise UsageError(f"--effect {item!r}: {raw!r} is not a number") from None
-        if "." in key:
-            name, param = key.split(".", 1)
-            current = effects.get(name)
-            effects[name] = (current if isinstance(current, dict) else {}) | {param: value}
-        else:
-            effects[key] = value
-    return effects
 
 
 def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
@@ -218,64 +160,26 @@ def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
 
 
 @contextmanager
-def _workers(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Any]:
-    """The executor of a batch command, closed at the end (Ctrl-C included)."""
-    from .core.executors import make_executor
-
-    try:
-        executor = make_executor(kind, jobs, scheduler)
-    except (ValueError, RuntimeError, OSError) as exc:
-        raise UsageError(str(exc)) from None
-    try:
-        yield executor
-    except BaseException:  # Ctrl-C or a failure: the running tasks are not waited for
-        executor.close(abandon=True)
-        raise
-    executor.close()
-
-
-def _reporter(as_json: bool) -> Any:
-    """Progress bars on stderr, or JSON lines there with ``--json``."""
-    from .core.progress import JsonReporter, RichReporter
-
-    return JsonReporter() if as_json else RichReporter(err)
+def _engine(kind: str, jobs: int | None, scheduler: str | None, as_json: bool) -> Iterator[Any]:
+    """The executor of a batch command and its progress reporter, both closed at the end."""
+    with open_executor(kind, jobs, scheduler) as workers, reporter_for(as_json, err) as reporter:
+        yield workers, reporter
 
 
 @app.command()
 def simulate(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the logs and truth.json.")],
-    system: SystemOpt = "quadrotor",
+    out: opt.SimOutOpt,
+    system: opt.SystemOpt = "quadrotor",
     flights: Annotated[int, typer.Option(min=1, help="Number of flights.")] = 1,
-    duration: Annotated[
-        float | None, typer.Option(min=0.1, help="Flight length in s (default: system file).")
-    ] = None,
-    effect: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--effect",
-            "-e",
-            help="Unmodelled effect of EFFECTS.md: NAME=VALUE or NAME.PARAM=VALUE; repeatable.",
-        ),
-    ] = None,
-    effects_from: Annotated[
-        Path | None, typer.Option(help="Add the effects selected in a gap.json.")
-    ] = None,
-    fmt: Annotated[
-        str,
-        typer.Option(
-            "--format", "-f", help="mcap, mcap-ros1, mcap-json, bag, ros2-db3 or ros2-mcap."
-        ),
-    ] = "mcap",
+    duration: opt.SimDurationOpt = None,
+    effect: opt.EffectOpt = None,
+    effects_from: opt.EffectsFromOpt = None,
+    fmt: opt.FormatOpt = "mcap",
     seed: Annotated[int, typer.Option(help="Campaign seed; the same seed, the same logs.")] = 0,
     noise: Annotated[bool, typer.Option(help="Turbulence and estimation noise.")] = True,
-    mocap_latency: Annotated[
-        float | None,
-        typer.Option(min=0.0, help="Motion-capture latency in s (quadrotor pose; e.g. 0.007)."),
-    ] = None,
-    bag_compression: Annotated[
-        str, typer.Option(help="Chunk compression of ROS 1 bags: none, lz4 or bz2.")
-    ] = "lz4",
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    mocap_latency: opt.MocapLatencyOpt = None,
+    bag_compression: opt.BagCompressionOpt = "lz4",
+    as_json: opt.SummaryOpt = False,
 ) -> None:
     """Simulate flights of the true plant and write them as logs.
 
@@ -283,9 +187,10 @@ def simulate(
     --effect linear_drag=0.3 --format mcap --seed 7 --out logs/
     """
     from .jobs import SimulateSettings, run_simulate
+    from .options import parse_effects
 
     def body() -> None:
-        settings = SimulateSettings(flights, duration, _parse_effects(effect or [], effects_from),
+        settings = SimulateSettings(flights, duration, parse_effects(effect or [], effects_from),
                                     fmt, seed, noise, mocap_latency, bag_compression)  # fmt: skip
         start = time.perf_counter()
         with err.status(f"simulating {flights} {system} flight(s)") as status:
@@ -313,31 +218,29 @@ def _check_rule(rule: str, threshold: float) -> None:
 
 
 def _ingest(
-    logs: list[Path], system: str, profile: str | None, out: Path, executor: Any, as_json: bool
+    logs: list[Path], system: str, profile: str | None, out: Path, executor: Any, reporter: Any
 ) -> tuple[Any, Any]:
-    """Ingest ``logs`` into ``out`` with the default batches and a progress bar; the
-    system and the ingest result."""
+    """Ingest ``logs`` into ``out`` with the default batches; the system and the result."""
     from .jobs import run_ingest, system_and_profile
 
     model, prof = system_and_profile(system, profile)
-    with _reporter(as_json) as reporter:
-        return model, run_ingest(logs, model, prof, out, executor=executor, reporter=reporter)
+    return model, run_ingest(logs, model, prof, out, executor=executor, reporter=reporter)
 
 
 @app.command()
 def ingest(
-    logs: LogsArg,
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
-    profile: ProfileOpt = None,
-    batch_mode: BatchModeOpt = "cumulative",
-    batch_window: BatchWindowOpt = 3,
-    max_samples: MaxSamplesOpt = 4000,
+    logs: opt.LogsArg,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    profile: opt.ProfileOpt = None,
+    batch_mode: opt.BatchModeOpt = "cumulative",
+    batch_window: opt.BatchWindowOpt = 3,
+    max_samples: opt.MaxSamplesOpt = 4000,
     seed: Annotated[int, typer.Option(help="Seed of the batch thinning.")] = 0,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Read logs, align, differentiate, compute residuals and GP training batches.
 
@@ -354,7 +257,7 @@ def ingest(
     def body() -> int:
         model, prof = system_and_profile(system, profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
-        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             result = run_ingest(logs, model, prof, out, batching, workers, reporter)
         for f in result.flights:
             rows = f.report["rows"]
@@ -375,29 +278,21 @@ def ingest(
 
 @app.command()
 def learn(
-    logs: Annotated[
-        list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
-    ],
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
-    profile: ProfileOpt = None,
+    logs: opt.OrderedLogsArg,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    profile: opt.ProfileOpt = None,
     m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
-    batch_mode: BatchModeOpt = "cumulative",
-    batch_window: BatchWindowOpt = 3,
-    max_samples: MaxSamplesOpt = 4000,
+    batch_mode: opt.BatchModeOpt = "cumulative",
+    batch_window: opt.BatchWindowOpt = 3,
+    max_samples: opt.MaxSamplesOpt = 4000,
     restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
-    fallback: Annotated[
-        float | None,
-        typer.Option(
-            help="Use the prior D0 where the GP's latent sigma exceeds this fraction of "
-            "sigma_f (it knows nothing there), e.g. 0.9; default: the paper's plain rule."
-        ),
-    ] = None,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    fallback: opt.FallbackOpt = None,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Fit GP disturbance models batch after batch and tabulate D(x) on the grid.
 
@@ -415,7 +310,7 @@ def learn(
         model, prof = system_and_profile(system, profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
         settings = LearnSettings(m, seed, restarts, fallback)
-        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             done = run_learn(logs, model, prof, out, batching, settings, workers, reporter)
         result = done.ingested
         for b in done.models:
@@ -435,43 +330,30 @@ def learn(
 
 @app.command()
 def kernel(
-    out: Annotated[Path, typer.Option("--out", "-o", help="The safe-set file (.npz).")],
-    system: SystemOpt = "quadrotor",
-    disturbance: Annotated[
-        Path | None, typer.Option(help="A disturbance table (disturbance.npz): D = mu +/- m sigma.")
-    ] = None,
-    prior_scale: Annotated[
-        float, typer.Option(min=0.0, help="Scale the width of the prior D0 about its centre.")
-    ] = 1.0,
-    grid: Annotated[
-        GridShape | None,
-        grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
-    ] = None,
-    accuracy: Annotated[
-        Accuracy, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")
-    ] = Accuracy.accurate,
+    out: opt.SafeSetOutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    disturbance: opt.TableOpt = None,
+    prior_scale: opt.PriorScaleOpt = 1.0,
+    grid: opt.KernelGridOpt = None,
+    accuracy: opt.AccuracyOpt = opt.Accuracy.accurate,
     tol: Annotated[float, typer.Option(help="Convergence: max |dV| per 0.1 s of tau.")] = 1e-4,
-    dtype: Annotated[Precision, typer.Option(help="Floating-point precision.")] = Precision.float64,
-    period: Annotated[
-        float | None,
-        typer.Option(
-            min=0.0,
-            help="Control period [s] of the sampled-data kernel the supervisors decide with "
-            "(default: the system's command rate; 0: none).",
-        ),
-    ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
+    dtype: Annotated[
+        opt.Precision, typer.Option(help="Floating-point precision.")
+    ] = opt.Precision.float64,
+    period: opt.PeriodOpt = None,
+    as_json: opt.SummaryOpt = False,
 ) -> None:
     """Compute a discriminating kernel (HJI safe set) and write the safe-set file, with the
     sampled-data kernel for the system's control period.
 
     Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
     """
+    from .core.progress import solver_bar
     from .jobs import KernelSettings, run_kernel
 
     def body() -> None:
         settings = KernelSettings(grid, accuracy, tol, dtype, period, disturbance, prior_scale)
-        with _solve_bar(f"kernel {system}", tol) as progress:
+        with solver_bar(f"kernel {system}", tol, err) as progress:
             done = run_kernel(system, out, settings, progress, err.status)
         sol, safe = done.solution, done.safe
         state = "converged" if sol.converged else "[yellow]NOT converged[/]"
@@ -492,77 +374,27 @@ def kernel(
     _run(body)
 
 
-@contextmanager
-def _solve_bar(label: str, tol: float) -> Iterator[Any]:
-    """A progress bar that fills as log10(residual) falls from 1 towards log10(tol);
-    yields the solver's progress callback."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    columns = (TextColumn("[progress.description]{task.description}"), BarColumn(),
-               TextColumn("{task.fields[status]}"), TimeElapsedColumn())  # fmt: skip
-    scale = np.log10(max(tol, 1e-300))
-    with Progress(*columns, console=err) as bar:
-        task = bar.add_task(label, total=1.0, status="")
-
-        def progress(tau: float, residual: float, iterations: int) -> None:
-            done = (1 - np.log10(max(residual, tol))) / (1 - scale) if residual > 0 else 1
-            status = f"tau {tau:5.2f} s  residual {residual:.2e}  steps {iterations}"
-            bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
-
-        yield progress
-
-
 @app.command()
 def replay(
-    logs: LogsArg,
-    safe_set: Annotated[Path, typer.Option("--safe-set", help="A safe-set file (.npz).")],
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
-    supervisor: Annotated[
-        SupervisorChoice, typer.Option(help="Which supervisors replay the flights.")
-    ] = SupervisorChoice.both,
-    plant: Annotated[
-        PlantKind,
-        typer.Option(
-            help="What moves the counterfactual state: learned (GP mean + the flight's "
-            "innovation; without a model the recorded residual), learned-mean, recorded or "
-            "truth."
-        ),
-    ] = PlantKind.learned,
-    plant_model: Annotated[
-        Path | None,
-        typer.Option(
-            help="The learned plant's disturbance table (its GP mean; default: --disturbance's)."
-        ),
-    ] = None,
-    disturbance: Annotated[
-        Path | None,
-        typer.Option(help="D(x) of the safe set, for the validated supervisor (default: prior)."),
-    ] = None,
-    truth: Annotated[
-        Path | None,
-        typer.Option(
-            help="truth.json of simulated logs (default: beside each log); --plant truth."
-        ),
-    ] = None,
-    desired: Annotated[
-        Desired, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
-    ] = Desired.controller,
-    policy: Annotated[
-        Path | None,
-        typer.Option(
-            help="A learned PGSD policy (paper fig1's policies/*.json) as the desired "
-            "controller, in place of the task controller."
-        ),
-    ] = None,
-    rule: RuleOpt = Rule.sampled,
-    threshold: ThresholdOpt = 0.0,
-    profile: ProfileOpt = None,
+    logs: opt.LogsArg,
+    safe_set: opt.SafeSetOpt,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    supervisor: opt.SupervisorOpt = opt.SupervisorChoice.both,
+    plant: opt.PlantOpt = opt.PlantKind.learned,
+    plant_model: opt.PlantModelOpt = None,
+    disturbance: opt.BoundOpt = None,
+    truth: opt.TruthOpt = None,
+    desired: opt.DesiredOpt = opt.Desired.controller,
+    policy: opt.PolicyOpt = None,
+    rule: opt.RuleOpt = opt.Rule.sampled,
+    threshold: opt.ThresholdOpt = 0.0,
+    profile: opt.ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Replay flights counterfactually under the standard and online-validated supervisors.
 
@@ -579,24 +411,12 @@ def replay(
         settings = ReplaySettings(kinds, str(plant), str(desired), str(rule), threshold, seed)
         inputs = ReplayInputs(safe_set, disturbance, plant_model, truth, policy)
         inputs.check(settings)
-        with _workers(executor, jobs, scheduler) as workers:
-            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
-            with _reporter(as_json) as reporter:
-                doc = run_replay(sys_model, result, out, inputs, settings, workers, reporter,
-                                 status=err.status)  # fmt: skip
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
+            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, reporter)
+            doc = run_replay(sys_model, result, out, inputs, settings, workers, reporter,
+                             status=err.status)  # fmt: skip
         findings = unsafe(doc)
-        for fail in doc["failures"]:
-            err.print(f"[red]failed[/] {escape(fail['flight'])}: {escape(fail['error'])}")
-        for fid, per in doc["flights"].items():
-            line = "  ".join(
-                f"{k}: {m['violations']} violations, {m['collisions']} collisions"
-                for k, m in per.items()
-            )
-            err.print(f"{escape(fid)}  {line}")
-            for kind, m in per.items():
-                for e in m["events"] if kind != "recorded" else []:
-                    err.print(f"  {kind} {e['kind']} at {e['t']:.2f} s: {e['cause']}: "
-                              f"{escape(e['detail'])}")  # fmt: skip
+        _print_replay(doc)
         err.print(f"wrote {out / 'replay.json'} (plant {doc.get('plant', plant)})")
         if as_json:
             typer.echo(json.dumps({"replay": str(out / "replay.json"), "unsafe": findings,
@@ -608,22 +428,32 @@ def replay(
     raise typer.Exit(_run(body, out, "replay"))
 
 
+def _print_replay(doc: dict[str, Any]) -> None:
+    """Per flight and supervisor: violations, collisions and each exit with its cause."""
+    for fail in doc["failures"]:
+        err.print(f"[red]failed[/] {escape(fail['flight'])}: {escape(fail['error'])}")
+    for fid, per in doc["flights"].items():
+        line = "  ".join(
+            f"{k}: {m['violations']} violations, {m['collisions']} collisions"
+            for k, m in per.items()
+        )
+        err.print(f"{escape(fid)}  {line}")
+        for kind, m in per.items():
+            for e in m["events"] if kind != "recorded" else []:
+                err.print(f"  {kind} {e['kind']} at {e['t']:.2f} s: {e['cause']}: "
+                          f"{escape(e['detail'])}")  # fmt: skip
+
+
 @app.command()
 def paper(
-    figure: Annotated[
-        str, typer.Argument(help="fig1 (cart-pole PGSD), fig3, fig4 (one experiment: both), fig5.")
-    ],
-    out: OutOpt,
-    grid: Annotated[
-        GridShape | None, grid_option("Kernel grid (default 41^3; cart-pole: 21^4).")
-    ] = None,
+    figure: opt.FigureArg,
+    out: opt.OutOpt,
+    grid: opt.PaperGridOpt = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the flights (fig1: the first).")] = None,
     seeds: Annotated[int, typer.Option(min=1, help="fig1: number of seeds.")] = 5,
-    duration: Annotated[
-        float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
-    ] = None,
-    rule: RuleOpt = Rule.sampled,
-    threshold: ThresholdOpt = 0.0,
+    duration: opt.PaperDurationOpt = None,
+    rule: opt.RuleOpt = opt.Rule.sampled,
+    threshold: opt.ThresholdOpt = 0.0,
     alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
     horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
 ) -> None:
@@ -663,7 +493,7 @@ def _audit(
 
     sys_model, prof = system_and_profile(system, profile)
     start = time.perf_counter()
-    with _reporter(as_json) as reporter:
+    with reporter_for(as_json, err) as reporter:
         result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
         files = write_reports(result, executor, reporter)
     for fail in result.failures:
@@ -681,24 +511,22 @@ def _audit(
 
 @app.command()
 def audit(
-    logs: LogsArg,
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
-    profile: ProfileOpt = None,
-    grid: Annotated[
-        GridShape | None, grid_option("Kernel grid (default: the system file's).")
-    ] = None,
-    accuracy: Annotated[Accuracy, typer.Option(help="Kernels: fast or accurate.")] = Accuracy.fast,
-    desired: Annotated[
-        Desired, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
-    ] = Desired.controller,
-    rule: RuleOpt = Rule.sampled,
-    threshold: ThresholdOpt = 0.0,
+    logs: opt.LogsArg,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    profile: opt.ProfileOpt = None,
+    grid: opt.AuditGridOpt = None,
+    accuracy: Annotated[
+        opt.Accuracy, typer.Option(help="Kernels: fast or accurate.")
+    ] = opt.Accuracy.fast,
+    desired: opt.DesiredOpt = opt.Desired.controller,
+    rule: opt.RuleOpt = opt.Rule.sampled,
+    threshold: opt.ThresholdOpt = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
 
@@ -710,7 +538,7 @@ def audit(
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
                                  rule=rule, threshold=threshold)  # fmt: skip
-        with _workers(executor, jobs, scheduler) as workers:
+        with open_executor(executor, jobs, scheduler) as workers:
             result, files = _audit(logs, system, profile, out, settings, workers, as_json)
         if as_json:
             typer.echo(
@@ -728,8 +556,8 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
         "reachaudit-demo"
     ),
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
     runs), and audit the paper's experiment 2 (2 quadrotor flights under a prior ten times
@@ -737,37 +565,24 @@ def demo(
 
     Example: reachaudit demo --out reachaudit-demo
     """
-    from . import data
     from .audit import AuditSettings
-
-    cases = (("quadrotor", "quadrotor", "*.mcap", True), ("cartpole", "cartpole", "*.bag", True),
-             ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False))  # fmt: skip
+    from .diagnosis import run_gap
+    from .jobs import demo_cases
 
     def body() -> int:
-        from .core.runs import set_aside
-
-        sample = Path(data.__file__).parent / "sample"
-        for _, folder, _, _ in cases:
-            if (out / folder).is_dir():
-                set_aside(out / folder)
-        for system, folder, pattern, gap in cases:
-            logs = sorted((sample / folder).glob(pattern))
-            if not logs:
-                raise UsageError(f"no sample logs in {sample / folder}: reinstall reachaudit")
-            with _workers(executor, jobs, None) as workers:
-                result, _ = _audit(logs, system, None, out / folder, AuditSettings(), workers)
-                if gap:
-                    from .diagnosis import run_gap
-
-                    with _reporter(False) as reporter:
-                        diag = run_gap(result.system, out / folder / "ingest", out / folder,
-                                       executor=workers, reporter=reporter)  # fmt: skip
+        cases = demo_cases(out)
+        for case in cases:
+            where = out / case.folder
+            with open_executor(executor, jobs, None) as workers:
+                result, _ = _audit(case.logs, case.system, None, where, AuditSettings(), workers)
+                if case.gap:
+                    with reporter_for(False, err) as reporter:
+                        diag = run_gap(result.system, result.ingested, where, executor=workers,
+                                       reporter=reporter)  # fmt: skip
                     err.print(f"gap: {diag.doc['verdict']}")
-        err.print(
-            "demo reports: "
-            + ", ".join(str(out / folder / "report.html") for _, folder, _, _ in cases)
-            + " (report.pdf beside each; gap.html and gap.pdf beside the first two)"
-        )
+        reports = ", ".join(str(out / case.folder / "report.html") for case in cases)
+        err.print(f"demo reports: {reports} (report.pdf beside each; gap.html and gap.pdf "
+                  "beside the first two)")  # fmt: skip
         return 0
 
     raise typer.Exit(_run(body, out, "demo"))
@@ -775,17 +590,15 @@ def demo(
 
 @app.command()
 def gap(
-    logs: LogsArg,
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
-    profile: ProfileOpt = None,
-    safety: Annotated[
-        bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
-    ] = True,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    logs: opt.LogsArg,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
+    profile: opt.ProfileOpt = None,
+    safety: opt.SafetyOpt = True,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Diagnose the sim-to-real gap: where the nominal model fails and which effect explains it.
 
@@ -797,13 +610,11 @@ def gap(
     from .diagnosis import GapSettings, run_gap
 
     def body() -> int:
-        with _workers(executor, jobs, scheduler) as workers:
-            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, as_json)
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
+            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, reporter)
             if not result.flights:
                 raise UsageError("no log could be read")
-            with _reporter(as_json) as reporter:
-                diag = run_gap(sys_model, out / "ingest", out, GapSettings(safety), workers,
-                               reporter)  # fmt: skip
+            diag = run_gap(sys_model, result, out, GapSettings(safety), workers, reporter)
         err.print(diag.doc["verdict"])
         err.print(f"wrote {', '.join(map(str, diag.files))}")
         for fail in result.failures:
@@ -820,19 +631,16 @@ def gap(
 
 @app.command("gap-validate", hidden=True)
 def gap_validate(
-    out: OutOpt,
-    system: SystemOpt = "quadrotor",
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor",
     seeds: Annotated[int, typer.Option(min=1, help="Seeds per case.")] = 5,
     flights: Annotated[int, typer.Option(min=1, help="Flights per run.")] = 3,
     duration: Annotated[float, typer.Option(min=5.0, help="Flight length in s.")] = 30.0,
-    case: Annotated[
-        list[str] | None,
-        typer.Option(help="Only these cases (an effect, none, pair, outside_library)."),
-    ] = None,
-    executor: ExecutorOpt = ExecutorKind.processes,
-    jobs: JobsOpt = None,
-    scheduler: SchedulerOpt = None,
-    as_json: JsonOpt = False,
+    case: opt.CaseOpt = None,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Judge the gap diagnosis on simulated flights whose truth is known.
 
@@ -847,7 +655,7 @@ def gap_validate(
     from .systems import load_system
 
     def body() -> int:
-        with _workers(executor, jobs, scheduler) as workers, _reporter(as_json) as reporter:
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             doc = run_gap_validation(load_system(system), out, seeds, flights, duration, case,
                                      workers, reporter)  # fmt: skip
         for name, rate in doc["correct_fraction"].items():

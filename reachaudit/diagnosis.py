@@ -19,6 +19,7 @@ from .core.progress import Reporter
 from .gap_safety import safety_check
 from .pipeline.effects import FlightData
 from .pipeline.gap import Diagnosis, SelectionSettings, diagnose, load_flights
+from .pipeline.ingest import IngestResult
 from .replay.counterfactual import RecordedFlight
 from .replay.divergence import divergence
 from .reports.gap_report import write_gap_reports
@@ -57,20 +58,21 @@ class GapResult:
 
 def run_gap(
     system: System,
-    ingest_dir: Path,
+    ingested: IngestResult,
     out: Path,
     settings: GapSettings = GapSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
 ) -> GapResult:
-    """Diagnose the flights of an ingest folder and write ``gap.json``, ``gap.html`` and
+    """Diagnose the ingested flights and write ``gap.json``, ``gap.html`` and
     ``gap.pdf`` into ``out``; each stage runs on ``executor`` (one task per channel, flight,
     or side of the safety check)."""
     workers = executor or SerialExecutor()
-    flights = load_flights(system, ingest_dir)
+    flights = load_flights(system, ingested)
+    folders = {f.flight_id: f.folder for f in ingested.flights}
     diagnosis = diagnose(system, flights, settings.selection, workers, reporter)
     doc = dict(diagnosis.doc) | {"settings": settings.as_dict()}
-    recorded = [RecordedFlight.load(system, ingest_dir / fid) for fid in doc["logs"]]
+    recorded = [RecordedFlight.load(system, folders[fid]) for fid in doc["logs"]]
     if system.simulator:
         doc["trajectory"] = divergence(system, recorded, diagnosis.effect_params(),
                                        executor=workers, reporter=reporter)  # fmt: skip

@@ -140,9 +140,9 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
         folder = Path(tmp)
         simulate_campaign(plant, folder / "logs", flights, duration, effects, seed=1000 + seed)
         logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
-        ingest_logs(logs, system, load_profile(system.name), folder / "ingest",
-                    BatchSettings(seed=seed))  # fmt: skip
-        doc = diagnose(system, load_flights(system, folder / "ingest"), task.selection).doc
+        ingested = ingest_logs(logs, system, load_profile(system.name), folder / "ingest",
+                               BatchSettings(seed=seed))  # fmt: skip
+        doc = diagnose(system, load_flights(system, ingested), task.selection).doc
     truth = set(names) - {"outside_library"}
     selected = set(doc["selected"])
     groups = [set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]]

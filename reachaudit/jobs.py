@@ -241,3 +241,37 @@ def run_paper(figure: str, out: Path, settings: PaperSettings) -> list[Path]:
     result = run(out, s.grid or (41, 41, 41), first, s.duration or 60.0, rule=s.rule,
                  threshold=s.threshold)  # fmt: skip
     return write(result, out)
+
+
+@dataclass(frozen=True)
+class DemoCase:
+    """One audit of the demo: the system, its output folder's name, the bundled logs,
+    and whether the gap diagnosis runs too."""
+
+    system: str
+    folder: str
+    logs: list[Path]
+    gap: bool
+
+
+def demo_cases(out: Path) -> list[DemoCase]:
+    """The demo's audits of the bundled sample logs (3 quadrotor flights, 3 cart-pole
+    runs, the paper's experiment 2); earlier results in ``out`` are set aside."""
+    from . import data
+    from .core.runs import set_aside
+
+    sample = Path(data.__file__).parent / "sample"
+    cases = []
+    for system, folder, pattern, gap in (
+        ("quadrotor", "quadrotor", "*.mcap", True),
+        ("cartpole", "cartpole", "*.bag", True),
+        ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False),
+    ):
+        logs = sorted((sample / folder).glob(pattern))
+        if not logs:
+            raise UsageError(f"no sample logs in {sample / folder}: reinstall reachaudit")
+        cases.append(DemoCase(system, folder, logs, gap))
+    for case in cases:
+        if (out / case.folder).is_dir():
+            set_aside(out / case.folder)
+    return cases

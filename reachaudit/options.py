@@ -9,6 +9,8 @@ from typing import Annotated, Any
 
 import typer
 
+from .core.errors import UsageError
+
 # The choices, as the library names them (tests/test_cli.py checks them against
 # EXECUTORS, RULES, SUPERVISORS, PLANTS, DESIRED and the solver's presets).
 ExecutorKind = StrEnum("ExecutorKind", [(v, v) for v in ("processes", "serial", "dask")])
@@ -102,3 +104,156 @@ BatchWindowOpt = Annotated[int, typer.Option(min=1, help="Flights per sliding ba
 MaxSamplesOpt = Annotated[
     int, typer.Option(min=10, help="Samples per GP batch after grid thinning.")
 ]
+SummaryOpt = Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")]
+
+# simulate
+SimOutOpt = Annotated[Path, typer.Option("--out", "-o", help="Folder for the logs and truth.json.")]
+SimDurationOpt = Annotated[
+    float | None, typer.Option(min=0.1, help="Flight length in s (default: system file).")
+]
+EffectOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--effect", "-e",
+        help="Unmodelled effect of EFFECTS.md: NAME=VALUE or NAME.PARAM=VALUE; repeatable.",
+    ),
+]  # fmt: skip
+EffectsFromOpt = Annotated[
+    Path | None, typer.Option(help="Add the effects selected in a gap.json.")
+]
+FormatOpt = Annotated[
+    str,
+    typer.Option("--format", "-f", help="mcap, mcap-ros1, mcap-json, bag, ros2-db3 or ros2-mcap."),
+]
+MocapLatencyOpt = Annotated[
+    float | None,
+    typer.Option(min=0.0, help="Motion-capture latency in s (quadrotor pose; e.g. 0.007)."),
+]
+BagCompressionOpt = Annotated[
+    str, typer.Option(help="Chunk compression of ROS 1 bags: none, lz4 or bz2.")
+]
+
+# learn
+OrderedLogsArg = Annotated[
+    list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
+]
+FallbackOpt = Annotated[
+    float | None,
+    typer.Option(
+        help="Use the prior D0 where the GP's latent sigma exceeds this fraction of sigma_f "
+        "(it knows nothing there), e.g. 0.9; default: the paper's plain rule."
+    ),
+]
+
+# kernel
+SafeSetOutOpt = Annotated[Path, typer.Option("--out", "-o", help="The safe-set file (.npz).")]
+TableOpt = Annotated[
+    Path | None, typer.Option(help="A disturbance table (disturbance.npz): D = mu +/- m sigma.")
+]
+PriorScaleOpt = Annotated[
+    float, typer.Option(min=0.0, help="Scale the width of the prior D0 about its centre.")
+]
+KernelGridOpt = Annotated[
+    GridShape | None,
+    grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
+]
+AccuracyOpt = Annotated[Accuracy, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")]
+PeriodOpt = Annotated[
+    float | None,
+    typer.Option(
+        min=0.0,
+        help="Control period [s] of the sampled-data kernel the supervisors decide with "
+        "(default: the system's command rate; 0: none).",
+    ),
+]
+
+# replay
+SafeSetOpt = Annotated[Path, typer.Option("--safe-set", help="A safe-set file (.npz).")]
+SupervisorOpt = Annotated[
+    SupervisorChoice, typer.Option(help="Which supervisors replay the flights.")
+]
+PlantOpt = Annotated[
+    PlantKind,
+    typer.Option(
+        help="What moves the counterfactual state: learned (GP mean + the flight's innovation; "
+        "without a model the recorded residual), learned-mean, recorded or truth."
+    ),
+]
+PlantModelOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="The learned plant's disturbance table (its GP mean; default: --disturbance's)."
+    ),
+]
+BoundOpt = Annotated[
+    Path | None,
+    typer.Option(help="D(x) of the safe set, for the validated supervisor (default: prior)."),
+]
+TruthOpt = Annotated[
+    Path | None,
+    typer.Option(help="truth.json of simulated logs (default: beside each log); --plant truth."),
+]
+PolicyOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="A learned PGSD policy (paper fig1's policies/*.json) as the desired controller, "
+        "in place of the task controller."
+    ),
+]
+
+# paper, audit, gap
+FigureArg = Annotated[
+    str, typer.Argument(help="fig1 (cart-pole PGSD), fig3, fig4 (one experiment: both), fig5.")
+]
+PaperGridOpt = Annotated[
+    GridShape | None, grid_option("Kernel grid (default 41^3; cart-pole: 21^4).")
+]
+PaperDurationOpt = Annotated[
+    float | None, typer.Option(min=5.0, help="Flight length in s (default 60; fig1: 100).")
+]
+AuditGridOpt = Annotated[GridShape | None, grid_option("Kernel grid (default: the system file's).")]
+SafetyOpt = Annotated[
+    bool, typer.Option(help="Compare D(x) and the kernel with and without the effects.")
+]
+CaseOpt = Annotated[
+    list[str] | None,
+    typer.Option(help="Only these cases (an effect, none, pair, outside_library)."),
+]
+
+# the application's own options
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config", help="TOML file of options, one table per command (\\[simulate] seed = 3)."
+    ),
+]
+DebugOpt = Annotated[
+    bool,
+    typer.Option(
+        "--debug",
+        help="Show the traceback of an error (also after the command, or REACHAUDIT_DEBUG=1).",
+    ),
+]
+
+
+def parse_effects(items: list[str], gap_file: Path | None) -> dict[str, Any]:
+    """``--effect NAME=VALUE`` or ``NAME.PARAM=VALUE`` items over the effects a gap.json
+    selected (``--effects-from``)."""
+    from .jobs import selected_effects
+
+    effects: dict[str, Any] = dict(selected_effects(gap_file)) if gap_file is not None else {}
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--effect {item!r}: write NAME=VALUE or NAME.PARAM=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = float(raw)
+        except ValueError:
+            raise UsageError(f"--effect {item!r}: {raw!r} is not a number") from None
+        if "." in key:
+            name, param = key.split(".", 1)
+            current = effects.get(name)
+            effects[name] = (current if isinstance(current, dict) else {}) | {param: value}
+        else:
+            effects[key] = value
+    return effects

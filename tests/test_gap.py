@@ -29,8 +29,8 @@ def _diagnose(system, root: Path, flights: int, effects: dict, seed: int, **kw) 
     simulate_campaign(system, root / "logs", flights, 30.0, effects, seed=seed, **kw)
     logs = sorted(p for p in (root / "logs").iterdir() if p.name != "truth.json")
     base = load_system(system.name)
-    ingest_logs(logs, base, load_profile(base.name), root / "ingest")
-    return diagnose(base, load_flights(base, root / "ingest")).doc
+    ingested = ingest_logs(logs, base, load_profile(base.name), root / "ingest")
+    return diagnose(base, load_flights(base, ingested)).doc
 
 
 def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: Path) -> None:
@@ -119,8 +119,7 @@ def test_guard_features_are_smoothed_like_the_residual(tmp_path: Path) -> None:
     candidate's feature is its value through the same kernel, segment by segment."""
     sample = tmp_path / "ingest"
     logs = sorted((ROOT / "quadrotor").glob("*.mcap"))[:1]
-    ingest_logs(logs, QUAD, load_profile("quadrotor"), sample)
-    (flight,) = load_flights(QUAD, sample)
+    (flight,) = load_flights(QUAD, ingest_logs(logs, QUAD, load_profile("quadrotor"), sample))
     ground = next(c for c in candidates(QUAD) if c.name == "ground_effect")
     p = np.array([0.4])
     raw, smooth = ground.raw(flight, p), ground.feature(flight, p)
@@ -131,9 +130,9 @@ def test_guard_features_are_smoothed_like_the_residual(tmp_path: Path) -> None:
 
 
 def test_guard_contact_and_saturation_samples_are_left_out(tmp_path: Path) -> None:
-    ingest_logs(sorted((ROOT / "quadrotor").glob("*.mcap"))[:1], QUAD,
-                load_profile("quadrotor"), tmp_path)  # fmt: skip
-    (flight,) = load_flights(QUAD, tmp_path)
+    ingested = ingest_logs(sorted((ROOT / "quadrotor").glob("*.mcap"))[:1], QUAD,
+                           load_profile("quadrotor"), tmp_path)  # fmt: skip
+    (flight,) = load_flights(QUAD, ingested)
     import polars as pl
 
     table = pl.read_parquet(next(tmp_path.glob("*/residuals.parquet")))
@@ -157,8 +156,8 @@ def test_guard_an_effect_in_a_region_never_flown_is_not_excited(tmp_path: Path) 
                                 controller=ctrl, initial=np.array([1.5, 0.0, 420.0]))  # fmt: skip
         msgs = SENSORS["quadrotor_default"](QUAD, truth, rng, EPOCH_NS + i * 10**12)
         logs.append(write_log(msgs, tmp_path / f"hover{i}.mcap", "mcap", {}))
-    ingest_logs(logs, QUAD, load_profile("quadrotor"), tmp_path / "ingest")
-    doc = diagnose(QUAD, load_flights(QUAD, tmp_path / "ingest")).doc
+    ingested = ingest_logs(logs, QUAD, load_profile("quadrotor"), tmp_path / "ingest")
+    doc = diagnose(QUAD, load_flights(QUAD, ingested)).doc
     ground = next(e for e in doc["effects"] if e["name"] == "ground_effect")
     assert not ground["excited"] and "ground_effect" not in doc["selected"]
 

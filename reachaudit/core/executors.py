@@ -28,12 +28,13 @@ import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
-from .errors import InputError, ReachauditError
+from .errors import InputError, ReachauditError, UsageError
 from .progress import Reporter
 
 EXECUTORS = ("serial", "processes", "dask")
@@ -396,3 +397,19 @@ def make_executor(
     if kind == "processes":
         return ProcessExecutor(jobs, retries=retries)
     return DaskExecutor(scheduler, jobs, retries=retries)
+
+
+@contextmanager
+def open_executor(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Executor]:
+    """:func:`make_executor` for one command, closed at the end; on Ctrl-C or a failure
+    the running tasks are abandoned, not waited for."""
+    try:
+        executor = make_executor(kind, jobs, scheduler)
+    except (ValueError, RuntimeError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        yield executor
+    except BaseException:
+        executor.close(abandon=True)
+        raise
+    executor.close()

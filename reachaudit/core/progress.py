@@ -9,8 +9,11 @@ the rate and the time left; :class:`JsonReporter` writes one JSON object per eve
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import IO, Any
 
 from rich.console import Console
@@ -131,3 +134,26 @@ class JsonReporter(Reporter):
         s = self._state[stage]
         self._emit({"event": "finish", "stage": stage, "done": s["done"], "failed": s["failed"],
                     "seconds": round(time.monotonic() - s["t0"], 3)})  # fmt: skip
+
+
+def reporter_for(as_json: bool, console: Console | None = None) -> Reporter:
+    """Progress bars on ``console`` (stderr), or JSON lines on stderr with ``--json``."""
+    return JsonReporter() if as_json else RichReporter(console)
+
+
+@contextmanager
+def solver_bar(label: str, tol: float, console: Console | None = None) -> Iterator[Any]:
+    """A bar that fills as log10 of the solver's residual falls from 1 towards
+    log10(tol); yields the solver's ``progress(tau, residual, steps)`` callback."""
+    columns = (TextColumn("[progress.description]{task.description}"), BarColumn(),
+               TextColumn("{task.fields[status]}"), TimeElapsedColumn())  # fmt: skip
+    scale = math.log10(max(tol, 1e-300))
+    with Progress(*columns, console=console or Console(stderr=True)) as bar:
+        task = bar.add_task(label, total=1.0, status="")
+
+        def progress(tau: float, residual: float, steps: int) -> None:
+            done = (1 - math.log10(max(residual, tol))) / (1 - scale) if residual > 0 else 1
+            status = f"tau {tau:5.2f} s  residual {residual:.2e}  steps {steps}"
+            bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
+
+        yield progress
