@@ -221,10 +221,11 @@ def _ingest(
     logs: list[Path], system: str, profile: str | None, out: Path, executor: Any, reporter: Any
 ) -> tuple[Any, Any]:
     """Ingest ``logs`` into ``out`` with the default batches; the system and the result."""
-    from .jobs import run_ingest, system_and_profile
+    from .jobs import system_and_profile
+    from .pipeline.ingest import ingest_logs
 
     model, prof = system_and_profile(system, profile)
-    return model, run_ingest(logs, model, prof, out, executor=executor, reporter=reporter)
+    return model, ingest_logs(logs, model, prof, out, executor=executor, reporter=reporter)
 
 
 @app.command()
@@ -251,14 +252,15 @@ def ingest(
     listed with the reason and the others go on; the exit code is then 2.
     """
 
-    from .jobs import run_ingest, system_and_profile
+    from .jobs import system_and_profile
     from .pipeline.batches import BatchSettings
+    from .pipeline.ingest import ingest_logs
 
     def body() -> int:
         model, prof = system_and_profile(system, profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            result = run_ingest(logs, model, prof, out, batching, workers, reporter)
+            result = ingest_logs(logs, model, prof, out, batching, workers, reporter=reporter)
         for f in result.flights:
             rows = f.report["rows"]
             nwarn = len(f.report["warnings"])
@@ -651,13 +653,13 @@ def gap_validate(
 
     Example: reachaudit gap validate --system cartpole --seeds 20 --out validation/
     """
-    from .gap_validate import run_gap_validation
+    from .gap_validate import ValidationSettings, run_gap_validation
     from .systems import load_system
 
     def body() -> int:
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            doc = run_gap_validation(load_system(system), out, seeds, flights, duration, case,
-                                     workers, reporter)  # fmt: skip
+            settings = ValidationSettings(seeds, flights, duration, tuple(case) if case else None)
+            doc = run_gap_validation(load_system(system), out, settings, workers, reporter)
         for name, rate in doc["correct_fraction"].items():
             err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")
         err.print(f"wrote {out / 'validation.json'}, {out / 'validation.html'}")

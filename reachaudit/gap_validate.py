@@ -177,26 +177,36 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class ValidationSettings:
+    """A validation: ``seeds`` per case, each ``flights`` simulated flights of
+    ``duration`` s; ``cases`` only these (None: every case); the diagnosis run with
+    ``selection``."""
+
+    seeds: int = 5
+    flights: int = 3
+    duration: float = 30.0
+    cases: tuple[str, ...] | None = None
+    selection: SelectionSettings = SelectionSettings()
+
+
 def validate(
     system: System,
-    seeds: int = 5,
-    flights: int = 3,
-    duration: float = 30.0,
-    only: list[str] | None = None,
+    settings: ValidationSettings = ValidationSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
-    selection: SelectionSettings = SelectionSettings(),
 ) -> dict[str, Any]:
-    """The confusion table, parameter errors and RMS recovery over ``seeds`` per case,
-    the diagnosis run with ``selection``; one task per case and seed on ``executor``
-    (default: here, in order)."""
+    """The confusion table, false alarms per channel, parameter errors and RMS recovery
+    over the seeds of each case; one task per case and seed on ``executor`` (default:
+    here, in order)."""
+    s = settings
     outside = _outside_system(system) if system.name in OUTSIDE else None
     tasks = [
         CaseTask(system, outside if case == "outside_library" else system, case, names, seed,
-                 flights, duration, selection)
+                 s.flights, s.duration, s.selection)
         for case, names in cases(system)
-        if not only or case in only
-        for seed in range(seeds)
+        if not s.cases or case in s.cases
+        for seed in range(s.seeds)
     ]  # fmt: skip
     labels = [f"{t.case} seed {t.seed}" for t in tasks]
     done = run_stage(executor or SerialExecutor(), _case_task, tasks, "validate", labels, reporter)
@@ -216,10 +226,10 @@ def validate(
     }  # fmt: skip
     return {
         "system": system.name,
-        "seeds": seeds,
-        "flights": flights,
-        "duration": duration,
-        "settings": selection.as_dict(),
+        "seeds": s.seeds,
+        "flights": s.flights,
+        "duration": s.duration,
+        "settings": s.selection.as_dict(),
         "confusion": table,
         "correct_fraction": rate,
         "false_alarms": false_alarms,
@@ -230,17 +240,14 @@ def validate(
 def run_gap_validation(
     system: System,
     out: Path,
-    seeds: int = 5,
-    flights: int = 3,
-    duration: float = 30.0,
-    only: list[str] | None = None,
+    settings: ValidationSettings = ValidationSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
 ) -> dict[str, Any]:
     """:func:`validate`, written as ``out/validation.json`` and ``out/validation.html``."""
     from .reports.gap_report import write_validation_html  # matplotlib: not in the workers
 
-    doc = finite(validate(system, seeds, flights, duration, only, executor, reporter))
+    doc = finite(validate(system, settings, executor, reporter))
     write_json(out / "validation.json", doc, sort_keys=True, strict=True)
     write_validation_html(doc, out)
     return doc

@@ -92,19 +92,6 @@ def selected_effects(gap_file: Path) -> dict[str, dict[str, float]]:
     return {n: dict(by_name.get(n, {}).get("params", {})) for n in doc.get("selected", [])}
 
 
-def run_ingest(
-    logs: list[Path],
-    system: System,
-    profile: Profile,
-    out: Path,
-    batching: BatchSettings = BatchSettings(),
-    executor: Executor | None = None,
-    reporter: Reporter | None = None,
-) -> IngestResult:
-    """Ingest ``logs`` into ``out``; a log that cannot be read is listed in the result."""
-    return ingest_logs(logs, system, profile, out, batching, executor, reporter=reporter)
-
-
 @dataclass(frozen=True)
 class LearnResult:
     """A learn run: what was ingested and each batch's GPs."""
@@ -124,7 +111,8 @@ def run_learn(
     reporter: Reporter | None = None,
 ) -> LearnResult:
     """Ingest ``logs`` into ``out/ingest`` and fit every batch into ``out``."""
-    ingested = run_ingest(logs, system, profile, out / "ingest", batching, executor, reporter)
+    ingested = ingest_logs(logs, system, profile, out / "ingest", batching, executor,
+                           reporter=reporter)  # fmt: skip
     return LearnResult(ingested, learn(system, ingested, out, settings, executor, reporter))
 
 

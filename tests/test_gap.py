@@ -10,10 +10,17 @@ import pytest
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
-from reachaudit.gap_validate import OUTSIDE, validate
+from reachaudit.gap_validate import OUTSIDE, ValidationSettings, validate
 from reachaudit.pipeline import derivatives
 from reachaudit.pipeline.effects import candidates
-from reachaudit.pipeline.gap import alarm, diagnose, load_flights
+from reachaudit.pipeline.gap import (
+    EffectSelector,
+    SelectionSettings,
+    alarm,
+    diagnose,
+    load_flights,
+    prediction,
+)  # fmt: skip
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
 from reachaudit.replay.campaign import simulate_campaign
@@ -42,6 +49,8 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     assert set(doc["selected"]) == {"ground_effect", "linear_drag"}
     assert not any(alarm(ch) for ch in doc["channels"].values())
     assert "rotor: no significant gap" in doc["verdict"]
+    # the thresholds it judged with are recorded whole
+    assert doc["settings"] == {"safety": True, "selection": SelectionSettings().as_dict()}
     accel = doc["channels"]["accel"]
     assert accel["params"]["ground_effect"]["r"] == pytest.approx(0.4, abs=0.04)
     assert accel["params"]["linear_drag"]["c"] == pytest.approx(0.3, abs=0.04)
@@ -89,7 +98,7 @@ def test_no_effect_selects_nothing(tmp_path: Path) -> None:
 
 
 def test_an_effect_outside_the_library_is_flagged_not_explained() -> None:
-    doc = validate(QUAD, seeds=1, only=["outside_library"])
+    doc = validate(QUAD, ValidationSettings(seeds=1, cases=("outside_library",)))
     (run,) = doc["runs"]
     assert run["correct"], run  # unexplained on its channel, no effect claims most of it
 
@@ -99,7 +108,7 @@ def test_a_command_logged_a_millisecond_late_raises_no_alarm_under_turbulence() 
     latency is too small a share of the turbulent force residual to be selected as a
     timing shift, yet left in it put +-0.13 N bins where the command changes fast (pole
     horizontal) and raised a false force alarm; gaps are judged after the correction."""
-    doc = validate(load_system("cartpole"), seeds=1, only=["pivot_damping"])
+    doc = validate(load_system("cartpole"), ValidationSettings(seeds=1, cases=("pivot_damping",)))
     (run,) = doc["runs"]
     assert run["selected"] == ["pivot_damping"]
     assert run["false_alarms"] == [] and run["correct"], run
@@ -127,6 +136,26 @@ def test_guard_features_are_smoothed_like_the_residual(tmp_path: Path) -> None:
     want = derivatives.filt(raw[seg], flight.sigma[int(flight.segment[0])], flight.dt, 0)
     np.testing.assert_allclose(smooth[seg], want)
     assert np.max(np.abs(smooth - raw)) > 0.05  # near the floor the kernel matters
+
+
+def test_the_effect_selector_is_an_estimator_over_flights(tmp_path: Path) -> None:
+    """fit, then selected_ / params_ / predict / to_json agree with each other; its
+    settings are honoured (a gain no effect can reach selects nothing)."""
+    logs = sorted((ROOT / "quadrotor").glob("*.mcap"))
+    flights = load_flights(QUAD, ingest_logs(logs, QUAD, load_profile("quadrotor"), tmp_path))
+    selector = EffectSelector(QUAD, "accel").fit(flights)
+    names = [k.name for k in selector.selected_]
+    assert set(names) == {"ground_effect", "linear_drag"}
+    np.testing.assert_allclose(
+        selector.predict(flights[1]), prediction(selector.selected_, selector.params_, flights[1])
+    )
+    report = selector.to_json()
+    for cand, p in selector.fitted():
+        fitted = dict(zip(cand.param_names, p, strict=True))
+        assert report["params"][cand.name] == pytest.approx(fitted, abs=1e-5)
+    assert selector.effect_params()["ground_effect"]["r"] == pytest.approx(0.4, abs=0.04)
+    strict = EffectSelector(QUAD, "accel", settings=SelectionSettings(min_gain=0.99))
+    assert not strict.fit(flights).selected_
 
 
 def test_guard_contact_and_saturation_samples_are_left_out(tmp_path: Path) -> None:
@@ -165,7 +194,10 @@ def test_guard_an_effect_in_a_region_never_flown_is_not_excited(tmp_path: Path) 
 @pytest.fixture(scope="module")
 def validations() -> dict[str, dict]:
     """Both systems' validations, 20 seeds per case (opt-in tests, about 17 minutes)."""
-    return {name: validate(load_system(name), seeds=20) for name in ("quadrotor", "cartpole")}
+    return {
+        name: validate(load_system(name), ValidationSettings(seeds=20))
+        for name in ("quadrotor", "cartpole")
+    }
 
 
 @pytest.mark.slow
