@@ -36,7 +36,7 @@ from .pipeline.batches import BatchSettings
 from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import LearnSettings, learn_batches
 from .pipeline.profiles import Profile
-from .replay.batch import replay_one
+from .replay.batch import SupervisionSettings, replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
 from .replay.supervisors import SUPERVISORS, DisturbanceBound
 from .systems import System
@@ -60,6 +60,12 @@ class AuditSettings:
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+    @property
+    def supervision(self) -> SupervisionSettings:
+        """The replays' settings: both supervisors."""
+        return SupervisionSettings(SUPERVISORS, self.desired, self.seed, self.rule,
+                                   self.threshold)  # fmt: skip
 
     @property
     def learn(self) -> LearnSettings:
@@ -431,9 +437,8 @@ def _replay_task(task: ReplayTask) -> tuple[str, bool]:
         bound = DisturbanceBound(
             system, None if info.table is None else DisturbanceTable.load(info.table, system)
         )
-        s = task.settings
-        metrics, replays = replay_one(system, flight, safe, bound, task.plant, SUPERVISORS,
-                                      s.desired, s.seed, s.rule, s.threshold)  # fmt: skip
+        metrics, replays = replay_one(system, flight, safe, bound, task.plant,
+                                      task.settings.supervision)  # fmt: skip
         for kind, r in replays.items():
             write_parquet(folder / f"{kind}.parquet", r.trace)
         write_json(folder / "metrics.json", finite(metrics), sort_keys=True, strict=True)

@@ -404,13 +404,14 @@ def replay(
     --safe-set omega0.npz --plant truth --out replay/
     """
     from .counterfactuals import ReplayInputs, ReplaySettings, run_replay
-    from .replay.batch import unsafe
+    from .replay.batch import SupervisionSettings, unsafe
     from .replay.supervisors import SUPERVISORS
 
     def body() -> int:
         _check_rule(rule, threshold)
         kinds = SUPERVISORS if supervisor == "both" else (str(supervisor),)
-        settings = ReplaySettings(kinds, str(plant), str(desired), str(rule), threshold, seed)
+        supervision = SupervisionSettings(kinds, str(desired), seed, str(rule), threshold)
+        settings = ReplaySettings(str(plant), supervision)
         inputs = ReplayInputs(safe_set, disturbance, plant_model, truth, policy)
         inputs.check(settings)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):

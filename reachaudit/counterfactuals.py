@@ -15,7 +15,7 @@ from .core.progress import Reporter
 from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .pipeline.ingest import IngestResult
-from .replay.batch import replay_flights
+from .replay.batch import SupervisionSettings, replay_flights
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant, truth_plant
 from .replay.pgsd import LinearPolicy
 from .replay.supervisors import DisturbanceBound
@@ -25,16 +25,12 @@ from .systems.tables import DisturbanceTable
 
 @dataclass(frozen=True)
 class ReplaySettings:
-    """How flights are replayed: the supervisors, what moves the state (``learned``,
-    ``learned-mean``, ``recorded`` or ``truth``), the desired control (``controller`` or
-    ``recorded``), the supervisors' rule and threshold, and the noise seed."""
+    """How flights are replayed: what moves the state (``learned``, ``learned-mean``,
+    ``recorded`` or ``truth``) and the supervision (supervisors, desired control, seed,
+    rule and threshold)."""
 
-    supervisors: tuple[str, ...] = ("standard", "validated")
     plant: str = "learned"
-    desired: str = "controller"
-    rule: str = "sampled"
-    threshold: float = 0.0
-    seed: int = 0
+    supervision: SupervisionSettings = SupervisionSettings()
 
 
 @dataclass(frozen=True)
@@ -53,7 +49,7 @@ class ReplayInputs:
         """Raise a :class:`UsageError` for inputs that do not go with ``settings``."""
         if settings.plant == "learned-mean" and (self.plant_model or self.disturbance) is None:
             raise UsageError("--plant learned-mean needs --plant-model (a disturbance.npz)")
-        if self.policy is not None and settings.desired != "controller":
+        if self.policy is not None and settings.supervision.desired != "controller":
             raise UsageError("--policy replaces the task controller: use --desired controller")
 
 
@@ -83,7 +79,7 @@ def run_replay(
     except (OSError, ValueError, KeyError) as exc:
         raise UsageError(f"cannot read an input: {exc}") from None
     wanted = SampledSettings.for_system(system)
-    if settings.rule == "sampled" and (
+    if settings.supervision.rule == "sampled" and (
         safe.sampled is None or safe.sampled.period != wanted.period
     ):
         why = "has none" if safe.sampled is None else "has one for another control period"
@@ -102,8 +98,5 @@ def run_replay(
         return Plant("recorded")
 
     flights = [RecordedFlight.load(system, f.folder, str(f.log)) for f in ingested.flights]
-    return replay_flights(
-        system, flights, safe, bound, plant_for, out, settings.supervisors, settings.desired,
-        settings.seed, settings.rule, settings.threshold, policy=policy, executor=executor,
-        reporter=reporter,
-    )  # fmt: skip
+    return replay_flights(system, flights, safe, bound, plant_for, out, settings.supervision,
+                          policy, executor, reporter)  # fmt: skip

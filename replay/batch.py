@@ -26,25 +26,36 @@ from .pgsd import LinearPolicy
 from .supervisors import DisturbanceBound, Supervisor
 
 
+@dataclass(frozen=True)
+class SupervisionSettings:
+    """How flights are replayed: the supervisors, the desired control (``controller``
+    re-run on the new state, or the ``recorded`` commands), the noise seed, and the
+    supervisors' rule (``sampled`` or ``paper``) and threshold; recorded in
+    ``replay.json``'s ``settings``."""
+
+    supervisors: tuple[str, ...] = ("standard", "validated")
+    desired: str = "controller"
+    seed: int = 0
+    rule: str = "sampled"
+    threshold: float = 0.0
+
+
 def replay_one(
     system: System,
     flight: RecordedFlight,
     safe_set: SafeSet,
     bound: DisturbanceBound,
     plant: Plant,
-    supervisors: tuple[str, ...] = ("standard", "validated"),
-    desired: str = "controller",
-    seed: int = 0,
-    rule: str = "sampled",
-    threshold: float = 0.0,
+    settings: SupervisionSettings = SupervisionSettings(),
     policy: LinearPolicy | None = None,
 ) -> tuple[dict[str, Any], dict[str, Replay]]:
     """Metrics of one flight as logged and under each supervisor, and the replays."""
+    s = settings
     metrics: dict[str, Any] = {"recorded": recorded_metrics(system, flight, safe_set)}
     replays: dict[str, Replay] = {}
-    for kind in supervisors:
-        sup = Supervisor(kind, system, safe_set, bound, rule, threshold)
-        r = replay_flight(system, flight, plant, sup, desired, seed, policy)
+    for kind in s.supervisors:
+        sup = Supervisor(kind, system, safe_set, bound, s.rule, s.threshold)
+        r = replay_flight(system, flight, plant, sup, s.desired, s.seed, policy)
         metrics[kind] = r.metrics
         replays[kind] = r
     return metrics, replays
@@ -52,27 +63,31 @@ def replay_one(
 
 @dataclass(frozen=True)
 class ReplaySetup:
-    """What every flight of a replay shares: the safe set, the bound, the supervisors,
-    the desired control, the noise seed, the rule and threshold, and a learned policy."""
+    """What every flight of a replay shares: the safe set, the bound, the settings and a
+    learned policy."""
 
     system: System
     safe_set: SafeSet
     bound: DisturbanceBound
-    supervisors: tuple[str, ...]
-    desired: str
-    seed: int
-    rule: str
-    threshold: float
+    settings: SupervisionSettings
     policy: LinearPolicy | None
 
 
+@dataclass(frozen=True)
+class FlightTask:
+    """One flight to replay and the plant that moves its counterfactual state."""
+
+    flight: RecordedFlight
+    plant: Plant
+
+
 def _replay_task(
-    setup: ReplaySetup, item: tuple[RecordedFlight, Plant]
+    setup: ReplaySetup, task: FlightTask
 ) -> tuple[dict[str, Any], dict[str, pl.DataFrame]]:
     """Worker: one flight's metrics and per-supervisor traces."""
-    (flight, plant), s = item, setup
-    metrics, replays = replay_one(s.system, flight, s.safe_set, s.bound, plant, s.supervisors,
-                                  s.desired, s.seed, s.rule, s.threshold, s.policy)  # fmt: skip
+    s = setup
+    metrics, replays = replay_one(s.system, task.flight, s.safe_set, s.bound, task.plant,
+                                  s.settings, s.policy)  # fmt: skip
     return metrics, {kind: r.trace for kind, r in replays.items()}
 
 
@@ -83,11 +98,7 @@ def replay_flights(
     bound: DisturbanceBound,
     plant_for: Callable[[RecordedFlight], Plant],
     out: Path,
-    supervisors: tuple[str, ...] = ("standard", "validated"),
-    desired: str = "controller",
-    seed: int = 0,
-    rule: str = "sampled",
-    threshold: float = 0.0,
+    settings: SupervisionSettings = SupervisionSettings(),
     policy: LinearPolicy | None = None,
     executor: Executor | None = None,
     reporter: Reporter | None = None,
@@ -99,13 +110,14 @@ def replay_flights(
     Returns (and writes as ``replay.json``) ``{"flights": {id: {supervisor: metrics}},
     "failures": [...], "settings": {...}}``.
     """
-    out = Path(out)
+    out, s = Path(out), settings
     doc: dict[str, Any] = {
         "system": system.name,
         "safe_set": safe_set.meta.get("disturbance"),
         "bound": bound.source,
-        "settings": {"desired": desired, "seed": seed, "rule": rule, "threshold": threshold,
-                     "lambda_L": system.lambda_L, "supervisors": list(supervisors),
+        "settings": {"desired": s.desired, "seed": s.seed, "rule": s.rule,
+                     "threshold": s.threshold, "lambda_L": system.lambda_L,
+                     "supervisors": list(s.supervisors),
                      "policy": None if policy is None else policy.to_dict()},
         "flights": {},
         "failures": [],
@@ -117,10 +129,9 @@ def replay_flights(
         except (ReachauditError, OSError) as exc:
             doc["failures"].append({"flight": flight.flight_id, "error": str(exc)})
             continue
-        tasks.append((flight, plant))
+        tasks.append(FlightTask(flight, plant))
         names.append((flight.flight_id, plant.name))
-    setup = ReplaySetup(system, safe_set, bound, tuple(supervisors), desired, seed, rule,
-                        threshold, policy)  # fmt: skip
+    setup = ReplaySetup(system, safe_set, bound, settings, policy)
     done = run_stage(executor or SerialExecutor(), partial(_replay_task, setup), tasks, "replay",
                      [fid for fid, _ in names], reporter)  # fmt: skip
     for (fid, plant_name), d in zip(names, done, strict=True):
