@@ -231,8 +231,22 @@ def _false_alarm_rates(doc: dict) -> dict[str, float]:
 def test_quadrotor_false_alarms_per_channel(validations) -> None:
     rates = _false_alarm_rates(validations["quadrotor"])
     assert rates["rotor"] <= 0.05, rates
-    assert rates["accel"] <= 0.1, rates  # measured 7.5% (3 of 40); the issue asks 5%
-    # (the lowest-altitude bin: the closed loop's own conditional mean, see the README)
+    # 3 of 40 on these seeds (two seeds' turbulence; 95% interval 1.6-20%): the rate
+    # itself is measured over 100 seeds below
+    assert rates["accel"] <= 0.1, rates
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("name", "cases"), [("quadrotor", ("none", "actuator_lag")), ("cartpole", ("none",))]
+)
+def test_false_alarm_rate_over_100_seeds_is_at_most_5_percent(name: str, cases: tuple) -> None:
+    """The issue's calibration bar on a sample that can show it (opt-in, about 4 to 8
+    minutes each on two cores): every channel without an effect alarms in at most 5% of
+    100 seeds."""
+    doc = validate(load_system(name), ValidationSettings(seeds=100, cases=cases))
+    rates = _false_alarm_rates(doc)
+    assert max(rates.values()) <= 0.05, rates
 
 
 @pytest.mark.slow
