@@ -9,11 +9,9 @@ traceback with ``--debug``), 130 interrupted.
 from __future__ import annotations
 
 import json
-import logging
 import os
 import sys
 import time
-import tomllib
 import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -30,7 +28,7 @@ from . import __version__
 from . import options as opt
 from .core.errors import ReachauditError, UsageError
 from .core.executors import open_executor
-from .core.progress import reporter_for
+from .core.progress import reporter_for, warnings_to
 
 err = Console(stderr=True)
 
@@ -85,16 +83,7 @@ def _fail(ctx: Any, line: str, code: int) -> None:
     raise typer.Exit(code) from None
 
 
-class _Warnings(logging.Handler):
-    """The library's warnings (a damaged cache entry rebuilt, ...) as one line on stderr."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        err.print(f"[yellow]warning:[/] {escape(record.getMessage())}")
-
-
-_LOG = logging.getLogger("reachaudit")
-if not any(isinstance(h, _Warnings) for h in _LOG.handlers):
-    _LOG.addHandler(_Warnings(logging.WARNING))
+warnings_to(err)
 
 
 def _debug(ctx: Any) -> bool:
@@ -121,18 +110,6 @@ def _version(value: bool) -> None:
         raise typer.Exit(0)
 
 
-def _load_config(ctx: typer.Context, path: Path | None) -> None:
-    """Options from a TOML file: top-level keys per command, e.g. ``[simulate] seed = 3``."""
-    if path is None:
-        return
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        err.print(f"[red]error:[/] cannot read config {escape(str(path))}: {escape(str(exc))}")
-        raise typer.Exit(2) from None
-    ctx.default_map = {k.replace("-", "_"): v for k, v in doc.items()}
-
-
 @app.callback()
 def main(
     ctx: typer.Context,
@@ -144,7 +121,8 @@ def main(
 ) -> None:
     """reachaudit: was this flight safe, would it have been under a learned supervisor?"""
     ctx.meta["debug"] = ctx.meta.get("debug", False) or debug
-    _load_config(ctx, config)
+    if config is not None:
+        ctx.default_map = opt.load_config(config)
 
 
 def _run(fn: Any, out: Path | None = None, command: str = "") -> int:

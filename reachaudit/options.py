@@ -3,6 +3,7 @@ the options that several commands share (CLI.md)."""
 
 from __future__ import annotations
 
+import tomllib
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -257,3 +258,13 @@ def parse_effects(items: list[str], gap_file: Path | None) -> dict[str, Any]:
         else:
             effects[key] = value
     return effects
+
+
+def load_config(path: Path) -> dict[str, Any]:
+    """``--config``: options from a TOML file, one table per command (``[simulate]
+    seed = 3``), as typer's default map."""
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise UsageError(f"cannot read config {path}: {exc}") from None
+    return {k.replace("-", "_"): v for k, v in doc.items()}

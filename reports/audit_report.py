@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -67,10 +68,17 @@ def _spread(n: int, most: int = MOST_CURVES) -> list[int]:
     return sorted({round(i * (n - 1) / (most - 1)) for i in range(most)})
 
 
-def _flight_png(system: Any, item: tuple[str, dict[str, Any]]) -> bytes:
-    """Worker: one flight's trace figure, (title, traces per run), as PNG bytes."""
-    title, traces = item
-    return png_bytes(trajectory_figure(system, traces, title, shade="validated"))
+@dataclass(frozen=True)
+class FigureTask:
+    """One flight's trace figure: its title and the traces per run."""
+
+    title: str
+    traces: dict[str, Any]
+
+
+def _flight_png(system: Any, task: FigureTask) -> bytes:
+    """Worker: one flight's trace figure as PNG bytes."""
+    return png_bytes(trajectory_figure(system, task.traces, task.title, shade="validated"))
 
 
 def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, Any]:
@@ -78,8 +86,8 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
     on ``executor``."""
     system = result.system
     tasks = [
-        (f"{f.flight_id}: under Omega_{f.omega}",
-         {k: f.traces[k] for k in ("recorded", "standard", "validated")})
+        FigureTask(f"{f.flight_id}: under Omega_{f.omega}",
+                   {k: f.traces[k] for k in ("recorded", "standard", "validated")})
         for f in result.flights
     ]  # fmt: skip
     labels = [f.flight_id for f in result.flights]

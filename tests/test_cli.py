@@ -124,6 +124,15 @@ def test_config_file_supplies_options(tmp_path) -> None:
     assert json.loads((out / "truth.json").read_text())["seed"] == 9
 
 
+def test_an_unreadable_config_file_exits_2_naming_it(tmp_path) -> None:
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[simulate\nseed = ")
+    result = runner.invoke(app, ["--config", str(cfg), "simulate", "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2
+    assert f"cannot read config {cfg}" in " ".join(result.output.split())
+    assert not (tmp_path / "x").exists()
+
+
 def test_unknown_paper_figure_says_which_exist_and_exits_2() -> None:
     result = runner.invoke(app, ["paper", "fig2", "--out", "x"])
     assert result.exit_code == 2

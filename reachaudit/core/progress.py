@@ -9,6 +9,7 @@ the rate and the time left; :class:`JsonReporter` writes one JSON object per eve
 from __future__ import annotations
 
 import json
+import logging
 import math
 import sys
 import time
@@ -157,3 +158,21 @@ def solver_bar(label: str, tol: float, console: Console | None = None) -> Iterat
             bar.update(task, completed=min(max(done, 0.0), 1.0), status=status)
 
         yield progress
+
+
+class _ConsoleWarnings(logging.Handler):
+    """The library's warnings (a damaged cache entry rebuilt, ...) as one line each."""
+
+    def __init__(self, console: Console) -> None:
+        super().__init__(logging.WARNING)
+        self.console = console
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.console.print(f"[yellow]warning:[/] {escape(record.getMessage())}")
+
+
+def warnings_to(console: Console) -> None:
+    """Send the ``reachaudit`` logger's warnings to ``console`` (once)."""
+    log = logging.getLogger("reachaudit")
+    if not any(isinstance(h, _ConsoleWarnings) for h in log.handlers):
+        log.addHandler(_ConsoleWarnings(console))
