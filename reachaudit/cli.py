@@ -342,9 +342,14 @@ def kernel(
                   f"{safe.volume_fraction:.3f} of the grid; wrote {out}")  # fmt: skip
         if done.sampled is not None:
             info = safe.meta["sampled"]
+            state = (
+                ""
+                if info["converged"]
+                else f"[yellow]NOT converged[/] in {info['periods']} periods: "
+            )
             err.print(
-                f"sampled-data kernel for a {done.sampled.period:.4g} s control period: volume "
-                f"{info['volume_fraction']:.3f} of the grid (the eroded margin left out "
+                f"{state}sampled-data kernel for a {done.sampled.period:.4g} s control period: "
+                f"volume {info['volume_fraction']:.3f} of the grid (the eroded margin left out "
                 f"{info['eroded_fraction']:.1%} of the kernel, the one-period game "
                 f"{info['lowered_fraction']:.2%} more) in {info['seconds']:.1f} s"
             )
