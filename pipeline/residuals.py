@@ -68,9 +68,23 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _projection(GD: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """The weighted pseudo-inverse ``P`` (N, k, n) of ``G_d`` (N, n, k): ``P G_d = I``."""
-    return np.linalg.pinv(GD * weight[None, :, None]) * weight[None, None, :]
+def projection(GD: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """The weighted pseudo-inverse ``P`` (N, k, n) of ``G_d`` (N, n, k): ``P G_d = I``.
+
+    Where ``W G_d`` has full column rank, by the normal equations ``(G^T W^2 G)^-1 G^T W^2``
+    (a k x k solve per sample, a tenth of an SVD's cost); at the other samples (a
+    channel that acts on no state there) by the SVD pseudo-inverse."""
+    Gw = GD * weight[None, :, None]
+    A = np.einsum("nik,nil->nkl", Gw, Gw)
+    diag = np.einsum("nkk->nk", A)
+    # Hadamard: det A <= prod diag A, with equality for orthogonal columns
+    good = np.linalg.det(A) > 1e-10 * np.prod(diag, axis=1)
+    out = np.empty((GD.shape[0], GD.shape[2], GD.shape[1]))
+    if good.any():
+        out[good] = np.linalg.solve(A[good], np.swapaxes(Gw[good], 1, 2))
+    if not good.all():
+        out[~good] = np.linalg.pinv(Gw[~good])
+    return out * weight[None, None, :]
 
 
 def _measure(
@@ -116,7 +130,7 @@ def _measure(
     # A state no disturbance acts on (a position) follows the model exactly; the others'
     # rates are the filtered estimates.
     rate = np.where(np.any(GD != 0.0, axis=2), Xdot, model)
-    P = _projection(GD, weight)
+    P = projection(GD, weight)
     # Pdot = sum_k dP/dx_k xdot_k, the partial derivatives by central differences.
     Pdot = np.zeros_like(P)
     constant = bool(np.all(P[0] == P))
@@ -125,8 +139,8 @@ def _measure(
         up, down = X_raw.copy(), X_raw.copy()
         up[:, k] += step
         down[:, k] -= step
-        dP = (_projection(system.dynamics_batch(up)[2], weight)
-              - _projection(system.dynamics_batch(down)[2], weight))  # fmt: skip
+        dP = (projection(system.dynamics_batch(up)[2], weight)
+              - projection(system.dynamics_batch(down)[2], weight))  # fmt: skip
         if np.any(dP):
             Pdot += dP * (rate[:, k] / (2.0 * step))[:, None, None]
     # The product rule needs the raw state; a differentiated state (D L x) has none, and
@@ -137,7 +151,7 @@ def _measure(
     inner = np.einsum("nji,ni->nj", Pdot, Xm) + np.einsum("nji,ni->nj", P, model)
     d = filt(px, sigma, dt, 1) - filt(inner, sigma, dt, 0)
     if not measured.all():
-        P_filtered = _projection(system.dynamics_batch(X)[2], weight)
+        P_filtered = projection(system.dynamics_batch(X)[2], weight)
         d += np.einsum("nji,ni->nj", P_filtered, np.where(measured, 0.0, Xdot))
     return X_raw, X, Xdot, filt(u_bin, sigma, dt, 0), d
 

@@ -302,3 +302,21 @@ def test_ingested_batches_are_thinned_to_the_correlation_lag(tmp_path) -> None:
     batch = pl.read_parquet(tmp_path / "batches" / "batch_1.parquet")
     valid = result.flights[0].residuals.filter(pl.col("valid")).height
     assert batch.height < valid / 4
+
+
+def test_the_residual_projection_is_the_weighted_pseudo_inverse() -> None:
+    """P = pinv(W G_d) W at every sample: by the normal equations where W G_d has full
+    column rank, by the SVD where a channel acts on no state (a zero column)."""
+    from reachaudit.pipeline.residuals import projection
+
+    rng = np.random.default_rng(5)
+    GD = rng.normal(size=(50, 4, 2))
+    GD[::7, :, 1] = 0.0  # rank-deficient samples
+    weight = rng.uniform(0.5, 20.0, 4)
+    want = np.linalg.pinv(GD * weight[None, :, None]) * weight[None, None, :]
+    got = projection(GD, weight)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    full = np.ones(50, bool)
+    full[::7] = False
+    identity = np.broadcast_to(np.eye(2), (int(full.sum()), 2, 2))
+    np.testing.assert_allclose(np.einsum("nki,nil->nkl", got[full], GD[full]), identity, atol=1e-9)
