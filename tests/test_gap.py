@@ -114,6 +114,23 @@ def test_a_command_logged_a_millisecond_late_raises_no_alarm_under_turbulence() 
     assert run["false_alarms"] == [] and run["correct"], run
 
 
+def test_a_bin_judged_on_its_own_correlation_uses_that_estimate_s_degrees_of_freedom(
+    tmp_path: Path,
+) -> None:
+    """Cart-pole, no effect (the validation's `none` case, seed 33): a force bin of 531
+    samples has its error from its own Bartlett-weighted correlation (a window of 8 lags
+    of 15 samples: 3 n / window = 13 degrees of freedom, against 31 effective samples);
+    at |z| = 4.2 that is no alarm, and with Student's t on the effective samples it
+    raised one."""
+    cartpole = load_system("cartpole")
+    simulate_campaign(cartpole, tmp_path / "logs", 3, 30.0, {}, seed=1000 + 33)
+    logs = sorted(p for p in (tmp_path / "logs").iterdir() if p.name != "truth.json")
+    ingested = ingest_logs(logs, cartpole, load_profile("cartpole"), tmp_path / "ingest")
+    doc = diagnose(cartpole, load_flights(cartpole, ingested)).doc
+    assert doc["selected"] == []
+    assert not any(alarm(ch) for ch in doc["channels"].values()), doc["verdict"]
+
+
 def test_guard_command_logged_one_sample_late(tmp_path: Path) -> None:
     """A 10 ms (one sample) transport delay on every topic's log time, no effect: the
     diagnosis finds the shift and names no effect (not actuator lag, not delay)."""
