@@ -101,6 +101,7 @@ def test_an_effect_outside_the_library_is_flagged_not_explained() -> None:
     doc = validate(QUAD, ValidationSettings(seeds=1, cases=("outside_library",)))
     (run,) = doc["runs"]
     assert run["correct"], run  # unexplained on its channel, no effect claims most of it
+    assert doc["settings"] == SelectionSettings().as_dict()  # what it judged with
 
 
 def test_a_command_logged_a_millisecond_late_raises_no_alarm_under_turbulence() -> None:
