@@ -470,18 +470,17 @@ def _audit(
     out: Path,
     settings: Any,
     executor: Any,
-    as_json: bool = False,
+    reporter: Any,
 ) -> tuple[Any, dict[str, Path]]:
-    """Run one audit on ``executor`` with a progress bar per stage; write its reports."""
+    """Run one audit on ``executor``, each stage heard by ``reporter``; write its reports."""
     from .audit import run_audit
     from .jobs import system_and_profile
     from .reports.audit_report import write_reports
 
     sys_model, prof = system_and_profile(system, profile)
     start = time.perf_counter()
-    with reporter_for(as_json, err) as reporter:
-        result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
-        files = write_reports(result, executor, reporter)
+    result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
+    files = write_reports(result, executor, reporter)
     for fail in result.failures:
         where = str(fail.get("log", fail.get("flight")))
         err.print(f"[red]failed[/] {escape(where)}: {escape(fail['error'])}")
@@ -524,8 +523,8 @@ def audit(
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
                                  rule=rule, threshold=threshold)  # fmt: skip
-        with open_executor(executor, jobs, scheduler) as workers:
-            result, files = _audit(logs, system, profile, out, settings, workers, as_json)
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
+            result, files = _audit(logs, system, profile, out, settings, workers, reporter)
         if as_json:
             typer.echo(
                 json.dumps({k: str(v) for k, v in files.items()} | {"unsafe": result.unsafe})
@@ -552,19 +551,19 @@ def demo(
     Example: reachaudit demo --out reachaudit-demo
     """
     from .audit import AuditSettings
-    from .diagnosis import run_gap
+    from .diagnosis import GapSettings, run_gap
     from .jobs import demo_cases
 
     def body() -> int:
         cases = demo_cases(out)
         for case in cases:
             where = out / case.folder
-            with open_executor(executor, jobs, None) as workers:
-                result, _ = _audit(case.logs, case.system, None, where, AuditSettings(), workers)
+            with _engine(executor, jobs, None, False) as (workers, reporter):
+                result, _ = _audit(case.logs, case.system, None, where, AuditSettings(), workers,
+                                   reporter)  # fmt: skip
                 if case.gap:
-                    with reporter_for(False, err) as reporter:
-                        diag = run_gap(result.system, result.ingested, where, executor=workers,
-                                       reporter=reporter)  # fmt: skip
+                    diag = run_gap(result.system, result.ingested, where, GapSettings(), workers,
+                                   reporter)  # fmt: skip
                     err.print(f"gap: {diag.doc['verdict']}")
         reports = ", ".join(str(out / case.folder / "report.html") for case in cases)
         err.print(f"demo reports: {reports} (report.pdf beside each; gap.html and gap.pdf "
