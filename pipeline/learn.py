@@ -6,6 +6,14 @@ on the system's GP inputs. Its mean and standard deviation are tabulated on the 
 grid over those inputs: ``D(x) = mu(x) +/- m sigma(x)`` (paper eq. 9). The calibration of
 batch k is measured on flight k + 1, which it has not seen.
 
+The hyperparameters of batch k start from batch k - 1's (``warm_start``), a search from
+scratch following only where the likelihood says the warm optimum may be wrong
+(:meth:`~reachaudit.pipeline.gp.DisturbanceGP.fit_hyperparameters`) and in the batches
+of :func:`fresh_searches` (the first, then each time the data have doubled). That makes the
+hyperparameters a chain, found batch after batch in this process (each search a few
+likelihood evaluations); the posteriors, tables and calibrations then run on the
+executor. With ``warm_start=False`` every batch searches from scratch, on the executor.
+
 Writes ``OUT/batch_<k>/gp.npz`` (the fitted models as arrays), ``OUT/batch_<k>/
 disturbance.npz`` (CLI.md) and ``OUT/learn.json``; everything atomically.
 """
@@ -14,6 +22,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,18 +37,18 @@ from ..core.outputs import write_json, write_npz
 from ..core.progress import Reporter
 from ..kernels.grid import Grid
 from ..systems import System
-from .gp import DisturbanceGP, GPError
+from .gp import DisturbanceGP, GPError, HyperparameterFit, Hyperparameters
 from .ingest import IngestResult
-
-CHUNK = 50_000
 
 
 @dataclass(frozen=True)
 class LearnSettings:
     """How each batch's GPs are fitted and tabulated; recorded whole in ``learn.json``.
 
-    ``m``: D(x) = mu +/- m sigma. ``restarts``: optimiser restarts per GP. ``seed``: of
-    k-means and the restarts (batch k uses seed + k). ``fallback``: where the GP's latent
+    ``m``: D(x) = mu +/- m sigma. ``restarts``: optimiser restarts of a search from
+    scratch. ``seed``: of k-means and the restarts (batch k uses seed + k).
+    ``warm_start``: each batch's hyperparameter search starts from the previous batch's
+    (see the module's docstring). ``fallback``: where the GP's latent
     standard deviation exceeds this fraction of ``sigma_f`` (it knows nothing there), the
     table holds the prior D0 instead (as ``mu`` = its centre, ``sigma`` = its half-width
     / m); None keeps the paper's plain ``mu +/- m sigma`` everywhere.
@@ -49,6 +58,7 @@ class LearnSettings:
     seed: int = 0
     restarts: int = 2
     fallback: float | None = None
+    warm_start: bool = True
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -83,10 +93,112 @@ def calibration(
     return out
 
 
+#: One batch's hyperparameters by channel: the search's record, or why it failed.
+BatchHyper = dict[str, HyperparameterFit | str]
+
+
+def _gp(system: System, k: int, settings: LearnSettings) -> DisturbanceGP:
+    """Batch k's unfitted GP on the system's GP inputs."""
+    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in system.gp_inputs)
+    return DisturbanceGP(periodic, restarts=settings.restarts, seed=settings.seed + k)
+
+
+def batch_hyperparameters(
+    system: System,
+    table: pl.DataFrame,
+    k: int,
+    settings: LearnSettings,
+    start: dict[str, Hyperparameters],
+) -> BatchHyper:
+    """Batch k's hyperparameters for each learned channel of its residual ``table``,
+    warm from ``start`` where it has the channel."""
+    X = table.select(list(system.gp_inputs)).to_numpy()
+    out: BatchHyper = {}
+    for channel in system.learned_channels:
+        try:
+            out[channel] = _gp(system, k, settings).fit_hyperparameters(
+                X, table[f"d_{channel}"].to_numpy(), start.get(channel)
+            )
+        except GPError as exc:
+            out[channel] = str(exc)
+    return out
+
+
+def next_start(start: dict[str, Hyperparameters], hyper: BatchHyper) -> dict[str, Hyperparameters]:
+    """The chain's state after a batch: its hyperparameters where it found them."""
+    found = {c: f.hyper for c, f in hyper.items() if isinstance(f, HyperparameterFit)}
+    return start | found
+
+
+def cached_hyper(report: dict[str, Any]) -> BatchHyper:
+    """A batch's hyperparameter records back from its report (``learn.json``)."""
+    out: BatchHyper = {}
+    for channel, doc in report["channels"].items():
+        if "error" in doc:
+            out[channel] = doc["error"]
+            continue
+        rec = doc["hyperparameter_search"]
+        out[channel] = HyperparameterFit(
+            Hyperparameters.from_dict(rec["hyperparameters"]), rec["log_marginal_likelihood"],
+            doc["hyperparameter_samples"], rec["start"], rec["evaluations"],
+            rec.get("likelihood_ratio"), rec.get("critical"),
+        )  # fmt: skip
+    return out
+
+
+def fresh_searches(batches: list[dict[str, Any]]) -> list[bool]:
+    """Which batches search their hyperparameters from scratch in a warm-started chain:
+    the first, and each that shares at most half its flights with the last batch that
+    did (cumulative batches: 1, 2, 4, 8, ...; sliding ones: every half window).
+
+    A warm start follows the optimum it starts in; a mode that the data only later
+    favour (a signal emerging from what looked like noise) is found by these searches,
+    at most a doubling of the data late. Their number grows with the logarithm of a
+    cumulative campaign's length, so the cost per flight does not grow.
+    """
+    out, last = [], set()
+    for entry in batches:
+        flights = set(entry["flights"])
+        fresh = 2 * len(flights & last) <= len(flights)
+        out.append(fresh)
+        last = flights if fresh else last
+    return out
+
+
+def hyperparameter_chain(
+    system: System,
+    batches: list[dict[str, Any]],
+    ingest_dir: Path,
+    settings: LearnSettings,
+    reporter: Reporter | None = None,
+    known: Callable[[int], BatchHyper | None] = lambda i: None,
+) -> list[BatchHyper]:
+    """Every batch's hyperparameters, each search warm from the batch before's except
+    those of :func:`fresh_searches`, in this process and in order (the progress stage
+    ``hyperparameters``). ``known(i)`` gives batch ``i``'s where they were found before
+    (a cache), else None."""
+    reporter = reporter or Reporter()
+    reporter.start("hyperparameters", len(batches))
+    out: list[BatchHyper] = []
+    start: dict[str, Hyperparameters] = {}
+    for i, (entry, fresh) in enumerate(zip(batches, fresh_searches(batches), strict=True)):
+        hyper = known(i)
+        if hyper is None:
+            table = pl.read_parquet(ingest_dir / entry["file"])
+            hyper = batch_hyperparameters(system, table, entry["batch"], settings,
+                                          {} if fresh else start)  # fmt: skip
+        out.append(hyper)
+        start = next_start(start, hyper)
+        reporter.advance("hyperparameters", f"batch {entry['batch']}", True)
+    reporter.finish("hyperparameters")
+    return out
+
+
 @dataclass(frozen=True)
 class FitTask:
     """One batch to fit: its entry of ``ingest.json``, the folders, the (id, residuals) of
-    its last flight and the one that calibrates it, and the fit's settings."""
+    its last flight and the one that calibrates it, the fit's settings, and its
+    hyperparameters where the chain found them (None: search from scratch here)."""
 
     system: System
     entry: dict[str, Any]
@@ -94,6 +206,7 @@ class FitTask:
     out: Path
     flights: list[tuple[str, pl.DataFrame]]
     settings: LearnSettings
+    hyper: BatchHyper | None = None
 
 
 def _fit_batch(task: FitTask) -> BatchModel:
@@ -101,12 +214,9 @@ def _fit_batch(task: FitTask) -> BatchModel:
     system, entry, ingest_dir, out, flights = (
         task.system, task.entry, task.ingest_dir, task.out, task.flights
     )  # fmt: skip
-    m, seed, restarts, fallback = (
-        task.settings.m, task.settings.seed, task.settings.restarts, task.settings.fallback
-    )  # fmt: skip
+    m, fallback = task.settings.m, task.settings.fallback
     channels = system.learned_channels
     inputs = system.gp_inputs
-    periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
     grid = Grid.for_system(system).section(inputs)
     points = grid.points()
     order = [fid for fid, _ in flights]
@@ -118,21 +228,20 @@ def _fit_batch(task: FitTask) -> BatchModel:
     report: dict[str, Any] = {"batch": k, "flights": entry["flights"], "channels": {}}
     for channel in channels:
         start = time.perf_counter()
+        y = table[f"d_{channel}"].to_numpy()
+        hyper = None if task.hyper is None else task.hyper[channel]
         try:
-            gp = DisturbanceGP(periodic, restarts=restarts, seed=seed + k).fit(
-                X, table[f"d_{channel}"].to_numpy()
-            )
+            if isinstance(hyper, str):
+                raise GPError(hyper)
+            gp = (_gp(system, k, task.settings).fit(X, y) if hyper is None
+                  else _gp(system, k, task.settings).fit_posterior(X, y, hyper))  # fmt: skip
         except GPError as exc:
             report["channels"][channel] = {"error": str(exc)}
             continue
         models[channel] = gp
         arrays |= gp.to_arrays(f"{channel}__")
-        mu = np.empty(len(points))
-        sd = np.empty(len(points))
-        latent = np.empty(len(points))
-        for s in range(0, len(points), CHUNK):
-            mu[s : s + CHUNK], sd[s : s + CHUNK] = gp.predict(points[s : s + CHUNK])
-            latent[s : s + CHUNK] = gp.predict(points[s : s + CHUNK], latent=True)[1]
+        mu, latent = gp.predict(points, latent=True)
+        sd = gp.measurement_std(latent)
         unknown = np.zeros(len(points), dtype=bool)
         if fallback is not None:
             sigma_f = np.sqrt(gp.hyperparameters()["sigma_f2"])
@@ -147,6 +256,8 @@ def _fit_batch(task: FitTask) -> BatchModel:
             "method": gp.method_,
             "hyperparameters": gp.hyperparameters(),
             "hyperparameter_samples": gp.hyper_samples_,
+            "hyperparameter_search": gp.hyper_fit_.report()
+            | {"hyperparameters": gp.hyper_fit_.hyper.as_dict()},
             "prior_fallback_fraction": float(unknown.mean()),
             "seconds": round(time.perf_counter() - start, 3),
         }
@@ -182,22 +293,28 @@ def learn_batches(
     settings: LearnSettings = LearnSettings(),
     executor: Executor | None = None,
     reporter: Reporter | None = None,
+    hyper: list[BatchHyper | None] | None = None,
 ) -> list[BatchModel]:
     """Fit the ``batches`` (entries of ``ingest.json``, files in ``ingest_dir``) and write
     each one's files and ``learn.json`` into ``out``.
 
     ``flights`` are the (id, residual table) of the flights in order, at least each
-    batch's last and the one after it (its calibration). The batches are fitted on
-    ``executor`` (default: here, in order); a batch that fails raises after the others
-    are done.
+    batch's last and the one after it (its calibration). ``hyper``: each batch's
+    hyperparameters where found already (default: the warm-started chain, or with
+    ``settings.warm_start`` off a search from scratch in each batch's task). The batches
+    are fitted on ``executor`` (default: here, in order); a batch that fails raises after
+    the others are done.
     """
     out.mkdir(parents=True, exist_ok=True)
+    if hyper is None and settings.warm_start:
+        hyper = hyperparameter_chain(system, batches, ingest_dir, settings, reporter)
     order = [fid for fid, _ in flights]
     tasks = []
-    for entry in batches:
+    for i, entry in enumerate(batches):
         last = order.index(entry["flights"][-1])
         needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
-        tasks.append(FitTask(system, entry, ingest_dir, out, needed, settings))
+        chained = None if hyper is None else hyper[i]
+        tasks.append(FitTask(system, entry, ingest_dir, out, needed, settings, chained))
     labels = [f"batch {entry['batch']}" for entry in batches]
     done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
     results = every_value(done, labels, "GP fitting")

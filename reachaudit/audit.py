@@ -34,7 +34,13 @@ from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.batches import BatchSettings
 from .pipeline.ingest import IngestResult, ingest_logs
-from .pipeline.learn import LearnSettings, learn_batches
+from .pipeline.learn import (
+    BatchHyper,
+    LearnSettings,
+    cached_hyper,
+    hyperparameter_chain,
+    learn_batches,
+)
 from .pipeline.profiles import Profile
 from .replay.batch import SupervisionSettings, replay_one
 from .replay.counterfactual import Plant, RecordedFlight, learned_plant
@@ -56,6 +62,7 @@ class AuditSettings:
     rule: str = "sampled"
     threshold: float = 0.0
     max_samples: int = 4000
+    warm_start: bool = True
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -70,7 +77,8 @@ class AuditSettings:
     @property
     def learn(self) -> LearnSettings:
         """The GP fits' settings."""
-        return LearnSettings(m=self.m, seed=self.seed, restarts=self.restarts)
+        return LearnSettings(m=self.m, seed=self.seed, restarts=self.restarts,
+                             warm_start=self.warm_start)  # fmt: skip
 
 
 @dataclass
@@ -269,13 +277,15 @@ class _CachedTask:
 
 @dataclass(frozen=True)
 class LearnTask(_CachedTask):
-    """One batch's GP: its entry of ``ingest.json``, the ingest folder, and the (id,
-    residuals) of the batch's last flight and the one that calibrates it."""
+    """One batch's GP: its entry of ``ingest.json``, the ingest folder, the (id,
+    residuals) of the batch's last flight and the one that calibrates it, and its
+    hyperparameters where the warm-started chain found them."""
 
     entry: dict[str, Any]
     ingest_dir: Path
     flights: list[tuple[str, pl.DataFrame]]
     settings: AuditSettings
+    hyper: BatchHyper | None
 
 
 def _learn_task(task: LearnTask) -> tuple[str, bool]:
@@ -283,7 +293,8 @@ def _learn_task(task: LearnTask) -> tuple[str, bool]:
     cache, t = Cache(task.cache_root), task
 
     def build(folder: Path) -> None:
-        learn_batches(t.system, [t.entry], t.ingest_dir, folder, t.flights, t.settings.learn)
+        learn_batches(t.system, [t.entry], t.ingest_dir, folder, t.flights, t.settings.learn,
+                      hyper=[t.hyper])  # fmt: skip
 
     folder = cache.get_or_build("learn", task.key, build)
     return str(folder), bool(cache.built)
@@ -299,7 +310,8 @@ def _learn(
     reporter: Reporter,
 ) -> tuple[list[Path], list[dict[str, Any]]]:
     """One GP per cumulative batch, each cached by its data (and the next flight's, which
-    calibrates it); the table paths and the batch reports, in order."""
+    calibrates it, and with warm starts the batch before's key: its hyperparameters
+    start the search); the table paths and the batch reports, in order."""
     flights = ingested.residual_tables()
     hashes = {
         f.flight_id: sha256_file(f.folder / "residuals.parquet")
@@ -307,16 +319,31 @@ def _learn(
         if f.residuals is not None
     }
     order = [fid for fid, _ in flights]
-    tasks = []
+    keys: list[str] = []
     for entry in ingested.batches:
         last = order.index(entry["flights"][-1])
         following = order[last + 1] if last + 1 < len(order) else None
-        key = digest("learn", system.digest, sha256_file(out / "ingest" / entry["file"]),
-                     hashes.get(following), following, settings.m, settings.seed,
-                     settings.restarts)  # fmt: skip
+        chain = keys[-1] if keys and settings.warm_start else None
+        keys.append(digest("learn", system.digest, sha256_file(out / "ingest" / entry["file"]),
+                           hashes.get(following), following, settings.m, settings.seed,
+                           settings.restarts, settings.warm_start, chain))  # fmt: skip
+
+    def known(i: int) -> BatchHyper | None:
+        folder = cache.find("learn", keys[i])
+        if folder is None:
+            return None
+        return cached_hyper(json.loads((folder / "learn.json").read_text())["batches"][0])
+
+    hyper: list[BatchHyper | None] = [None] * len(keys)
+    if settings.warm_start:
+        hyper = list(hyperparameter_chain(system, ingested.batches, out / "ingest",
+                                          settings.learn, reporter, known))  # fmt: skip
+    tasks = []
+    for i, entry in enumerate(ingested.batches):
         # the batch's last flight and the one that calibrates it: all the fit needs
-        needed = flights[last : last + 2]
-        tasks.append(LearnTask(system, cache.root, key, entry, out / "ingest", needed, settings))
+        last = order.index(entry["flights"][-1])
+        tasks.append(LearnTask(system, cache.root, keys[i], entry, out / "ingest",
+                               flights[last : last + 2], settings, hyper[i]))  # fmt: skip
     labels = [f"GP batch {t.entry['batch']}" for t in tasks]
     done = _run(executor, _learn_task, tasks, "learn", cache, reporter, labels)
     tables, reports = [], []

@@ -269,6 +269,7 @@ def learn(
     restarts: Annotated[int, typer.Option(min=0, help="Optimiser restarts per GP.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
     fallback: opt.FallbackOpt = None,
+    warm_start: opt.WarmStartOpt = True,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -289,7 +290,7 @@ def learn(
     def body() -> int:
         model, prof = system_and_profile(system, profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
-        settings = LearnSettings(m, seed, restarts, fallback)
+        settings = LearnSettings(m, seed, restarts, fallback, warm_start)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             done = run_learn(logs, model, prof, out, batching, settings, workers, reporter)
         result = done.ingested
@@ -508,6 +509,7 @@ def audit(
     rule: opt.RuleOpt = opt.Rule.sampled,
     threshold: opt.ThresholdOpt = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
+    warm_start: opt.WarmStartOpt = True,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -522,7 +524,7 @@ def audit(
     def body() -> int:
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
-                                 rule=rule, threshold=threshold)  # fmt: skip
+                                 rule=rule, threshold=threshold, warm_start=warm_start)  # fmt: skip
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             result, files = _audit(logs, system, profile, out, settings, workers, reporter)
         if as_json:

@@ -138,6 +138,15 @@ BagCompressionOpt = Annotated[
 OrderedLogsArg = Annotated[
     list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
 ]
+WarmStartOpt = Annotated[
+    bool,
+    typer.Option(
+        "--warm-start/--cold-start",
+        help="GP hyperparameters: each batch's search starts from the batch before's (a "
+        "likelihood-ratio test sends it back to a search from scratch), or every batch "
+        "searches from scratch.",
+    ),
+]
 FallbackOpt = Annotated[
     float | None,
     typer.Option(

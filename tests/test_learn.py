@@ -79,7 +79,8 @@ def test_prior_fallback_where_the_gp_knows_nothing(tmp_path) -> None:
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "learn.json").read_text())
-    assert doc["settings"] == {"m": 2.0, "seed": 0, "restarts": 0, "fallback": 0.5}
+    assert doc["settings"] == {"m": 2.0, "seed": 0, "restarts": 0, "fallback": 0.5,
+                               "warm_start": True}  # fmt: skip
     share = doc["batches"][0]["channels"]["accel"]["prior_fallback_fraction"]
     assert 0.0 < share < 0.2
     with np.load(out / "batch_1" / "gp.npz", allow_pickle=False) as f:
