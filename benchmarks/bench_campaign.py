@@ -1,14 +1,21 @@
-"""An audit campaign of many simulated flights: serial against local worker processes.
+"""Audit campaigns of many simulated flights: cost per flight against campaign length.
 
-Run: .venv/bin/python benchmarks/bench_campaign.py [--flights 40] [--duration 30]
-     [--jobs 2] [--system quadrotor] [--grid 31,31,21]
+Run: .venv/bin/python benchmarks/bench_campaign.py [--flights 10 20 40 80]
+     [--duration 30] [--jobs 2] [--system quadrotor] [--grid 31,31,21] [--cold]
+     [--plot campaign_cost.png]
 
-Simulates the flights once (seeded), then audits them twice from scratch, each in its
-own output folder and a fresh process: ``--executor serial`` and ``--executor processes
---jobs N``. The Numba cache is warmed by a small audit first, so neither run pays for
-compilation. Reports the wall time of each, the speed-up, the per-flight cost of each
-stage (stage wall time over flights, from ``manifest.json``) and whether both runs wrote
-the same ``replay.json``.
+Simulates the longest campaign once (seeded); a campaign of n flights audits its first
+n logs. Each campaign is audited from scratch, in its own output folder and a fresh
+process, with ``--executor serial`` and with ``--executor processes --jobs N``; with
+``--cold`` also serially with ``--cold-start`` (every batch's GP hyperparameters
+searched from scratch), the reference the warm-started chain is checked against. The
+Numba cache is warmed by a small audit first, so no run pays for compilation.
+
+Prints, per campaign and run, the wall time, seconds per flight, each stage's seconds per
+flight (``manifest.json``), whether the 2-process run wrote the serial run's
+``replay.json`` byte for byte, and how many of the flights' verdicts (recorded,
+standard, validated) differ from the cold run's. ``--plot`` draws seconds per flight
+against flights.
 """
 
 from __future__ import annotations
@@ -33,50 +40,91 @@ def _cli(*args: str) -> float:
     return time.perf_counter() - start
 
 
+def _verdicts(out: Path) -> dict[tuple[str, str], str]:
+    """(flight, replay) -> PASS/FAIL from an audit's ``summary.json``."""
+    doc = json.loads((out / "summary.json").read_text())
+    return {(f, mode): v["verdict"] for f, modes in doc["flights"].items()
+            for mode, v in modes.items()}  # fmt: skip
+
+
+def _audit(logs: list[str], base: list[str], out: Path, extra: list[str]) -> dict:
+    wall = _cli("audit", *logs, *base, "--out", str(out), *extra)
+    timings = json.loads((out / "manifest.json").read_text())["timings_s"]
+    n = len(logs)
+    return {
+        "wall_s": round(wall, 1),
+        "per_flight_s": round(wall / n, 2),
+        "stages_per_flight_s": {k: round(v / n, 2) for k, v in timings.items()},
+        "replay_sha256": hashlib.sha256((out / "replay.json").read_bytes()).hexdigest(),
+    }
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), constrained_layout=True)
+    flights = [r["flights"] for r in rows]
+    for name, style in (("serial", "o-"), ("processes", "s--"), ("cold", "^:")):
+        if name in rows[0]["runs"]:
+            ax.plot(flights, [r["runs"][name]["per_flight_s"] for r in rows], style, label=name)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(flights, [str(n) for n in flights])
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("flights in the campaign (30 s each)")
+    ax.set_ylabel("audit wall time per flight [s]")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.savefig(path, dpi=120)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--flights", type=int, default=40)
+    parser.add_argument("--flights", type=int, nargs="+", default=[10, 20, 40, 80])
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--system", default="quadrotor")
     parser.add_argument("--grid", default=None)
+    parser.add_argument("--cold", action="store_true")
+    parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench_campaign_"))
     logs_dir = root / "logs"
-    _cli("simulate", "--system", args.system, "--flights", str(args.flights), "--duration",
-         str(args.duration), "--seed", "21", "--out", str(logs_dir))  # fmt: skip
-    logs = sorted(str(p) for p in logs_dir.iterdir() if p.suffix in (".mcap", ".bag", ""))
-    logs = [p for p in logs if not p.endswith(".json")]
-    grid = ["--grid", args.grid] if args.grid else []
-    base = ["audit", *logs, "--system", args.system, *grid]
-    _cli("audit", *logs[:2], "--system", args.system, *grid, "--out", str(root / "warm"),
-         "--executor", "processes", "--jobs", str(args.jobs))  # fmt: skip
-    runs = {}
-    for name, extra in (("serial", ["--executor", "serial"]),
-                        (f"jobs{args.jobs}", ["--executor", "processes", "--jobs",
-                                              str(args.jobs)])):  # fmt: skip
-        out = root / name
-        wall = _cli(*base, "--out", str(out), *extra)
-        manifest = json.loads((out / "manifest.json").read_text())
-        runs[name] = {
-            "wall_s": round(wall, 1),
-            "stages_s": manifest["timings_s"],
-            "per_flight_s": {
-                k: round(v / args.flights, 2) for k, v in manifest["timings_s"].items()
-            },
-            "replay_sha256": hashlib.sha256((out / "replay.json").read_bytes()).hexdigest(),
+    _cli("simulate", "--system", args.system, "--flights", str(max(args.flights)),
+         "--duration", str(args.duration), "--seed", "21", "--out", str(logs_dir))  # fmt: skip
+    every = sorted(str(p) for p in logs_dir.iterdir() if p.name != "truth.json"
+                   and p.name != "complete.json")  # fmt: skip
+    base = ["--system", args.system, *(["--grid", args.grid] if args.grid else [])]
+    _cli("audit", *every[:2], *base, "--out", str(root / "warm"), "--executor", "processes",
+         "--jobs", str(args.jobs))  # fmt: skip
+    rows = []
+    for n in args.flights:
+        logs = every[:n]
+        runs = {
+            "serial": _audit(logs, base, root / f"n{n}_serial", ["--executor", "serial"]),
+            "processes": _audit(logs, base, root / f"n{n}_processes",
+                                ["--executor", "processes", "--jobs", str(args.jobs)]),
+        }  # fmt: skip
+        row = {
+            "flights": n,
+            "runs": runs,
+            "same_replay_json": runs["serial"]["replay_sha256"]
+            == runs["processes"]["replay_sha256"],
         }
-    serial, parallel = runs["serial"], runs[f"jobs{args.jobs}"]
-    doc = {
-        "flights": args.flights,
-        "duration_s": args.duration,
-        "system": args.system,
-        "runs": runs,
-        "speedup": round(serial["wall_s"] / parallel["wall_s"], 2),
-        "same_replay_json": serial["replay_sha256"] == parallel["replay_sha256"],
-        "folder": str(root),
-    }
-    print(json.dumps(doc, indent=2))
+        if args.cold:
+            out = root / f"n{n}_cold"
+            runs["cold"] = _audit(logs, base, out, ["--executor", "serial", "--cold-start"])
+            warm, cold = _verdicts(root / f"n{n}_serial"), _verdicts(out)
+            row["verdicts"] = len(cold)
+            row["verdicts_differing_from_cold"] = sum(warm[k] != v for k, v in cold.items())
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if args.plot is not None:
+        _plot(rows, args.plot)
+    print(json.dumps({"system": args.system, "duration_s": args.duration, "jobs": args.jobs,
+                      "folder": str(root), "campaigns": rows}, indent=2))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -2,9 +2,11 @@
 
 Run: .venv/bin/python benchmarks/gp_calibration.py
 
-For each system: ingest the bundled flights, learn batch 2 (flights 1 and 2), and on
-flight 3 (not used for fitting) report the fraction of valid residuals inside
-mu +/- 2 sigma and the RMS of mu against the true unmodelled effect at those states,
+For each system: ingest the bundled flights, learn batch 2 (flights 1 and 2) twice, its
+hyperparameters searched from scratch and warm-started from batch 1's (as a campaign's
+chain does for a batch that is not one of its fresh searches), and on flight 3 (not used
+for fitting) report the fraction of valid residuals inside mu +/- 2 sigma and the RMS
+of mu against the true unmodelled effect at those states,
 computed from the effects and parameters in the sample's truth.json (an evaluation
 script may read it; the analysis never does).
 """
@@ -43,29 +45,34 @@ def true_effect(system, effects: dict, table: pl.DataFrame, channel: str) -> np.
 
 
 def main() -> None:
-    print(f"{'system':10} {'channel':8} {'N':>5} {'inside 2 sigma':>14} {'rms(mu - d_eff)':>16} "
-          f"{'rms d_eff':>10} {'relative':>8}")  # fmt: skip
+    print(f"{'system':10} {'channel':8} {'start':10} {'N':>5} {'inside 2 sigma':>14} "
+          f"{'rms(mu - d_eff)':>16} {'rms d_eff':>10} {'relative':>8}")  # fmt: skip
     for name, (pattern, channel) in CASES.items():
         system = load_system(name)
         truth = json.loads((SAMPLE / name / "truth.json").read_text())
         logs = sorted((SAMPLE / name).glob(pattern))
         with tempfile.TemporaryDirectory() as tmp:
             result = ingest_logs(logs, system, load_profile(name), Path(tmp))
-            batch = pl.read_parquet(Path(tmp) / "batches" / "batch_2.parquet")
+            first, batch = (pl.read_parquet(Path(tmp) / "batches" / f"batch_{k}.parquet")
+                            for k in (1, 2))  # fmt: skip
         inputs = list(system.gp_inputs)
         periodic = tuple(bool(system.periodic[system.state_index(n)]) for n in inputs)
-        gp = DisturbanceGP(periodic).fit(
-            batch.select(inputs).to_numpy(), batch[f"d_{channel}"].to_numpy()
+        X, y_fit = batch.select(inputs).to_numpy(), batch[f"d_{channel}"].to_numpy()
+        before = DisturbanceGP(periodic).fit_hyperparameters(
+            first.select(inputs).to_numpy(), first[f"d_{channel}"].to_numpy()
         )
         test = result.flights[2].residuals.filter(pl.col("valid"))
-        mu, sd = gp.predict(test.select(inputs).to_numpy())
         y = test[f"d_{channel}"].to_numpy()
         effect = true_effect(system, truth["flights"][2]["effects"], test, channel)
-        err = float(np.sqrt(np.mean((mu - effect) ** 2)))
         scale = float(np.sqrt(np.mean(effect**2)))
-        inside = float(np.mean(np.abs(y - mu) <= 2 * sd))
-        print(f"{name:10} {channel:8} {batch.height:5d} {inside:14.3f} {err:16.3f} {scale:10.3f} "
-              f"{err / scale:8.1%}")  # fmt: skip
+        for start in (None, before.hyper):
+            gp = DisturbanceGP(periodic).fit(X, y_fit, start=start)
+            mu, sd = gp.predict(test.select(inputs).to_numpy())
+            err = float(np.sqrt(np.mean((mu - effect) ** 2)))
+            inside = float(np.mean(np.abs(y - mu) <= 2 * sd))
+            how = gp.hyper_fit_.start.replace(", ", "+")
+            print(f"{name:10} {channel:8} {how:10} {batch.height:5d} {inside:14.3f} {err:16.3f} "
+                  f"{scale:10.3f} {err / scale:8.1%}")  # fmt: skip
 
 
 if __name__ == "__main__":
