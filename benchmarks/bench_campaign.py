@@ -94,8 +94,8 @@ def main() -> None:
     logs_dir = root / "logs"
     _cli("simulate", "--system", args.system, "--flights", str(max(args.flights)),
          "--duration", str(args.duration), "--seed", "21", "--out", str(logs_dir))  # fmt: skip
-    every = sorted(str(p) for p in logs_dir.iterdir() if p.name != "truth.json"
-                   and p.name != "complete.json")  # fmt: skip
+    every = sorted(str(p) for p in logs_dir.iterdir()
+                   if p.suffix in (".mcap", ".bag") and not p.name.startswith("."))  # fmt: skip
     base = ["--system", args.system, *(["--grid", args.grid] if args.grid else [])]
     _cli("audit", *every[:2], *base, "--out", str(root / "warm"), "--executor", "processes",
          "--jobs", str(args.jobs))  # fmt: skip

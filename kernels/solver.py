@@ -14,6 +14,16 @@ outside, the more the wider D(x) is there. V is therefore bounded below by
 ``c = min l < 0`` over the grid: that is the exact solution for the constraint
 ``max(l, c)``, and as ``max(., c)`` commutes with the minimum of ``l`` along trajectories,
 ``max(V, c)`` has the same kernel ``{V >= 0}`` and the same values where ``V >= c``.
+
+**Warm starts.** The iteration only lowers V, and from any start ``W0`` with
+``V* <= W0 <= l`` it converges to the same ``V*``: it stays below the iteration from
+``l`` (it is monotone in its start) and above ``V*`` (a fixed point). A start is
+therefore sound exactly when it over-approximates the new solution. The converged ``V``
+under a disturbance box ``D'`` is one for a box ``D`` that contains ``D'`` at every node
+(a wider D never gives a larger V), so a batch whose D(x) contains the previous batch's
+may start from that batch's V (:meth:`DisturbanceBox.contains`); one whose D narrows
+anywhere may not (the start would lie below the new solution, and the iteration could
+never rise to it), and starts from ``l``.
 """
 
 from __future__ import annotations
@@ -106,6 +116,10 @@ class DisturbanceBox:
         lo[:, k], hi[:, k] = mu - table.m * sigma, mu + table.m * sigma
         m, used = table.m, table.channels
         return cls(lo, hi, f"table {Path(path).name} ({', '.join(used)}; m = {m:g})")
+
+    def contains(self, other: DisturbanceBox) -> bool:
+        """Whether this box holds ``other`` at every node (both on the same grid)."""
+        return bool(np.all(self.lo <= other.lo) and np.all(self.hi >= other.hi))
 
     @classmethod
     def prior(cls, system: System, scale: float = 1.0) -> DisturbanceBox:
@@ -251,20 +265,28 @@ def solve(
     disturbance: DisturbanceBox | None = None,
     settings: SolverSettings | None = None,
     progress: Callable[[float, float, int], None] | None = None,
+    start: np.ndarray | None = None,
 ) -> Solution:
     """Compute the discriminating kernel of ``system``'s K under ``disturbance``.
 
     ``progress(tau, residual, iterations)`` is called after every convergence check.
+    ``start`` (grid shape): iterate from ``min(start, l)`` instead of ``l``; sound only
+    where it is at least the solution (see the module's docstring on warm starts).
     """
     settings = settings or SolverSettings()
     disturbance = disturbance or DisturbanceBox.prior(system)
-    start = time.perf_counter()
+    began = time.perf_counter()
     problem = Problem.build(system, grid, disturbance, settings.dtype)
     dt = problem.stable_dt(settings.cfl)
     per_window = max(1, int(np.ceil(settings.window / dt)))
     dt = settings.window / per_window
     interior = grid.interior(settings.margin).ravel()
     V = problem.l.ravel().copy()
+    if start is not None:
+        if start.shape != grid.shape or not np.all(np.isfinite(start)):
+            raise InputError(f"a warm start of shape {start.shape} for a {grid.shape} grid, "
+                             "or with NaN: start from l")  # fmt: skip
+        V = np.minimum(V, start.ravel().astype(V.dtype))
     tau, iterations, residual, converged = 0.0, 0, np.inf, False
     while tau < settings.t_max - 1e-12:
         before = V
@@ -284,6 +306,6 @@ def solve(
             break
     return Solution(
         grid, V.reshape(grid.shape), converged, iterations, tau, residual,
-        time.perf_counter() - start,
+        time.perf_counter() - began,
         settings, disturbance.source, dt, disturbance,
     )  # fmt: skip

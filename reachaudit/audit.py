@@ -370,44 +370,63 @@ def _run(
     cache: Cache,
     reporter: Reporter,
     labels: list[str],
+    kind: str | None = None,
 ) -> list[Done]:
     """Run a stage's cached tasks (each returning its cache folder and whether it built
     it); a :class:`Done` per task, in task order, with the folder as its value. Folders
-    already in the cache are taken here."""
+    already in the cache are taken here. ``kind``: the cache stage (default: the
+    stage's, :data:`CACHED_AS`)."""
+    kind = kind or CACHED_AS[stage]
 
     def cached(i: int) -> tuple[str, bool] | None:
-        folder = cache.find(CACHED_AS[stage], tasks[i].key)
+        folder = cache.find(kind, tasks[i].key)
         return None if folder is None else (str(folder), False)
 
     done = run_stage(executor, fn, tasks, stage, labels, reporter, cached)
     for d in done:
         if d.ok:
-            cache.count(CACHED_AS[stage], d.value[1])
+            cache.count(kind, d.value[1])
     return [Done(d.index, d.value[0]) if d.ok else d for d in done]
 
 
 @dataclass(frozen=True)
 class KernelTask(_CachedTask):
-    """One safe set: the grid's shape, the solver preset and D(x)'s table (None: D0)."""
+    """One safe set: the grid's shape, the solver preset, D(x)'s table (None: D0) and
+    the safe set to start from (None: from l; see :func:`_warm_starts`)."""
 
     shape: tuple[int, ...]
     accuracy: str
     table: Path | None
+    start: Path | None = None
+
+
+def _box(system: System, grid: Grid, table: Path | None) -> DisturbanceBox:
+    return (DisturbanceBox.prior(system) if table is None
+            else DisturbanceBox.from_table(table, system, grid))  # fmt: skip
 
 
 def _kernel_task(task: KernelTask) -> tuple[str, bool]:
     """Worker: one safe set, from the cache or solved into it."""
-    system, table, cache = task.system, task.table, Cache(task.cache_root)
+    system, cache = task.system, Cache(task.cache_root)
 
     def build(folder: Path) -> None:
         grid = Grid.for_system(system, task.shape)
-        box = (DisturbanceBox.prior(system) if table is None
-               else DisturbanceBox.from_table(table, system, grid))  # fmt: skip
-        solution = solve(system, grid, box, SolverSettings.with_accuracy(task.accuracy))
+        start = None if task.start is None else SafeSet.load(task.start).V
+        solution = solve(system, grid, _box(system, grid, task.table),
+                         SolverSettings.with_accuracy(task.accuracy), start=start)  # fmt: skip
         sampled = SampledSettings.for_system(system)
         SafeSet.from_solution(system, solution, sampled=sampled).save(folder / "safe_set.npz")
 
     return str(cache.get_or_build("kernel", task.key, build)), bool(cache.built)
+
+
+def _warm_starts(system: System, grid: Grid, tables: list[Path | None]) -> list[int | None]:
+    """For each kernel, the one before it when its D(x) contains that one's at every node
+    (that kernel's V then over-approximates its own, a sound start: see
+    :mod:`reachaudit.kernels.solver`), else None (from l)."""
+    boxes = [_box(system, grid, t) for t in tables]
+    return [None] + [k - 1 if boxes[k].contains(boxes[k - 1]) else None
+                     for k in range(1, len(boxes))]  # fmt: skip
 
 
 def _kernels(
@@ -419,27 +438,54 @@ def _kernels(
     executor: Executor,
     reporter: Reporter,
 ) -> list[KernelInfo]:
-    """Omega_0 from the prior and Omega_k from table k, cached by their inputs."""
+    """Omega_0 from the prior and Omega_k from table k, cached by their inputs (and the
+    key of the kernel they start from). Kernels that start from l run at once; one that
+    starts from its predecessor runs in the wave after it."""
     grid = Grid.for_system(system, settings.grid)
-    tasks = []
-    for table in [None, *tables]:
-        key = digest("kernel", system.digest, list(grid.shape), settings.accuracy,
-                     None if table is None else sha256_file(table),
-                     SampledSettings.for_system(system).as_dict())  # fmt: skip
-        tasks.append(KernelTask(system, cache.root, key, grid.shape, settings.accuracy, table))
-    labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(tasks))]
-    done = _run(executor, _kernel_task, tasks, "kernels", cache, reporter, labels)
+    sources: list[Path | None] = [None, *tables]
+    starts = _warm_starts(system, grid, sources)
+    keys: list[str] = []
+    for table, start in zip(sources, starts, strict=True):
+        keys.append(digest("kernel", system.digest, list(grid.shape), settings.accuracy,
+                           None if table is None else sha256_file(table),
+                           SampledSettings.for_system(system).as_dict(),
+                           None if start is None else keys[start]))  # fmt: skip
+    wave = [0] * len(sources)
+    for k, start in enumerate(starts):
+        wave[k] = 0 if start is None else wave[start] + 1
+    labels = [f"Omega_{k} ({'x'.join(map(str, grid.shape))})" for k in range(len(sources))]
+    folders: list[Path | None] = [None] * len(sources)
+    for w in range(max(wave) + 1):
+        todo = [k for k in range(len(sources)) if wave[k] == w]
+        tasks = [
+            KernelTask(system, cache.root, keys[k], grid.shape, settings.accuracy, sources[k],
+                       None if starts[k] is None else _entry(folders[starts[k]]))
+            for k in todo
+        ]  # fmt: skip
+        stage = "kernels" if w == 0 else f"kernels (warm {w})"
+        done = _run(executor, _kernel_task, tasks, stage, cache, reporter,
+                    [labels[k] for k in todo], "kernel")  # fmt: skip
+        for k, folder in zip(todo, every_value(done, [labels[k] for k in todo],
+                                               "the kernel solve"), strict=True):  # fmt: skip
+            folders[k] = Path(folder)
     infos = []
-    folders = every_value(done, labels, "the kernel solve")
-    for k, (table, folder) in enumerate(zip([None, *tables], folders, strict=True)):
+    for k, (table, folder) in enumerate(zip(sources, folders, strict=True)):
         target = out / "kernels" / f"omega_{k}.npz"
-        copy_out(Path(folder) / "safe_set.npz", target)
+        copy_out(_entry(folder), target)
         safe = SafeSet.load(target)
         source = "prior D0" if table is None else f"GP batch {k}"
+        if starts[k] is not None:
+            source += f", started from Omega_{starts[k]}"
         infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,
                                 safe.iterations, float(safe.meta.get("seconds", 0.0)),
                                 table))  # fmt: skip
     return infos
+
+
+def _entry(folder: Path | None) -> Path:
+    """The safe set file of a kernel's cache folder."""
+    assert folder is not None, "a kernel is read before its wave ran"
+    return folder / "safe_set.npz"
 
 
 @dataclass(frozen=True)

@@ -301,3 +301,40 @@ def test_a_grid_section_indexes_each_node_at_its_coordinates(name: str) -> None:
     np.testing.assert_allclose(
         table.points()[grid.section_index(system.gp_inputs)], grid.points()[:, dims]
     )
+
+
+def test_a_warm_start_is_the_cold_kernel_only_where_the_box_grew() -> None:
+    q = load_system("quadrotor")
+    grid = Grid.for_system(q, (31, 31, 21))
+    fast = SolverSettings.with_accuracy("fast")
+    narrow, wide = DisturbanceBox.prior(q, 0.97), DisturbanceBox.prior(q, 1.0)
+    assert wide.contains(narrow) and not narrow.contains(wide)
+    v_narrow, v_wide = solve(q, grid, narrow, fast), solve(q, grid, wide, fast)
+    # D grew: the narrow box's V is above the wide one's, a sound start
+    warm = solve(q, grid, wide, fast, start=v_narrow.V)
+    assert warm.converged and warm.iterations < v_wide.iterations
+    both, either = (warm.V >= 0) & (v_wide.V >= 0), (warm.V >= 0) | (v_wide.V >= 0)
+    assert both.sum() / either.sum() > 0.999  # measured 0.9996
+    band = np.abs(v_wide.V) <= 0.1
+    assert np.abs(warm.V - v_wide.V)[band].max() < 0.01  # measured 0.004
+    # D narrowed: the wide box's V lies below the new solution, and the iteration, which
+    # only lowers V, stops at once on a kernel that is too small
+    wrong = solve(q, grid, narrow, fast, start=v_wide.V)
+    assert wrong.volume_fraction < v_narrow.volume_fraction - 0.002  # 0.2451 against 0.2479
+
+
+def test_the_audit_starts_a_kernel_from_the_one_before_only_if_its_box_contains_it(
+    tmp_path,
+) -> None:
+    from reachaudit.audit import _warm_starts
+
+    grid = _di_grid(41)
+    xs = np.linspace(-1.2, 1.2, 13)
+    tables = [
+        _table(tmp_path / "a.npz", np.zeros(13), np.full(13, 0.10)),
+        _table(tmp_path / "b.npz", np.zeros(13), np.full(13, 0.12)),  # wider: contains a
+        _table(tmp_path / "c.npz", np.zeros(13), np.where(xs < 0, 0.2, 0.1)),  # narrower at x>0
+        _table(tmp_path / "d.npz", np.zeros(13), np.full(13, 0.25)),  # wider than c and = D0
+    ]
+    # D0 (+/-0.5) contains nothing narrower; b contains a; c does not contain b; d = D0
+    assert _warm_starts(DI, grid, [None, *tables]) == [None, None, 1, None, 3]
