@@ -42,18 +42,27 @@ def _eno2(vm2: float, vm1: float, v0: float, vp1: float, vp2: float, inv: float)
 @njit(inline="always", **JIT)
 def _weno(v1: float, v2: float, v3: float, v4: float, v5: float) -> float:
     """Jiang-Peng WENO5 combination of five one-sided first differences."""
-    p1 = v1 / 3.0 - 7.0 * v2 / 6.0 + 11.0 * v3 / 6.0
-    p2 = -v2 / 6.0 + 5.0 * v3 / 6.0 + v4 / 3.0
-    p3 = v3 / 3.0 + 5.0 * v4 / 6.0 - v5 / 6.0
+    # the three candidates times 6 (a constant divisor is a division: LLVM may not turn it
+    # into a product without fast-math; the 6 comes out once, at the end)
+    p1 = 2.0 * v1 - 7.0 * v2 + 11.0 * v3
+    p2 = -v2 + 5.0 * v3 + 2.0 * v4
+    p3 = 2.0 * v3 + 5.0 * v4 - v5
     s1 = 13.0 / 12.0 * (v1 - 2.0 * v2 + v3) ** 2 + 0.25 * (v1 - 4.0 * v2 + 3.0 * v3) ** 2
     s2 = 13.0 / 12.0 * (v2 - 2.0 * v3 + v4) ** 2 + 0.25 * (v2 - v4) ** 2
     s3 = 13.0 / 12.0 * (v3 - 2.0 * v4 + v5) ** 2 + 0.25 * (3.0 * v3 - 4.0 * v4 + v5) ** 2
     # epsilon scaled to the data (Osher & Fedkiw eq. 3.38), so flat regions stay 5th order
     eps = 1e-6 * max(v1 * v1, v2 * v2, v3 * v3, v4 * v4, v5 * v5) + 1e-99
-    a1 = 0.1 / (s1 + eps) ** 2
-    a2 = 0.6 / (s2 + eps) ** 2
-    a3 = 0.3 / (s3 + eps) ** 2
-    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+    # the weights c_k / (s_k + eps)^2 times (s_1 + eps)^2 (s_2 + eps)^2 (s_3 + eps)^2 /
+    # eps^6: two divisions in all instead of four; s_k <= 34 max v^2, so s_k / eps < 3.4e7
+    # and every factor lies in [1, 1.2e15]: nothing underflows or overflows
+    inv = 1.0 / eps
+    q1 = (1.0 + s1 * inv) ** 2
+    q2 = (1.0 + s2 * inv) ** 2
+    q3 = (1.0 + s3 * inv) ** 2
+    a1 = 0.1 * q2 * q3
+    a2 = 0.6 * q1 * q3
+    a3 = 0.3 * q1 * q2
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (6.0 * (a1 + a2 + a3))
 
 
 @njit(inline="always", **JIT)
