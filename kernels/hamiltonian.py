@@ -41,6 +41,21 @@ def dissipation(
 
 BLOCK = 1024  # nodes per task: the temporaries of one block stay in L1/L2
 
+ZERO, CONSTANT, VARYING = 0, 1, 2
+
+
+def column_kinds(table: np.ndarray) -> np.ndarray:
+    """For a node-last table (n, c, N or 1): each column's kind (n, c) int8, ZERO where it
+    is 0 at every node, CONSTANT where it has one value (``table[i, j, 0]``), VARYING
+    else. :func:`lax_friedrichs` skips a zero column and folds a constant one, so
+    they cost no memory traffic (the cart-pole's g and G_d are 4 x 3 tables with 4
+    columns that vary)."""
+    first = table[:, :, :1]
+    same = np.all(table == first, axis=2)
+    kinds = np.where(same, CONSTANT, VARYING).astype(np.int8)
+    kinds[same & (first[:, :, 0] == 0)] = ZERO
+    return kinds
+
 
 @njit(inline="always", **JIT)
 def _column(table: np.ndarray, r: int, c: int, lo: int, hi: int, out: np.ndarray) -> None:
@@ -71,12 +86,15 @@ def lax_friedrichs(
     b: float,
     dt: float,
     floor: float,
+    gkind: np.ndarray,
+    gdkind: np.ndarray,
 ) -> np.ndarray:
     """The Runge-Kutta stage ``max(floor, a V0 + b (V + dt min(0, H_LF)))`` at every node.
 
     Node-last layout: Dm, Dp (n, N) left and right derivatives of V; h (n, N); g (n, m,
     N or 1); gd (n, k, N or 1); disturbance box mid/half dm, dh (1, k, N or 1), where a
-    last axis of 1 is shared by every node. The dissipation coefficient is the tight
+    last axis of 1 is shared by every node; ``gkind`` (n, m), ``gdkind`` (n, k): the
+    tables' :func:`column_kinds`. The dissipation coefficient is the tight
     bound of :func:`dissipation`, computed here from the same numbers. Blocks of nodes
     are processed with the node index innermost, so every loop vectorises.
     (``a = 0, b = 1, dt = 1, V = 0, floor = -inf`` gives the rate ``min(0, H_LF)``.)
@@ -93,7 +111,6 @@ def lax_friedrichs(
         scratch = np.empty((5, L))
         value, p, w, centre, spread = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
         value[:] = 0.0
-        col = np.empty(L)
         c = np.zeros((m, L))
         e = np.zeros((k, L))
         dmid, dhalf = np.empty((k, L)), np.empty((k, L))
@@ -106,18 +123,38 @@ def lax_friedrichs(
                 w[t] = 0.5 * (Dp[d, lo + t] - Dm[d, lo + t])
                 centre[t] = h[d, lo + t]
                 spread[t] = 0.0
+            # a column shared by every node is a constant: no copy, two terms fold
             for j in range(m):
-                _column(g, d, j, lo, hi, col)
-                for t in range(L):
-                    centre[t] += col[t] * um[j]
-                    spread[t] += abs(col[t]) * uh[j]
-                    c[j, t] += p[t] * col[t]
+                if gkind[d, j] == ZERO:
+                    continue
+                if gkind[d, j] == CONSTANT:
+                    v = g[d, j, 0]
+                    shift, width = v * um[j], abs(v) * uh[j]
+                    for t in range(L):
+                        centre[t] += shift
+                        spread[t] += width
+                        c[j, t] += p[t] * v
+                else:
+                    for t in range(L):
+                        v = g[d, j, lo + t]
+                        centre[t] += v * um[j]
+                        spread[t] += abs(v) * uh[j]
+                        c[j, t] += p[t] * v
             for q in range(k):
-                _column(gd, d, q, lo, hi, col)
-                for t in range(L):
-                    centre[t] += col[t] * dmid[q, t]
-                    spread[t] += abs(col[t]) * dhalf[q, t]
-                    e[q, t] += p[t] * col[t]
+                if gdkind[d, q] == ZERO:
+                    continue
+                if gdkind[d, q] == CONSTANT:
+                    v = gd[d, q, 0]
+                    for t in range(L):
+                        centre[t] += v * dmid[q, t]
+                        spread[t] += abs(v) * dhalf[q, t]
+                        e[q, t] += p[t] * v
+                else:
+                    for t in range(L):
+                        v = gd[d, q, lo + t]
+                        centre[t] += v * dmid[q, t]
+                        spread[t] += abs(v) * dhalf[q, t]
+                        e[q, t] += p[t] * v
             for t in range(L):
                 value[t] += p[t] * h[d, lo + t] + (abs(centre[t]) + spread[t]) * w[t]
         for j in range(m):

@@ -39,7 +39,7 @@ from ..core.errors import InputError
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .grid import Grid
-from .hamiltonian import dissipation, lax_friedrichs
+from .hamiltonian import column_kinds, dissipation, lax_friedrichs
 from .stencils import SCHEMES, gradients_into
 
 INTEGRATORS = ("rk1", "rk2", "rk3")
@@ -175,6 +175,8 @@ class Problem:
     dh: np.ndarray
     l: np.ndarray
     max_rate: float  # max over nodes of sum_i alpha_i(x) / dx_i, for the CFL step
+    gkind: np.ndarray  # column_kinds of g and gd: which columns are zero or constant
+    gdkind: np.ndarray
     _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @classmethod
@@ -198,7 +200,8 @@ class Problem:
         g, gd, dm, dh = (_node_last(a).astype(t) for a in (g, gd, dm[:, None], dh[:, None]))
         h = np.ascontiguousarray(h.T, dtype=t)
         l = system.l_batch(X).reshape(grid.shape).astype(t)
-        return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l, max_rate)
+        return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l, max_rate,
+                   column_kinds(g), column_kinds(gd))  # fmt: skip
 
     def stable_dt(self, cfl: float) -> float:
         """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""
@@ -233,7 +236,7 @@ class Problem:
         return lax_friedrichs(
             Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh,
             (V if base is None else base).ravel(), V0.ravel(), a, b, dt,
-            self.floor if floor is None else floor,
+            self.floor if floor is None else floor, self.gkind, self.gdkind,
         )  # fmt: skip
 
     @property
