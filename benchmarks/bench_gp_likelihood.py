@@ -15,7 +15,6 @@ reachaudit's warm search from a batch with 10% fewer samples.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 import warnings
@@ -27,6 +26,7 @@ from bench_gp import residuals
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+from timing import median_seconds
 
 from reachaudit.pipeline.gp import DisturbanceGP
 from reachaudit.pipeline.gp_likelihood import MarginalLikelihood
@@ -36,16 +36,6 @@ def _kernel(p: int) -> ConstantKernel:
     return ConstantKernel(1.0, (1e-3, 1e3)) * RBF(np.ones(p), (1e-2, 1e2)) + WhiteKernel(
         0.1, (1e-6, 1e1)
     )
-
-
-def _median_time(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -66,9 +56,9 @@ def main() -> None:
         peer = GaussianProcessRegressor(_kernel(2), alpha=1e-10, optimizer=None)
         peer.fit(Z[idx], t[idx])
         ours = MarginalLikelihood(Z[idx], t[idx])
-        a = _median_time(partial(peer.log_marginal_likelihood, theta, eval_gradient=True),
+        a = median_seconds(partial(peer.log_marginal_likelihood, theta, eval_gradient=True),
                          args.repeat)  # fmt: skip
-        b = _median_time(partial(ours, theta), args.repeat)
+        b = median_seconds(partial(ours, theta), args.repeat)
         diff = abs(peer.log_marginal_likelihood(theta) - ours(theta)[0])
         print(f"{n:6d} {a:17.4f} {b:15.4f} {a / b:6.2f} {diff:8.1e}")
     n = max(args.sizes)

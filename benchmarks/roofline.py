@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 from functools import partial
 
 import numpy as np
 from numba import njit, prange
+from timing import median_seconds
 
 from reachaudit.kernels.grid import Grid
 from reachaudit.kernels.hamiltonian import lax_friedrichs
@@ -47,16 +46,6 @@ def _triad(a: np.ndarray, b: np.ndarray, c: np.ndarray, s: float) -> None:
         a[i] = b[i] + s * c[i]
 
 
-def _median(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def _clock_ghz() -> float:
     with open("/proc/cpuinfo") as f:
         mhz = [float(line.split(":")[1]) for line in f if line.startswith("cpu MHz")]
@@ -70,7 +59,7 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0))
     n = 8 << 20
     a, b, c = np.zeros(n), np.ones(n), np.ones(n)
-    triad = 24 * n / _median(lambda: _triad(a, b, c, 3.0), args.repeat) / 1e9
+    triad = 24 * n / median_seconds(lambda: _triad(a, b, c, 3.0), args.repeat) / 1e9
     peak = _clock_ghz() * 16 * cores
     print(f"machine: {cores} cores, peak {peak:.1f} GFlop/s (double), STREAM triad "
           f"{triad:.1f} GB/s; ridge {peak / triad:.1f} flops/byte")  # fmt: skip
@@ -108,7 +97,7 @@ def _case(name: str, shape: tuple[int, ...], repeat: int, peak: float, triad: fl
     parts.append(("Lax-Friedrichs", hamiltonian, lf_flops(nd, len(pr.um), pr.dm.shape[1]),
                   lf_bytes))  # fmt: skip
     for label, fn, flops, nbytes in parts:
-        t = _median(fn, repeat)
+        t = median_seconds(fn, repeat)
         gflops, gbs = flops * N / t / 1e9, nbytes * N / t / 1e9
         print(f"{name:9} {'x'.join(map(str, shape)):9} {label:16} {t * 1e3:7.2f} "
               f"{t / N * 1e9:8.2f} {flops:9d} {nbytes:7.0f} {gflops:8.1f} "

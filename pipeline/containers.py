@@ -17,6 +17,7 @@ import struct
 import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -193,17 +194,13 @@ def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
     if schema is None or not schema.data:
         raise LogError(path, f"message encoding {enc!r} without a schema", channel.topic)
     text = schema.data.decode()
-    store = get_typestore(Stores.EMPTY)
     name = _msgtype_name(schema.name)
     try:
-        if schema.encoding == "ros2msg" and enc == "cdr":
-            store.register(get_types_from_msg(text, name))
-            return _Codec(lambda data: store.deserialize_cdr(data, name), store)
-        if schema.encoding == "ros2idl" and enc == "cdr":
-            store.register(get_types_from_idl(text))
+        if schema.encoding in ("ros2msg", "ros2idl") and enc == "cdr":
+            store = schema_store(schema.encoding, text, name)
             return _Codec(lambda data: store.deserialize_cdr(data, name), store)
         if schema.encoding == "ros1msg" and enc == "ros1":
-            store.register(get_types_from_msg(text, name))
+            store = schema_store("ros1msg", text, name)
             return _Codec(lambda data: store.deserialize_ros1(data, name), store, ros1=True)
     except TypesysError as exc:
         raise LogError(
@@ -214,6 +211,19 @@ def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
         f"unsupported encoding: schema {schema.encoding!r}, messages {enc!r}",
         channel.topic,
     )
+
+
+@lru_cache(maxsize=64)
+def schema_store(encoding: str, text: str, name: str) -> Any:
+    """A rosbags typestore holding one schema's types (``ros2msg``, ``ros2idl`` or
+    ``ros1msg`` text; ``name`` its message type), shared by every log and channel with
+    that schema in this process: rosbags generates a type's deserialiser on first use
+    and keeps it in the store, so a campaign builds it once instead of once per file.
+    Raises rosbags' ``TypesysError`` on a schema it cannot parse."""
+    store = get_typestore(Stores.EMPTY)
+    types = get_types_from_idl(text) if encoding == "ros2idl" else get_types_from_msg(text, name)
+    store.register(types)
+    return store
 
 
 def _msgtype_name(name: str) -> str:
@@ -424,9 +434,8 @@ def _read_bag1_fast(
             continue
         col = collectors.get(conn.topic)
         if col is None:
-            store = get_typestore(Stores.EMPTY)
             try:
-                store.register(get_types_from_msg(conn.msgdef, conn.msgtype))
+                store = schema_store("ros1msg", conn.msgdef, conn.msgtype)
             except TypesysError as exc:
                 raise bag1.BagLayoutError(str(exc)) from None
 
