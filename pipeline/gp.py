@@ -224,20 +224,17 @@ class DisturbanceGP:
         evaluations = 0
 
         def climb(
-            lml: MarginalLikelihood, theta0: np.ndarray, gain: float | None = None
+            lml: MarginalLikelihood, theta0: np.ndarray, ftol: float | None = None
         ) -> tuple[np.ndarray, float]:
-            """L-BFGS-B from theta0: scipy's default stop (scikit-learn's), or once an
-            iteration gains less than ``gain`` nats."""
+            """L-BFGS-B from theta0: scipy's default stop (scikit-learn's), or its
+            relative ``ftol``."""
             nonlocal evaluations
 
             def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
                 value, grad = lml(theta)
                 return -value, -grad
 
-            options = {}
-            if gain is not None:
-                options["ftol"] = gain / max(1.0, abs(lml(theta0)[0]))
-                evaluations += 1
+            options = {} if ftol is None else {"ftol": ftol}
             res = scipy.optimize.minimize(objective, theta0, jac=True, method="L-BFGS-B",
                                           bounds=bounds, options=options)  # fmt: skip
             evaluations += int(res.nfev)
@@ -254,9 +251,11 @@ class DisturbanceGP:
                 optima = [climb(lml, theta0) for theta0 in starts]
             else:
                 theta_s = np.clip(self._theta(start), bounds[:, 0], bounds[:, 1])
-                optima = [climb(lml, theta_s, WARM_GAIN)]
+                at_start = lml(theta_s)[0]
+                # stop once an iteration gains less than WARM_GAIN nats
+                optima = [climb(lml, theta_s, WARM_GAIN / max(1.0, abs(at_start)))]
                 how, critical = "warm", float(scipy.stats.chi2.ppf(1 - REFIT_LEVEL, p + 2))
-                ratio = float(2 * (optima[0][1] - lml(theta_s)[0]))
+                ratio = float(2 * (optima[0][1] - at_start))
                 evaluations += len(starts) + 1
                 # a start of the search from scratch already above the warm optimum
                 # shows it is not the highest mode
