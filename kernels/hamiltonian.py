@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"contract"}}
 
 
 def dissipation(
@@ -84,7 +84,7 @@ def lax_friedrichs(
     V0: np.ndarray,
     a: float,
     b: float,
-    dt: float,
+    dt: np.ndarray,
     floor: float,
     gkind: np.ndarray,
     gdkind: np.ndarray,
@@ -103,26 +103,29 @@ def lax_friedrichs(
     """
     n, N = Dm.shape
     m, k = um.shape[0], dm.shape[1]
-    out = np.empty(N, dtype=Dm.dtype)
+    ft = Dm.dtype
+    F = type(Dm[0, 0])  # every constant in V's precision, float32 included
+    half, zero = F(0.5), F(0.0)
+    out = np.empty(N, dtype=ft)
     for block in prange((N + BLOCK - 1) // BLOCK):
         lo = block * BLOCK
         hi = min(N, lo + BLOCK)
         L = hi - lo
-        scratch = np.empty((5, L))
+        scratch = np.empty((5, L), ft)
         value, p, w, centre, spread = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
-        value[:] = 0.0
-        c = np.zeros((m, L))
-        e = np.zeros((k, L))
-        dmid, dhalf = np.empty((k, L)), np.empty((k, L))
+        value[:] = zero
+        c = np.zeros((m, L), ft)
+        e = np.zeros((k, L), ft)
+        dmid, dhalf = np.empty((k, L), ft), np.empty((k, L), ft)
         for q in range(k):
             _column(dm, 0, q, lo, hi, dmid[q])
             _column(dh, 0, q, lo, hi, dhalf[q])
         for d in range(n):
             for t in range(L):
-                p[t] = 0.5 * (Dm[d, lo + t] + Dp[d, lo + t])
-                w[t] = 0.5 * (Dp[d, lo + t] - Dm[d, lo + t])
+                p[t] = half * (Dm[d, lo + t] + Dp[d, lo + t])
+                w[t] = half * (Dp[d, lo + t] - Dm[d, lo + t])
                 centre[t] = h[d, lo + t]
-                spread[t] = 0.0
+                spread[t] = zero
             # a column shared by every node is a constant: no copy, two terms fold
             for j in range(m):
                 if gkind[d, j] == ZERO:
@@ -163,9 +166,15 @@ def lax_friedrichs(
         for q in range(k):
             for t in range(L):
                 value[t] += e[q, t] * dmid[q, t] - abs(e[q, t]) * dhalf[q, t]
-        for t in range(L):
-            i = lo + t
-            out[i] = max(floor, a * V0[i] + b * (V[i] + dt * min(0.0, value[t])))
+        if dt.shape[0] == 1:
+            step = dt[0]
+            for t in range(L):
+                i = lo + t
+                out[i] = max(floor, a * V0[i] + b * (V[i] + step * min(zero, value[t])))
+        else:
+            for t in range(L):
+                i = lo + t
+                out[i] = max(floor, a * V0[i] + b * (V[i] + dt[i] * min(zero, value[t])))
     return out
 
 

@@ -102,6 +102,7 @@ class SafeSet:
             "window": solution.settings.window,
             "band": solution.settings.band,
             "dtype": solution.settings.dtype,
+            "local_steps": solution.settings.local_steps,
             "dt": solution.dt,
             "tau": solution.tau,
             "residual": solution.residual,

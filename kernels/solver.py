@@ -24,6 +24,18 @@ under a disturbance box ``D'`` is one for a box ``D`` that contains ``D'`` at ev
 may start from that batch's V (:meth:`DisturbanceBox.contains`); one whose D narrows
 anywhere may not (the start would lie below the new solution, and the iteration could
 never rise to it), and starts from ``l``.
+
+**Local steps.** The kernel is the iteration's limit, not V at some tau, so each node
+may advance at its own CFL step ``cfl / sum_i alpha_i(x) / dx_i`` (local time stepping,
+as steady-state flow solvers do) instead of the grid's smallest. The fixed points do not
+depend on the steps (``min(0, H) = 0`` or V at the floor, whatever the step), the
+update of each node stays monotone under its own CFL condition, and the iteration still
+only lowers V from ``l``: for a monotone scheme it converges to the largest fixed point
+below ``l``, the same as with one step. Where the dynamics are slow the steps are up
+to ``local_steps`` times longer, so information crosses those regions in fewer steps.
+The high-order schemes are not monotone and may stop at a neighbouring fixed point:
+measured on the quadrotor at 61^3, IoU 0.9993 between local and global steps, the local
+kernel the smaller (see ``benchmarks/bench_kernels.py`` for the peer's).
 """
 
 from __future__ import annotations
@@ -53,7 +65,9 @@ class SolverSettings:
     the stable step; ``tol`` [units of V] and ``window`` [s of tau]: the convergence test;
     ``margin``: outer cells per face left out of it; ``band``: if set, only nodes with
     ``|V| <= band`` count; ``t_max`` [s]: give up (not converged) after this much tau;
-    ``dtype``: float64 or float32.
+    ``dtype``: float64 or float32; ``local_steps``: each node advances at its own CFL
+    step, at most this many times the grid's smallest (1: one step for every node, the
+    time-accurate scheme; see the module doc).
     """
 
     scheme: str = "weno5"
@@ -65,6 +79,7 @@ class SolverSettings:
     band: float | None = 0.1
     t_max: float = 30.0
     dtype: str = "float64"
+    local_steps: float = 4.0
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -75,6 +90,8 @@ class SolverSettings:
             raise InputError("cfl must be in (0, 1]")
         if self.dtype not in ("float64", "float32"):
             raise InputError("dtype must be float64 or float32")
+        if not self.local_steps >= 1:
+            raise InputError("local_steps must be at least 1")
 
     @classmethod
     def with_accuracy(cls, accuracy: str, **changes: object) -> SolverSettings:
@@ -177,6 +194,7 @@ class Problem:
     max_rate: float  # max over nodes of sum_i alpha_i(x) / dx_i, for the CFL step
     gkind: np.ndarray  # column_kinds of g and gd: which columns are zero or constant
     gdkind: np.ndarray
+    rates: np.ndarray  # sum_i alpha_i(x) / dx_i at every node (N,): its CFL rate
     _buffers: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @classmethod
@@ -195,17 +213,25 @@ class Problem:
         dm = 0.5 * (disturbance.lo + disturbance.hi)
         dh = 0.5 * (disturbance.hi - disturbance.lo)
         # the kernel recomputes alpha per node; only its CFL bound is kept here
-        max_rate = float(np.max(dissipation(h, g, gd, um, uh, dm, dh) @ (1.0 / grid.dx)))
+        rates = dissipation(h, g, gd, um, uh, dm, dh) @ (1.0 / grid.dx)
+        max_rate = float(np.max(rates))
         t = np.dtype(dtype)
         g, gd, dm, dh = (_node_last(a).astype(t) for a in (g, gd, dm[:, None], dh[:, None]))
         h = np.ascontiguousarray(h.T, dtype=t)
         l = system.l_batch(X).reshape(grid.shape).astype(t)
         return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l, max_rate,
-                   column_kinds(g), column_kinds(gd))  # fmt: skip
+                   column_kinds(g), column_kinds(gd), rates)  # fmt: skip
 
     def stable_dt(self, cfl: float) -> float:
         """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""
         return cfl / self.max_rate if self.max_rate > 0 else np.inf
+
+    def step_scale(self, cap: float) -> np.ndarray:
+        """Each node's CFL step over :meth:`stable_dt`, ``max_rate / rate(x)``, capped at
+        ``cap`` (N,); shape (1,) of ones where ``cap`` is 1 (one step for every node)."""
+        if cap <= 1:
+            return np.ones(1)
+        return np.minimum(cap, self.max_rate / np.maximum(self.rates, self.max_rate / cap))
 
     def rate(self, V: np.ndarray, scheme: str) -> np.ndarray:
         """``dV/dtau`` on the grid."""
@@ -218,7 +244,7 @@ class Problem:
         V0: np.ndarray,
         a: float,
         b: float,
-        dt: float,
+        dt: float | np.ndarray,
         scheme: str,
         base: np.ndarray | None = None,
         floor: float | None = None,
@@ -232,11 +258,13 @@ class Problem:
                 np.empty((self.grid.ndim, N), V.dtype),
             )
         Dm, Dp = self._buffers
+        F = V.dtype.type  # the scalars in V's precision: float32 stays float32
         gradients_into(V.reshape(self.grid.shape), self.grid.dx, self.grid.periodic, scheme, Dm, Dp)
         return lax_friedrichs(
             Dm, Dp, self.h, self.g, self.gd, self.um, self.uh, self.dm, self.dh,
-            (V if base is None else base).ravel(), V0.ravel(), a, b, dt,
-            self.floor if floor is None else floor, self.gkind, self.gdkind,
+            (V if base is None else base).ravel(), V0.ravel(), F(a), F(b),
+            np.atleast_1d(np.asarray(dt, V.dtype)),
+            F(self.floor if floor is None else floor), self.gkind, self.gdkind,
         )  # fmt: skip
 
     @property
@@ -272,7 +300,9 @@ def solve(
 ) -> Solution:
     """Compute the discriminating kernel of ``system``'s K under ``disturbance``.
 
-    ``progress(tau, residual, iterations)`` is called after every convergence check.
+    ``progress(tau, residual, iterations)`` is called after every convergence check; tau
+    is the pseudo-time of the nodes that step slowest, the residual each node's change
+    over ``window`` of its own pseudo-time.
     ``start`` (grid shape): iterate from ``min(start, l)`` instead of ``l``; sound only
     where it is at least the solution (see the module's docstring on warm starts).
     """
@@ -283,6 +313,8 @@ def solve(
     dt = problem.stable_dt(settings.cfl)
     per_window = max(1, int(np.ceil(settings.window / dt)))
     dt = settings.window / per_window
+    scale = problem.step_scale(settings.local_steps)
+    steps = (dt * scale).astype(problem.l.dtype)
     interior = grid.interior(settings.margin).ravel()
     V = problem.l.ravel().copy()
     if start is not None:
@@ -294,13 +326,13 @@ def solve(
     while tau < settings.t_max - 1e-12:
         before = V
         for _ in range(per_window):
-            V = _step(problem, V, dt, settings)
+            V = _step(problem, V, steps, settings)
         iterations += per_window
         tau += settings.window
         mask = interior
         if settings.band is not None:
             mask = interior & ((np.abs(V) <= settings.band) | (np.abs(before) <= settings.band))
-        change = np.abs(V - before)[mask]
+        change = (np.abs(V - before) / scale)[mask]
         residual = float(change.max()) if change.size else 0.0
         if progress is not None:
             progress(tau, residual, iterations)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from reachaudit.kernels.grid import Grid
-from reachaudit.kernels.solver import DisturbanceBox, SolverSettings, solve
+from reachaudit.kernels.solver import DisturbanceBox, Problem, SolverSettings, solve
 from reachaudit.kernels.stencils import gradients
 from reachaudit.systems import load_system
 
@@ -77,6 +77,26 @@ def test_double_integrator_matches_the_analytic_kernel(scheme: str, integrator: 
         assert worst < grid.dx[1], (n, worst)  # within one cell
         errors[n] = mean
     assert errors[201] < 0.6 * errors[101]  # and it falls as the grid is refined
+
+
+def test_local_steps_reach_the_analytic_kernel_in_fewer_steps() -> None:
+    """Each node at its own CFL step: the same kernel as one global step (both within a
+    cell of the analytic boundary), reached in fewer steps; the residual is measured in
+    each node's own pseudo-time, so the looser stop is not what saves the steps."""
+    grid = _di_grid(101)
+    runs = {
+        cap: solve(DI, grid, settings=SolverSettings.with_accuracy("accurate", tol=1e-5,
+                                                                   local_steps=cap))
+        for cap in (1.0, 4.0)
+    }  # fmt: skip
+    for sol in runs.values():
+        assert sol.converged
+        assert _boundary_error(sol.V, grid, 0.5)[0] < grid.dx[1]
+    a, b = runs[1.0].V >= 0, runs[4.0].V >= 0
+    assert (a & b).sum() / (a | b).sum() > 0.995
+    assert runs[4.0].iterations < 0.8 * runs[1.0].iterations
+    scale = Problem.build(DI, grid, DisturbanceBox.prior(DI)).step_scale(4.0)
+    assert scale.min() == pytest.approx(1.0) and 2.0 < scale.max() <= 4.0  # 3.2 here
 
 
 def test_product_system_kernel_is_the_product_of_kernels() -> None:
