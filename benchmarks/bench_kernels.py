@@ -1,7 +1,7 @@
 """The quadrotor discriminating kernel: reachaudit against hj_reachability, same run.
 
-Run: .venv/bin/pip install -e '.[bench]' && .venv/bin/python benchmarks/bench_kernels.py
-     [--sizes 41 61 81] [--peer-only | --ours-only]
+Run: .venv/bin/pip install -e '.[bench]' && cd benchmarks && ../.venv/bin/python
+     bench_kernels.py [--sizes 41 61 81] [--ours fast accurate] [--dtypes float32 float64]
 
 Both solve the SYSTEMS.md quadrotor at the prior D0 on the same n^3 grid, with the
 same tight per-node Lax-Friedrichs bounds (hj_reachability's ``partial_max_magnitudes``
@@ -9,7 +9,11 @@ is overridden: its default ``|f| + |G_u| max|u|`` makes steps about 3x smaller h
 CFL 0.75 (reachaudit fast: 0.9) and the same convergence test (max |V(tau) -
 V(tau - 0.1 s)| < 1e-4 on nodes with |V| <= 0.1, 4 cells from the faces).
 hj_reachability runs WENO5 + TVD-RK3 in float32 (JAX's default); reachaudit runs
-ENO2 + RK2 and WENO5 + RK3 in float64. Each solve runs in a fresh subprocess so that
+ENO2 + RK2 and WENO5 + RK3 in float32 (like for like) and float64 (its default), each
+node at its own CFL step (``local_steps``, the solver's default). reachaudit's
+``seconds`` is the solve as ``reachaudit kernel`` reports it (``Solution.seconds``:
+the tables, the iteration and the convergence checks). Each solve runs in a fresh
+subprocess so that
 peak memory is its own; one-time compilation is timed apart. Agreement:
 intersection-over-union of {V >= 0} and max |V difference| on the nodes near the zero
 level, both against hj_reachability's solution.
@@ -23,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,23 +40,23 @@ def _converged(V: np.ndarray, before: np.ndarray, interior: np.ndarray) -> float
     return float(np.abs(V - before)[mask].max()) if mask.any() else 0.0
 
 
-def run_ours(n: int, accuracy: str, out: Path) -> dict:
+def run_ours(n: int, accuracy: str, dtype: str, out: Path) -> dict:
     """reachaudit's solver; compilation happens on a small grid first."""
     from reachaudit.kernels.grid import Grid
     from reachaudit.kernels.solver import SolverSettings, solve
     from reachaudit.systems import load_system
 
     q = load_system("quadrotor")
-    settings = SolverSettings.with_accuracy(accuracy, tol=TOL, window=WINDOW, band=BAND)
-    t = time.perf_counter()
-    solve(
-        q, Grid.for_system(q, (9, 9, 9)), settings=SolverSettings.with_accuracy(accuracy, t_max=0.1)
+    settings = SolverSettings.with_accuracy(
+        accuracy, tol=TOL, window=WINDOW, band=BAND, dtype=dtype
     )
+    t = time.perf_counter()
+    solve(q, Grid.for_system(q, (9, 9, 9)), settings=replace(settings, t_max=0.1))
     compile_s = time.perf_counter() - t
     sol = solve(q, Grid.for_system(q, (n, n, n)), settings=settings)
     np.save(out, sol.V)
     return {
-        "solver": f"reachaudit {accuracy}", "n": n, "seconds": sol.seconds,
+        "solver": f"reachaudit {accuracy} {dtype}", "n": n, "seconds": sol.seconds,
         "compile_seconds": compile_s, "steps": sol.iterations, "converged": sol.converged,
         "tau": sol.tau,
     }  # fmt: skip
@@ -132,12 +137,12 @@ def run_peer(n: int, out: Path) -> dict:
     }  # fmt: skip
 
 
-def _child(kind: str, n: int, out: Path) -> dict:
+def _child(kind: str, n: int, out: Path, dtype: str = "float64") -> dict:
     """Run one solve in a fresh interpreter; add its peak memory."""
     code = (
         "import json, sys, resource; sys.path.insert(0, 'benchmarks'); import bench_kernels as b; "
         f"r = b.run_peer({n}, __import__('pathlib').Path('{out}')) if '{kind}' == 'peer' else "
-        f"b.run_ours({n}, '{kind}', __import__('pathlib').Path('{out}')); "
+        f"b.run_ours({n}, '{kind}', '{dtype}', __import__('pathlib').Path('{out}')); "
         "r['peak_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024; "
         "print(json.dumps(r))"
     )
@@ -151,8 +156,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[41, 61, 81])
     parser.add_argument("--ours", nargs="+", default=["fast", "accurate"])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     args = parser.parse_args()
-    print(f"{'solver':26} {'n':>4} {'seconds':>8} {'compile':>8} {'steps':>6} {'peak MB':>8} "
+    print(f"{'solver':28} {'n':>4} {'seconds':>8} {'compile':>8} {'steps':>6} {'peak MB':>8} "
           f"{'speed-up':>8} {'IoU':>7} {'max|dV| band':>12} conv")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:
@@ -161,13 +167,14 @@ def main() -> None:
             Vp = np.load(peer_file)
             rows = [(peer, Vp)]
             for accuracy in args.ours:
-                f = Path(tmp) / f"{accuracy}{n}.npy"
-                rows.append((_child(accuracy, n, f), np.load(f)))
+                for dtype in args.dtypes:
+                    f = Path(tmp) / f"{accuracy}{dtype}{n}.npy"
+                    rows.append((_child(accuracy, n, f, dtype), np.load(f)))
             for r, V in rows:
                 iou = np.sum((V >= 0) & (Vp >= 0)) / max(np.sum((V >= 0) | (Vp >= 0)), 1)
                 band = (np.abs(Vp) <= BAND) | (np.abs(V) <= BAND)
                 diff = float(np.abs(V - Vp)[band].max()) if band.any() else 0.0
-                print(f"{r['solver']:26} {n:4d} {r['seconds']:8.1f} {r['compile_seconds']:8.1f} "
+                print(f"{r['solver']:28} {n:4d} {r['seconds']:8.1f} {r['compile_seconds']:8.1f} "
                       f"{r['steps']:6d} {r['peak_mb']:8.0f} {peer['seconds'] / r['seconds']:8.2f} "
                       f"{iou:7.4f} {diff:12.4f} {r['converged']}", flush=True)  # fmt: skip
 

@@ -7,7 +7,7 @@ for a periodic one (whose last node is one step before ``hi`` = ``lo`` again).
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,10 +90,20 @@ class Grid:
         """The node coordinates of dimension ``i``."""
         return self.lo[i] + np.arange(self.shape[i]) * self.dx[i]
 
-    def points(self) -> np.ndarray:
-        """All nodes, shape (size, ndim), in C order."""
-        mesh = np.meshgrid(*(self.axis(i) for i in range(self.ndim)), indexing="ij")
-        return np.stack([m.ravel() for m in mesh], axis=1)
+    def points(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """The nodes ``start:stop`` in C order (all by default), shape (count, ndim)."""
+        flat = np.arange(start, self.size if stop is None else min(stop, self.size))
+        index = np.unravel_index(flat, self.shape)
+        out = np.empty((flat.size, self.ndim))
+        for i in range(self.ndim):
+            out[:, i] = self.axis(i)[index[i]]
+        return out
+
+    def chunks(self, size: int = 1 << 18) -> Iterator[tuple[int, int]]:
+        """``(start, stop)`` of consecutive blocks of at most ``size`` nodes: for passes
+        over a large grid that hold one block of temporaries at a time."""
+        for start in range(0, self.size, size):
+            yield start, min(self.size, start + size)
 
     def section(self, names: Sequence[str]) -> Grid:
         """The grid over the named dimensions alone (a disturbance table's grid is the

@@ -86,10 +86,12 @@ class SafeSet:
         grid = solution.grid
         V = solution.V.astype(np.float64)
         dV = _mean_gradient(V, grid, scheme or solution.settings.scheme)
-        _, g, _ = system.dynamics_batch(grid.points())
         um = 0.5 * (system.u_min + system.u_max)
         uh = 0.5 * (system.u_max - system.u_min)
-        u = optimal_control(dV.reshape(grid.ndim, -1), g, um, uh)
+        P, u = dV.reshape(grid.ndim, -1), np.empty((grid.size, system.nu))
+        for a, b in grid.chunks():
+            _, g, _ = system.dynamics_batch(grid.points(a, b))
+            u[a:b] = optimal_control(np.ascontiguousarray(P[:, a:b]), g, um, uh)
         meta = {
             "system": system.name,
             "variant": system.variant,

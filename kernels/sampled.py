@@ -127,35 +127,108 @@ def erosion_margin(V: np.ndarray, grid: Grid, scheme: str, cells: float) -> np.n
     return cells * np.sqrt(total)
 
 
+@dataclass
+class Successors:
+    """Where one period leads from each of M states, as cells of the grid padded by one
+    layer along its periodic axes (:func:`padded`): for every candidate control and
+    corner of D (c q, control-major), the flat index of the cell's lower node ``base``
+    (c q, M) and the fractions along each axis ``frac`` (c q, M, n), float32; the least l
+    along the way ``L`` (c q, M), float32 rounded down, so never above the float64 value.
+    Interpolating W at a successor is then 2^n gathers and 2^n - 1 lerps, with no
+    division or wrap-around, and 16 bytes less per successor than its coordinates."""
+
+    base: np.ndarray
+    frac: np.ndarray
+    L: np.ndarray
+    q: int
+
+    @classmethod
+    def locate(cls, Y: np.ndarray, L: np.ndarray, q: int, grid: Grid) -> Successors:
+        """From successor states Y (c q, M, n) and least l L (c q, M)."""
+        strides = padded_layout(grid)[1]
+        index = np.int32 if padded_size(grid) < 2**31 else np.int64
+        base = np.zeros(Y.shape[:2], index)
+        frac = np.empty(Y.shape, np.float32)
+        for i in range(grid.ndim):
+            t = (Y[..., i] - grid.lo[i]) / grid.dx[i]
+            if grid.periodic[i]:
+                t = np.mod(t, grid.shape[i])
+                k = np.minimum(np.floor(t), grid.shape[i] - 1)
+            else:
+                t = np.clip(t, 0.0, grid.shape[i] - 1.0)
+                k = np.minimum(np.floor(t), grid.shape[i] - 2)
+            base += (k.astype(index) * index(strides[i])).astype(index)
+            frac[..., i] = t - k
+        low = L.astype(np.float32)
+        above = low > L
+        low[above] = np.nextafter(low[above], np.float32(-np.inf))
+        return cls(base, frac, low, q)
+
+
+def padded_layout(grid: Grid) -> tuple[tuple[int, ...], np.ndarray]:
+    """Shape and C-order strides (in elements) of the grid with one more layer along each
+    periodic axis."""
+    shape = tuple(n + int(p) for n, p in zip(grid.shape, grid.periodic, strict=True))
+    strides = np.array([int(np.prod(shape[i + 1 :])) for i in range(len(shape))], np.int64)
+    return shape, strides
+
+
+def padded_size(grid: Grid) -> int:
+    """Nodes of the padded grid."""
+    return int(np.prod(padded_layout(grid)[0]))
+
+
+def padded(W: np.ndarray, grid: Grid) -> np.ndarray:
+    """W (N,) on the padded grid (flat): each periodic axis repeats its first layer."""
+    pad = [(0, 1) if p else (0, 0) for p in grid.periodic]
+    return np.pad(W.reshape(grid.shape), pad, mode="wrap").ravel()
+
+
+def corner_offsets(grid: Grid) -> np.ndarray:
+    """Flat offsets (2^n,) of a cell's corners on the padded grid, bit i: upper along i."""
+    strides = padded_layout(grid)[1]
+    return np.array([sum(strides[i] for i in range(grid.ndim) if c >> i & 1)
+                     for c in range(1 << grid.ndim)], np.int64)  # fmt: skip
+
+
+BLOCK = 2048  # states per task
+
+
 @njit(parallel=True, **JIT)
 def best_worst(
-    W: np.ndarray,
-    Y: np.ndarray,
+    Wp: np.ndarray,
+    base: np.ndarray,
+    frac: np.ndarray,
     L: np.ndarray,
     q: int,
-    lo: np.ndarray,
-    dx: np.ndarray,
-    shape: np.ndarray,
-    periodic: np.ndarray,
+    offsets: np.ndarray,
 ) -> np.ndarray:
-    """Per start state (M,): ``max_u min_d min(W(Y), L)`` from its successors Y (c q, M, n)
-    and least l L (c q, M), control-major, ``W`` (N,) on the grid."""
-    M = Y.shape[1]
-    n = Y.shape[2]
-    c = Y.shape[0] // q
+    """Per start state (M,): ``max_u min_d min(W(y), L)`` over its :class:`Successors`
+    (``base``, ``frac``, ``L``, control-major in groups of ``q``), with ``Wp`` W on the
+    padded grid and ``offsets`` its :func:`corner_offsets`."""
+    cq, M = base.shape
+    n = frac.shape[2]
+    c = cq // q
     out = np.empty(M)
-    for i in prange(M):
-        base = np.empty(n, np.int64)
-        frac = np.empty(n)
-        best = -np.inf
-        for a in range(c):
-            worst = np.inf
-            for b in range(q):
-                j = a * q + b
-                v = min(value_at(W, lo, dx, shape, periodic, Y[j, i], base, frac), L[j, i])
-                worst = min(worst, v)
-            best = max(best, worst)
-        out[i] = best
+    for block in prange((M + BLOCK - 1) // BLOCK):
+        vals = np.empty(offsets.shape[0])
+        for i in range(block * BLOCK, min(M, (block + 1) * BLOCK)):
+            best = -np.inf
+            for a in range(c):
+                worst = np.inf
+                for b in range(q):
+                    j = a * q + b
+                    at = base[j, i]
+                    for corner in range(offsets.shape[0]):
+                        vals[corner] = Wp[at + offsets[corner]]
+                    for d in range(n - 1, -1, -1):  # lerp out the highest axis first
+                        half = 1 << d
+                        f = np.float64(frac[j, i, d])
+                        for corner in range(half):
+                            vals[corner] += f * (vals[corner + half] - vals[corner])
+                    worst = min(worst, vals[0], np.float64(L[j, i]))
+                best = max(best, worst)
+            out[i] = best
     return out
 
 
@@ -227,21 +300,33 @@ class SampledKernel:
 
 
 def _successors(
-    system: System, X: np.ndarray, lo: np.ndarray, hi: np.ndarray, settings: SampledSettings
-) -> tuple[np.ndarray, np.ndarray, int]:
+    system: System,
+    X: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    settings: SampledSettings,
+    grid: Grid,
+) -> Successors:
     """One period from each state of ``X`` (M, n) under every candidate control and every
-    corner of the box ``lo``, ``hi`` (M or 1, k): successors (c q, M, n), least l (c q, M)
-    and q."""
+    corner of the box ``lo``, ``hi`` (M or 1, k), located on ``grid``; one control and
+    corner at a time, so only one block of coordinates is held."""
     dt, steps = settings.period / settings.steps, settings.steps
     masks = corner_masks(np.any(hi > lo, axis=0))
-    Ys, Ls = [], []
-    for u in control_candidates(system):
-        for mask in masks:
-            D = np.ascontiguousarray(np.where(mask[None, :], hi, lo), dtype=np.float64)
-            Y, L = system.module.flow_batch(X, u, D, dt, steps)
-            Ys.append(Y)
-            Ls.append(L)
-    return np.stack(Ys), np.stack(Ls), len(masks)
+    pairs = list(itertools.product(control_candidates(system), masks))
+    out: Successors | None = None
+    M, size = X.shape[0], 1 << 18
+    out = Successors(np.empty((len(pairs), M), np.int32 if padded_size(grid) < 2**31 else np.int64),
+                     np.empty((len(pairs), M, X.shape[1]), np.float32),
+                     np.empty((len(pairs), M), np.float32), len(masks))  # fmt: skip
+    for j, (u, mask) in enumerate(pairs):
+        D = np.ascontiguousarray(np.where(mask[None, :], hi, lo), dtype=np.float64)
+        for a in range(0, M, size):  # one block of coordinates at a time
+            b = min(M, a + size)
+            box = D[a:b] if D.shape[0] > 1 else D
+            Y, L = system.module.flow_batch(np.ascontiguousarray(X[a:b]), u, box, dt, steps)
+            block = Successors.locate(Y[None], L[None], len(masks), grid)
+            out.base[j, a:b], out.frac[j, a:b], out.L[j, a:b] = block.base, block.frac, block.L
+    return out
 
 
 #: Off-grid states sampled to measure W's off-grid defect.
@@ -264,11 +349,8 @@ def sampled_kernel(
     X = grid.points()
     eps = erosion_margin(V, grid, scheme, settings.erosion)
     lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
-    Y, L, q = _successors(system, X, lo, hi, settings)
-    args = (
-        np.asarray(grid.lo, np.float64), np.asarray(grid.dx, np.float64),
-        np.asarray(grid.shape, np.int64), np.asarray(grid.periodic, np.bool_),
-    )  # fmt: skip
+    succ = _successors(system, X, lo, hi, settings, grid)
+    offsets = corner_offsets(grid)
     low = float(system.l_batch(X).min())
     floor = low if low < 0 else -np.inf
     W0 = np.ascontiguousarray((V - eps).ravel(), dtype=np.float64)
@@ -278,14 +360,15 @@ def sampled_kernel(
     while periods < settings.max_periods:
         before = W
         for _ in range(per_window):
-            W = np.maximum(floor, np.minimum(W, best_worst(W, Y, L, q, *args)))
+            game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, offsets)
+            W = np.maximum(floor, np.minimum(W, game))
         periods += per_window
         band = (np.abs(before) <= settings.band) | (np.abs(W) <= settings.band)
         residual = float(np.max(before[band] - W[band])) if band.any() else 0.0
         if residual < settings.tol:
             converged = True
             break
-    del Y, L
+    del succ
     kernel = V.ravel() >= 0
     eroded = W0 >= 0
     return SampledKernel(
@@ -293,7 +376,7 @@ def sampled_kernel(
         time.perf_counter() - start,
         float(np.sum(kernel & ~eroded) / max(kernel.sum(), 1)),
         float(np.sum(eroded & (W < 0)) / max(eroded.sum(), 1)),
-        _defect(system, grid, W, lo, hi, settings, args),
+        _defect(system, grid, W, lo, hi, settings),
     )  # fmt: skip
 
 
@@ -304,7 +387,6 @@ def _defect(
     lo: np.ndarray,
     hi: np.ndarray,
     settings: SampledSettings,
-    args: tuple[np.ndarray, ...],
 ) -> float:
     """The largest ``W(x) - max_u min_d min(W(Phi), lmin)`` over random off-grid states
     with ``W >= 0`` (0 if none falls short): how much one period can cost off the nodes."""
@@ -313,6 +395,10 @@ def _defect(
                     (DEFECT_SAMPLES, grid.ndim))  # fmt: skip
     per_node = lo.shape[0] > 1
     rows = [W[None, :], lo.T, hi.T] if per_node else [W[None, :]]
+    args = (
+        np.asarray(grid.lo, np.float64), np.asarray(grid.dx, np.float64),
+        np.asarray(grid.shape, np.int64), np.asarray(grid.periodic, np.bool_),
+    )  # fmt: skip
     at = interpolate_many(np.ascontiguousarray(np.vstack(rows)), *args, X)
     value = at[:, 0]
     keep = value >= 0
@@ -322,5 +408,6 @@ def _defect(
     k = lo.shape[1]
     lo_x = np.ascontiguousarray(at[keep, 1 : 1 + k]) if per_node else lo
     hi_x = np.ascontiguousarray(at[keep, 1 + k :]) if per_node else hi
-    Y, L, q = _successors(system, X, lo_x, hi_x, settings)
-    return float(max(0.0, np.max(value[keep] - best_worst(W, Y, L, q, *args))))
+    succ = _successors(system, X, lo_x, hi_x, settings, grid)
+    game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, corner_offsets(grid))
+    return float(max(0.0, np.max(value[keep] - game)))

@@ -168,6 +168,11 @@ class Solution:
         return float(np.mean(self.V >= 0))
 
 
+def _shared(table: np.ndarray) -> np.ndarray:
+    """A node-last table (..., N) as (..., 1) when every node has the same values."""
+    return np.ascontiguousarray(table[..., :1]) if np.all(table == table[..., :1]) else table
+
+
 def _node_last(table: np.ndarray) -> np.ndarray:
     """A per-node table (N, ...) as (..., N), or (..., 1) when every node has the same
     values: the layout :func:`lax_friedrichs` reads."""
@@ -206,21 +211,27 @@ class Problem:
             raise InputError(f"disturbance box of shape {disturbance.lo.shape}: need (1 or N, k)")
         if np.any(disturbance.hi < disturbance.lo):
             raise InputError("disturbance box with hi < lo")
-        X = grid.points()
-        h, g, gd = system.dynamics_batch(X)
+        N, t = grid.size, np.dtype(dtype)
         um = 0.5 * (system.u_min + system.u_max)
         uh = 0.5 * (system.u_max - system.u_min)
         dm = 0.5 * (disturbance.lo + disturbance.hi)
         dh = 0.5 * (disturbance.hi - disturbance.lo)
-        # the kernel recomputes alpha per node; only its CFL bound is kept here
-        rates = dissipation(h, g, gd, um, uh, dm, dh) @ (1.0 / grid.dx)
-        max_rate = float(np.max(rates))
-        t = np.dtype(dtype)
-        g, gd, dm, dh = (_node_last(a).astype(t) for a in (g, gd, dm[:, None], dh[:, None]))
-        h = np.ascontiguousarray(h.T, dtype=t)
-        l = system.l_batch(X).reshape(grid.shape).astype(t)
-        return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l, max_rate,
-                   column_kinds(g), column_kinds(gd), rates)  # fmt: skip
+        h = np.empty((system.nx, N), t)
+        g = np.empty((system.nx, system.nu, N), t)
+        gd = np.empty((system.nx, system.nd, N), t)
+        l, rates = np.empty(N, t), np.empty(N)
+        for a, b in grid.chunks():  # one block of float64 temporaries at a time
+            X = grid.points(a, b)
+            hc, gc, gdc = system.dynamics_batch(X)
+            box = slice(a, b) if dm.shape[0] > 1 else slice(0, 1)
+            # the kernel recomputes alpha per node; only its CFL rate is kept here
+            rates[a:b] = dissipation(hc, gc, gdc, um, uh, dm[box], dh[box]) @ (1.0 / grid.dx)
+            h[:, a:b], l[a:b] = hc.T, system.l_batch(X)
+            g[:, :, a:b], gd[:, :, a:b] = np.moveaxis(gc, 0, -1), np.moveaxis(gdc, 0, -1)
+        g, gd = _shared(g), _shared(gd)
+        dm, dh = (_node_last(a[:, None]).astype(t) for a in (dm, dh))
+        return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l.reshape(grid.shape),
+                   float(np.max(rates)), column_kinds(g), column_kinds(gd), rates)  # fmt: skip
 
     def stable_dt(self, cfl: float) -> float:
         """The CFL time step: ``cfl / max_x sum_i alpha_i(x) / dx_i``."""

@@ -11,7 +11,16 @@ from scipy.interpolate import RegularGridInterpolator
 
 from reachaudit.kernels.grid import Grid
 from reachaudit.kernels.safeset import SafeSet
-from reachaudit.kernels.sampled import SampledSettings, control_candidates, sampled_kernel
+from reachaudit.kernels.sampled import (
+    SampledSettings,
+    Successors,
+    best_worst,
+    control_candidates,
+    corner_offsets,
+    padded,
+    sampled_kernel,
+    worst_per_control,
+)
 from reachaudit.kernels.solver import SolverSettings, solve
 from reachaudit.systems import load_system
 
@@ -133,3 +142,26 @@ def test_safe_set_file_keeps_the_sampled_kernel(tmp_path: Path) -> None:
     assert loaded.at(x)[0] >= W and dW.shape == (3,)
     values, grads = loaded.values_and_gradients(x[None, :], sampled=True)
     assert values[0] == W and np.array_equal(grads[0], dW)
+
+
+def test_the_one_tick_game_on_cells_equals_interpolation_at_the_states() -> None:
+    """best_worst on located cells (padded periodic axis, float32 fractions) against the
+    state-by-state multilinear interpolation of systems.tables, on a 3-D grid with a
+    periodic axis and successors outside the grid and across the seam."""
+    grid = Grid(np.array([-1.0, -np.pi, 0.0]), np.array([1.0, np.pi - 2 * np.pi / 12, 2.0]),
+                (9, 12, 7), np.array([False, True, False]), ("a", "b", "c"))  # fmt: skip
+    rng = np.random.default_rng(3)
+    W = rng.normal(size=grid.size)
+    c, q, M = 3, 2, 500
+    Y = rng.uniform([-1.5, -3 * np.pi, -0.5], [1.5, 3 * np.pi, 2.5], (c * q, M, 3))
+    Y[0, :40, 1] = grid.lo[1] + grid.dx[1] * 11.5  # in the cell that wraps
+    L = rng.normal(size=(c * q, M))
+    succ = Successors.locate(Y, L, q, grid)
+    got = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, q, corner_offsets(grid))
+    args = (grid.lo, grid.dx, np.asarray(grid.shape, np.int64), grid.periodic)
+    want = np.array([
+        worst_per_control(W, *args, np.ascontiguousarray(Y[:, i]), L[:, i], q)[0].max()
+        for i in range(M)
+    ])  # fmt: skip
+    assert np.abs(got - want).max() < 1e-6 * np.abs(W).max()
+    assert np.all(succ.L <= L)  # the least l is rounded down, never up
