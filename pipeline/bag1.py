@@ -17,6 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import numpy as np
+from numba import njit
+
 from ..core.errors import LimitError
 from .limits import Budget
 
@@ -149,20 +152,72 @@ def compressed_chunks(path: Path) -> bool:
         return True  # what lies past the damage cannot be vouched for
 
 
-def _chunk_messages(data: bytes, wanted: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
-    unpack = struct.unpack_from
-    view = memoryview(data)
-    pos, end = 0, len(data)
+@njit(inline="always", cache=True)
+def _u32(buf: np.ndarray, i: int) -> int:
+    return (np.int64(buf[i]) | np.int64(buf[i + 1]) << 8 | np.int64(buf[i + 2]) << 16
+            | np.int64(buf[i + 3]) << 24)  # fmt: skip
+
+
+@njit(inline="always", cache=True)
+def _named(buf: np.ndarray, i: int, eq: int, name: tuple[int, ...]) -> bool:
+    """Whether the field name ``buf[i:eq]`` is ``name`` (given as its byte values)."""
+    if eq - i != len(name):
+        return False
+    for k in range(len(name)):  # noqa: SIM110 (Numba compiles no all() over a generator)
+        if buf[i + k] != name[k]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def scan_chunk(buf: np.ndarray) -> tuple[np.ndarray, int]:
+    """The records of a decompressed chunk ``buf`` (uint8): rows (records, 5) of op,
+    conn, log time [ns], data offset, data length (conn and time -1 where absent), and
+    the byte offset of the first damaged record, or -1. Every read is bounds-checked."""
+    end = buf.shape[0]
+    out = np.empty((max(1, end // 8), 5), np.int64)
+    n, pos = 0, 0
+    OP, CONN, TIME = (111, 112), (99, 111, 110, 110), (116, 105, 109, 101)
     while pos < end:
-        (hlen,) = unpack("<I", data, pos)
-        header = _fields(view[pos + 4 : pos + 4 + hlen])
-        pos += 4 + hlen
-        (dlen,) = unpack("<I", data, pos)
-        pos += 4
-        if _op(header) == OP_MSG_DATA:
-            (conn,) = struct.unpack("<I", header[b"conn"])
-            topic = wanted.get(conn)
-            if topic is not None:
-                secs, nsecs = struct.unpack("<II", header[b"time"])
-                yield topic, secs * 1_000_000_000 + nsecs, data[pos : pos + dlen]
-        pos += dlen
+        if pos + 4 > end:
+            return out[:n], pos
+        hend = pos + 4 + _u32(buf, pos)
+        if hend + 4 > end:
+            return out[:n], pos
+        op, conn, time, i = -1, -1, -1, pos + 4
+        while i < hend:
+            if i + 4 > hend:
+                return out[:n], pos
+            stop = i + 4 + _u32(buf, i)
+            if stop > hend:
+                return out[:n], pos
+            eq = i + 4
+            while eq < stop and buf[eq] != 61:  # '='
+                eq += 1
+            if eq == stop:
+                return out[:n], pos
+            size = stop - eq - 1
+            if _named(buf, i + 4, eq, OP) and size >= 1:
+                op = np.int64(buf[eq + 1])
+            elif _named(buf, i + 4, eq, CONN) and size == 4:
+                conn = _u32(buf, eq + 1)
+            elif _named(buf, i + 4, eq, TIME) and size == 8:
+                time = _u32(buf, eq + 1) * 1_000_000_000 + _u32(buf, eq + 5)
+            i = stop
+        data = hend + 4
+        length = _u32(buf, hend)
+        if op < 0 or data + length > end or (op == OP_MSG_DATA and (conn < 0 or time < 0)):
+            return out[:n], pos
+        out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = op, conn, time, data, length
+        n += 1
+        pos = data + length
+    return out[:n], -1
+
+
+def _chunk_messages(data: bytes, wanted: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+    rows, bad = scan_chunk(np.frombuffer(data, np.uint8))
+    if bad >= 0:
+        raise BagLayoutError(f"a damaged record at byte {bad} of a chunk")
+    keep = (rows[:, 0] == OP_MSG_DATA) & np.isin(rows[:, 1], list(wanted))
+    for _, conn, time, start, length in rows[keep].tolist():
+        yield wanted[conn], time, data[start : start + length]

@@ -169,6 +169,13 @@ class _Collector:
                     for p, v in zip(self.paths, row, strict=True):
                         values[p][i] = v
                 continue
+            if len(idx) == n:  # one group, in order (the usual case): its lists as they are
+                values = {p: got[p] for p in self.paths}
+                if "header.stamp.sec" in got:
+                    sec = np.asarray(got["header.stamp.sec"], np.int64)
+                    nsec = np.asarray(got["header.stamp.nanosec"], np.int64)
+                    stamps = (sec * 1_000_000_000 + nsec).tolist()
+                continue
             for p in self.paths:
                 for i, v in zip(idx, got[p], strict=True):
                     values[p][i] = v

@@ -20,8 +20,8 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.ndimage import correlate1d
-from scipy.signal import savgol_filter
+from scipy.ndimage import convolve1d, correlate1d
+from scipy.signal import savgol_coeffs
 
 TRUNCATE = 4.0
 PILOT_SECONDS = 0.8
@@ -77,6 +77,18 @@ def noise_gain(sigma: float, dt: float, deriv: int) -> float:
     return float(np.sqrt(w @ w)) / dt**deriv
 
 
+@lru_cache(maxsize=64)
+def _pilot(window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    """Savitzky-Golay convolution weights of the pilot fit (scipy's, computed once)."""
+    return savgol_coeffs(window, order, deriv=deriv, delta=dt)
+
+
+@lru_cache(maxsize=64)
+def _gains(candidates: tuple[float, ...], dt: float, deriv: int) -> np.ndarray:
+    """:func:`noise_gain` of each candidate width."""
+    return np.array([noise_gain(s, dt, deriv) for s in candidates])
+
+
 def choose_sigma(x: np.ndarray, dt: float, deriv: int, max_s: float = 0.3) -> float:
     """The Gaussian width [samples] minimising the estimated MSE of the ``deriv``-th derivative."""
     n = len(x)
@@ -86,12 +98,10 @@ def choose_sigma(x: np.ndarray, dt: float, deriv: int, max_s: float = 0.3) -> fl
     order = deriv + 3
     if pilot >= n or pilot <= order + 1:
         return float(candidates[0])
-    m = savgol_filter(
-        np.asarray(x, dtype=np.float64), pilot, order, deriv=deriv + 2, delta=dt, mode="nearest"
-    )[pilot // 2 : -(pilot // 2) or None]
+    # savgol_filter(x, pilot, order, deriv + 2, delta=dt, mode="nearest"), its weights cached
+    m = convolve1d(np.asarray(x, dtype=np.float64), _pilot(pilot, order, deriv + 2, dt),
+                   mode="nearest")[pilot // 2 : -(pilot // 2) or None]  # fmt: skip
     moment = float(np.sqrt(np.mean(m**2)))
-    mse = [
-        (sigma_noise * noise_gain(float(s), dt, deriv)) ** 2 + (0.5 * (s * dt) ** 2 * moment) ** 2
-        for s in candidates
-    ]
+    gains = _gains(tuple(candidates.tolist()), dt, deriv)
+    mse = (sigma_noise * gains) ** 2 + (0.5 * (candidates * dt) ** 2 * moment) ** 2
     return float(candidates[int(np.argmin(mse))])

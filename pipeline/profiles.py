@@ -193,8 +193,8 @@ def _reduce(var: Variable, raw: list[Any], names: list[Any] | None, where: str) 
         except (TypeError, ValueError):
             raise LogError(where, f"field {var.field!r} is not a number; use reduce") from None
     lo, hi = var.index if var.index is not None else (None, None)
-    lengths = {len(v) for v in raw}
-    if len(lengths) == 1 and (names is None or all(n == names[0] for n in names)):
+    lengths = set(map(len, raw))
+    if len(lengths) == 1 and (names is None or names.count(names[0]) == len(names)):
         # every message alike (the usual case): one vectorised step
         arr = np.asarray(raw, dtype=np.float64).reshape(len(raw), -1)
         if var.reduce == "select":

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import polars as pl
+from numba import njit
 
 from ..core.errors import LimitError
 from ..systems import System
@@ -68,23 +69,76 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+@njit(cache=True, nogil=True)
+def _normal_equations(GD: np.ndarray, weight: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`projection` by the normal equations, sample by sample: Gaussian elimination
+    with partial pivoting of the k x k system, its determinant from the pivots. Writes
+    ``out`` (N, k, n) where ``W G_d`` has full column rank and returns that mask (N,)."""
+    N, n, k = GD.shape
+    good = np.zeros(N, np.bool_)
+    A, B = np.empty((k, k)), np.empty((k, n))
+    for s in range(N):
+        for a in range(k):
+            for i in range(n):
+                B[a, i] = GD[s, i, a] * weight[i]
+        diagonal = 1.0
+        for a in range(k):
+            for b in range(k):
+                A[a, b] = 0.0
+                for i in range(n):
+                    A[a, b] += B[a, i] * B[b, i]
+            diagonal *= A[a, a]
+        det = 1.0
+        for c in range(k):
+            p = c
+            for r in range(c + 1, k):
+                if abs(A[r, c]) > abs(A[p, c]):
+                    p = r
+            if p != c:
+                det = -det
+                for j in range(k):
+                    A[c, j], A[p, j] = A[p, j], A[c, j]
+                for j in range(n):
+                    B[c, j], B[p, j] = B[p, j], B[c, j]
+            det *= A[c, c]
+            if A[c, c] == 0.0:
+                break
+            for r in range(c + 1, k):
+                f = A[r, c] / A[c, c]
+                for j in range(c, k):
+                    A[r, j] -= f * A[c, j]
+                for j in range(n):
+                    B[r, j] -= f * B[c, j]
+        # Hadamard: det A <= prod diag A, with equality for orthogonal columns
+        if not det > 1e-10 * diagonal:
+            continue
+        good[s] = True
+        for c in range(k - 1, -1, -1):
+            for j in range(n):
+                v = B[c, j]
+                for q in range(c + 1, k):
+                    v -= A[c, q] * B[q, j]
+                B[c, j] = v / A[c, c]
+        for a in range(k):
+            for i in range(n):
+                out[s, a, i] = B[a, i] * weight[i]
+    return good
+
+
 def projection(GD: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """The weighted pseudo-inverse ``P`` (N, k, n) of ``G_d`` (N, n, k): ``P G_d = I``.
 
     Where ``W G_d`` has full column rank, by the normal equations ``(G^T W^2 G)^-1 G^T W^2``
-    (a k x k solve per sample, a tenth of an SVD's cost); at the other samples (a
-    channel that acts on no state there) by the SVD pseudo-inverse."""
-    Gw = GD * weight[None, :, None]
-    A = np.einsum("nik,nil->nkl", Gw, Gw)
-    diag = np.einsum("nkk->nk", A)
-    # Hadamard: det A <= prod diag A, with equality for orthogonal columns
-    good = np.linalg.det(A) > 1e-10 * np.prod(diag, axis=1)
+    (a k x k solve per sample, in Numba); at the other samples (a channel that acts on no
+    state there) by the SVD pseudo-inverse."""
+    GD = np.ascontiguousarray(GD, dtype=np.float64)
+    weight = np.ascontiguousarray(weight, dtype=np.float64)
     out = np.empty((GD.shape[0], GD.shape[2], GD.shape[1]))
-    if good.any():
-        out[good] = np.linalg.solve(A[good], np.swapaxes(Gw[good], 1, 2))
+    good = _normal_equations(GD, weight, out)
     if not good.all():
-        out[~good] = np.linalg.pinv(Gw[~good])
-    return out * weight[None, None, :]
+        bad = ~good
+        out[bad] = np.linalg.pinv(GD[bad] * weight[None, :, None]) * weight[None, None, :]
+    return out
 
 
 def _measure(
@@ -252,9 +306,10 @@ def flight_tables(
         edge[:half] = edge[-half:] = True
         flags["edge"] = edge
         flags["nan"] = ~np.all(np.isfinite(d), axis=1)
-        reason = np.full(len(t), "", dtype=object)
-        for name in ("nan", "contact", "saturation", "edge"):
-            reason = np.where(flags[name] & (reason == ""), name, reason)
+        causes = ("nan", "contact", "saturation", "edge")  # the first that applies
+        code = np.zeros(len(t), dtype=np.int8)
+        for k, name in enumerate(causes, start=1):
+            code[flags[name] & (code == 0)] = k
 
         for i, n in enumerate(system.state_names):
             sig[n] = Xm[:, i] if n in derived else (_wrap(raw[n]) if periodic[n] else raw[n])
@@ -267,15 +322,15 @@ def flight_tables(
         res |= {n: U[:, j] for j, n in enumerate(system.control_names)}
         res |= {f"xdot_{n}": Xdot[:, i] for i, n in enumerate(system.state_names)}
         res |= {f"d_{c}": d[:, j] for j, c in enumerate(system.channel_names)}
-        res["valid"] = reason == ""
-        res["flag"] = reason.astype(str)
+        res["valid"] = code == 0
+        res["flag"] = pl.Series(["", *causes]).gather(code)
         res_frames.append(pl.DataFrame(res))
         seg_reports.append(
             seg_report
             | {
                 "rows": len(t),
                 "filter_sigma_s": round(sigma * dt, 5),
-                "valid_fraction": round(float(np.mean(reason == "")), 4),
+                "valid_fraction": round(float(np.mean(code == 0)), 4),
                 "flagged": {n: int(m.sum()) for n, m in flags.items()},
             }
         )
