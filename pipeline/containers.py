@@ -3,7 +3,8 @@
 MCAP files (ROS 2 CDR, ROS 1 and JSON messages) are read with the ``mcap`` reader and
 decoded by rosbags from the schemas the file carries; ROS 1 bags and ROS 2 bag folders
 (sqlite3 or mcap storage) with rosbags' ``AnyReader``, which also decodes custom types
-from the definitions stored in the file. Only requested topics are decoded, and of each
+from the definitions stored in the file; PX4 ULog files through pyulog
+(:mod:`reachaudit.pipeline.ulog`). Only requested topics are decoded, and of each
 message only the requested fields are kept. Several connections on one topic are merged.
 """
 
@@ -545,7 +546,7 @@ def container_of(path: Path) -> str:
     if head.startswith(BAG1_MAGIC):
         return "ROS 1 bag"
     if head.startswith(ULOG_MAGIC):
-        raise LogError(path, "a PX4 ULog file: not supported yet (convert it to MCAP)")
+        return "PX4 ULog"
     if head.startswith(b"SQLite format 3"):
         raise LogError(path, "a bare .db3 file: pass the ROS 2 bag folder with its metadata.yaml")
     raise LogError(path, f"not a log container this tool reads (starts with {head[:8]!r})")
@@ -620,6 +621,10 @@ def read_log(
             # it only opens, since it would decompress without a limit
             unbounded = f"{exc}; its chunks are compressed" if bag1.compressed_chunks(path) else ""
             return _read_rosbag(path, requests, kind, refuse=unbounded)
+    if kind == "PX4 ULog":
+        from .ulog import read_ulog  # it builds on this module's types
+
+        return read_ulog(path, requests, limits)
     if kind == "ROS 2 bag":
         storage, files = _bag2_storage(path)
         if storage == "mcap":

@@ -21,7 +21,7 @@ from .limits import MiB, ReadLimits
 
 _KEYS = {
     "topic", "field", "reduce", "index", "select", "scale", "offset", "time", "hold",
-    "optional", "derivative_of", "unit",
+    "optional", "derivative_of", "use", "unit",
 }  # fmt: skip
 #: The highest resampling rate a profile may ask for [Hz].
 MAX_RATE = 10_000.0
@@ -49,6 +49,7 @@ class Variable:
     hold: bool = False
     optional: bool = False
     derivative_of: str | None = None
+    use: str = "log"  # with both a topic and derivative_of: which one the residuals take
 
     def fields(self) -> list[str]:
         """Field paths to read from the topic."""
@@ -127,6 +128,8 @@ def load_profile(profile: str | Path) -> Profile:
             raise ProfileError(f'{vwhere}: reduce = "select" needs select = {{by, equals}}')
         if spec.get("time", "auto") not in ("auto", "header", "log"):
             raise ProfileError(f"{vwhere}: time must be auto, header or log")
+        if spec.get("use", "log") not in ("log", "derivative"):
+            raise ProfileError(f'{vwhere}: use must be "log" or "derivative"')
         variables[name] = Variable(
             name=name,
             topic=spec.get("topic"),
@@ -140,6 +143,7 @@ def load_profile(profile: str | Path) -> Profile:
             hold=bool(spec.get("hold", False)),
             optional=bool(spec.get("optional", False)),
             derivative_of=spec.get("derivative_of"),
+            use=spec.get("use", "log"),
         )
     for v in variables.values():
         if v.derivative_of is not None and v.derivative_of not in variables:
@@ -263,7 +267,12 @@ def apply_profile(profile: Profile, contents: LogContents) -> dict[str, Series]:
             raise LogError(
                 contents.path,
                 f"required topic {var.topic} (variable {var.name}) is not in the log; "
-                f"topics present: {present or 'none'}. Map your topics with --profile FILE.",
+                f"topics present: {present or 'none'}. Map your topics with --profile FILE"
+                + (
+                    " (for PX4: --profile px4-quadrotor)."
+                    if contents.container == "PX4 ULog"
+                    else "."
+                ),
             )
         names = data.fields.get(var.fields()[1]) if var.select else None
         values = _reduce(var, data.fields[var.field], names, str(contents.path))

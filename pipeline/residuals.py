@@ -141,6 +141,30 @@ def projection(GD: np.ndarray, weight: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Below this correlation a logged derivative and its variable's derivative disagree.
+CONSISTENT = 0.9
+
+
+def consistency(rate: np.ndarray, value: np.ndarray, dt: float) -> dict[str, float]:
+    """How well a logged rate (N,) matches the derivative of the logged ``value`` (N,) on
+    one segment sampled every ``dt`` s: both smoothed by the filter chosen for the
+    derivative, compared away from the ends (correlation, RMS difference, the rate's
+    RMS)."""
+    sigma = derivatives.choose_sigma(value, dt, 1)
+    half = derivatives.reach(sigma)
+    a = derivatives.filt(rate, sigma, dt, 0)
+    b = derivatives.filt(value, sigma, dt, 1)
+    if len(a) > 4 * half:
+        a, b = a[half:-half], b[half:-half]
+    r = float(np.corrcoef(a, b)[0, 1]) if np.std(a) > 0 and np.std(b) > 0 else 0.0
+    return {
+        "correlation": round(r, 4),
+        "rms_difference": round(float(np.sqrt(np.mean((a - b) ** 2))), 6),
+        "rms": round(float(np.sqrt(np.mean(a**2))), 6),
+        "filter_sigma_s": round(sigma * dt, 5),
+    }
+
+
 def _measure(
     system: System,
     raw: dict[str, np.ndarray],
@@ -245,8 +269,13 @@ def flight_tables(
     derived = {
         v.name: v.derivative_of
         for v in profile.variables.values()
-        if v.derivative_of is not None and v.name not in series
+        if v.derivative_of is not None and (v.name not in series or v.use == "derivative")
     }
+    # a variable logged beside the one it is the derivative of: checked against it
+    pairs = [
+        v for v in profile.variables.values()
+        if v.derivative_of is not None and v.name in series and v.derivative_of in series
+    ]  # fmt: skip
     needed = [*system.state_names, *system.control_names]
     missing = [n for n in needed if n not in series and n not in derived]
     required = [n for n, v in profile.variables.items() if n in series and not v.optional]
@@ -278,6 +307,19 @@ def flight_tables(
             "start_s": round(float(seg[0]), 6),
             "end_s": round(float(seg[1]), 6),
         }
+        for v in pairs:
+            check = consistency(raw[v.name], raw[v.derivative_of], dt)
+            seg_report.setdefault("consistency", {})[v.name] = check
+            if check["correlation"] < CONSISTENT:
+                taken = f"the logged {v.name}" if v.use == "log" else f"d{v.derivative_of}/dt"
+                warnings.append(
+                    f"segment {k}: the logged {v.name} and the derivative of the logged "
+                    f"{v.derivative_of} disagree (correlation {check['correlation']:.2f}, RMS "
+                    f"difference {check['rms_difference']:.3g} against an RMS of "
+                    f"{check['rms']:.3g} over {len(t) * dt:.1f} s): the estimator's two "
+                    f"outputs are inconsistent; the residuals use {taken} (the profile's "
+                    f'use = "{v.use}")'
+                )
         if missing:
             for n, v in raw.items():
                 sig[n] = _wrap(v) if periodic.get(n) else v

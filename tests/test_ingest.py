@@ -320,3 +320,51 @@ def test_the_residual_projection_is_the_weighted_pseudo_inverse() -> None:
     full[::7] = False
     identity = np.broadcast_to(np.eye(2), (int(full.sum()), 2, 2))
     np.testing.assert_allclose(np.einsum("nki,nil->nkl", got[full], GD[full]), identity, atol=1e-9)
+
+
+def test_a_logged_rate_is_checked_against_the_derivative_of_its_variable() -> None:
+    """consistency(): the exact derivative of a noisy altitude agrees (correlation near 1,
+    RMS difference near 0); the same rate 0.25 s late, as a lagging estimator would log
+    it, does not (the warning threshold is 0.9)."""
+    from reachaudit.pipeline.residuals import CONSISTENT, consistency
+
+    dt = 0.01
+    t = np.arange(0, 20, dt)
+    z = 1.5 + 0.5 * np.sin(2 * np.pi * 0.5 * t)
+    rate = 0.5 * np.pi * np.cos(2 * np.pi * 0.5 * t)
+    noisy = z + np.random.default_rng(0).normal(0, 0.002, len(t))
+    good = consistency(rate, noisy, dt)
+    assert good["correlation"] > 0.99 and good["rms_difference"] < 0.05 * good["rms"]
+    late = consistency(np.roll(rate, 50), noisy, dt)  # a quarter period: orthogonal
+    assert late["correlation"] < CONSISTENT
+    assert late["rms_difference"] > good["rms"]
+
+
+def test_profile_use_says_which_of_a_logged_pair_the_residuals_take(tmp_path) -> None:
+    """A hover at 1.5 m whose logged climb rate ramps (a drifting estimator): with use =
+    "log" the residual sees the ramp's slope, with use = "derivative" the altitude's
+    (zero) acceleration; both warn that the two disagree."""
+    from reachaudit.pipeline.profiles import ProfileError, Series
+    from reachaudit.pipeline.residuals import flight_tables
+
+    quad = load_system("quadrotor")
+    text = (Path(__file__).parents[1] / "data" / "profiles" / "px4-quadrotor.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('use = "log"', 'use = "both"'))
+    with pytest.raises(ProfileError, match='use must be "log" or "derivative"'):
+        load_profile(bad)
+    t_ns = np.arange(0, 10_000_000_000, 10_000_000, dtype=np.int64)
+    hover = float(np.sqrt(9.8 / 5.5556e-5))
+    values = {"z": np.full(len(t_ns), 1.5), "vz": 0.3 * t_ns / 1e9, "w": np.full(len(t_ns), hover),
+              "u": np.full(len(t_ns), hover)}  # fmt: skip
+    residual = {}
+    for use in ("log", "derivative"):
+        path = tmp_path / f"{use}.toml"
+        path.write_text(text.replace('use = "log"', f'use = "{use}"'))
+        series = {n: Series(n, n, t_ns, v, "log", n == "u") for n, v in values.items()}
+        tables = flight_tables(quad, load_profile(path), series, "hover")
+        assert any("disagree" in w for w in tables.report["warnings"])
+        valid = tables.residuals.filter(pl.col("valid"))
+        residual[use] = float(valid["d_accel"].median())
+    assert residual["log"] == pytest.approx(0.3, abs=0.02)  # d/dt of the ramp
+    assert residual["derivative"] == pytest.approx(0.0, abs=0.02)  # d^2 z / dt^2

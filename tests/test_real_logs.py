@@ -92,7 +92,7 @@ def test_husky_bz2_chunks(tmp_path) -> None:
         ("jsk_quadcopter_2014-10-10-bad1.bag", "required topic /quad/pose"),
         ("jsk_hydra_2015-01-12-17-06-03.bag", "required topic /quad/pose"),
         ("robot_localization_husky_test1.bag", "required topic /quad/pose"),
-        ("px4_pyulog_sample_log_small.ulg", "PX4 ULog file: not supported"),
+        ("px4_pyulog_sample_log_small.ulg", "required topic /quad/pose"),
     ],
 )
 def test_default_profile_on_foreign_logs_fails_clearly(tmp_path, name: str, message: str) -> None:
@@ -103,3 +103,58 @@ def test_default_profile_on_foreign_logs_fails_clearly(tmp_path, name: str, mess
     if "required topic" in message:
         assert "topics present:" in failure["error"] and "--profile" in failure["error"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["batches", "ingest.json"]
+
+
+ULG = "px4_pyulog_sample_log_small.ulg"
+
+
+def test_px4_ulog_with_the_px4_profile_reads_the_estimator_s_climb_rate(tmp_path) -> None:
+    """The real PX4 hop through the default PX4 profile: altitude and climb rate up from
+    NED, against the log's own vehicle_local_position read independently with pyulog;
+    the estimator's climb rate disagrees with its altitude's derivative, which is said."""
+    from pyulog import ULog
+
+    result, doc = _ingest(tmp_path, ULG, "quadrotor", "px4-quadrotor")
+    assert not result.failures, result.failures
+    (flight,) = doc["flights"]
+    assert flight["container"] == "PX4 ULog" and not flight["partial"]
+    signals = pl.read_parquet(result.flights[0].folder / "signals.parquet")
+    lp = next(d for d in ULog(str(REAL / ULG)).data_list if d.name == "vehicle_local_position")
+    t_log = (lp.data["timestamp"].astype(np.int64) * 1000 - flight["start_ns"]) / 1e9
+    t, vz = signals["t"].to_numpy(), signals["vz"].to_numpy()
+    inside = (t_log >= t[0]) & (t_log <= t[-1])
+    want = -lp.data["vz"][inside]  # NED: down is positive
+    got = np.interp(t_log[inside], t, vz)
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.02  # m/s
+    assert signals["z"].max() == pytest.approx(-lp.data["z"].min(), abs=0.01)  # 1.18 m up
+    (check,) = (s["consistency"]["vz"] for s in flight["segments"])
+    assert check["correlation"] < 0.3  # measured 0.06: the estimator's outputs disagree
+    assert any("the logged vz and the derivative of the logged z disagree" in w
+               for w in flight["warnings"])  # fmt: skip
+    assert flight["variables"]["u"]["messages"] == 65  # actuator_outputs[0]
+
+
+@pytest.mark.parametrize(
+    ("cut", "outcome"),
+    [
+        (lambda b: b[:16], "a damaged PX4 ULog: no message definitions"),
+        (lambda b: b[:200], "a damaged PX4 ULog: no message definitions"),
+        (lambda b: b[:16] + bytes(range(256)) * 400, "a damaged PX4 ULog"),
+        (lambda b: b[: len(b) // 2], "partial"),
+        (lambda b: b[:300_000] + bytes(20_000) + b[320_000:], "partial"),
+    ],
+    ids=["header-only", "cut-in-definitions", "garbage-after-magic", "cut-in-half", "zeroed"],
+)
+def test_damaged_ulogs_give_a_clear_error_or_a_partial_flight(tmp_path, cut, outcome) -> None:
+    bad = tmp_path / "bad.ulg"
+    bad.write_bytes(cut((REAL / ULG).read_bytes()))
+    out = tmp_path / "out"
+    result = ingest_logs([bad], load_system("quadrotor"), load_profile("px4-quadrotor"), out)
+    if outcome == "partial":
+        (flight,) = result.flights
+        assert flight.report["partial"]
+        assert any("the ULog is damaged" in w and "intact up to byte" in w
+                   for w in flight.report["warnings"])  # fmt: skip
+    else:
+        (failure,) = result.failures
+        assert outcome in failure["error"] and "bad.ulg" in failure["error"]
