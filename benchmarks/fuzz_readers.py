@@ -30,14 +30,17 @@ from pathlib import Path
 import numpy as np
 
 CORPUS = Path(__file__).resolve().parents[1] / "tests" / "fuzz_corpus"
-#: Seed logs and the system whose profile reads them.
+#: Seed logs, the system and the profile that reads them (``px4_hop.ulg``: the first
+#: 300 kB of the real PX4 hop of ../shared/data/real, pyulog's BSD-3-Clause test log,
+#: cut at a message boundary).
 SEEDS = {
-    "quad.mcap": "quadrotor",
-    "quad_ros1.mcap": "quadrotor",
-    "cart_lz4.bag": "cartpole",
-    "cart_bz2.bag": "cartpole",
-    "quad_db3": "quadrotor",
-    "quad_mcap": "quadrotor",
+    "quad.mcap": ("quadrotor", "quadrotor"),
+    "quad_ros1.mcap": ("quadrotor", "quadrotor"),
+    "cart_lz4.bag": ("cartpole", "cartpole"),
+    "cart_bz2.bag": ("cartpole", "cartpole"),
+    "quad_db3": ("quadrotor", "quadrotor"),
+    "quad_mcap": ("quadrotor", "quadrotor"),
+    "px4_hop.ulg": ("quadrotor", "px4-quadrotor"),
 }
 HUGE = (0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 1 << 30, 0)
 
@@ -108,7 +111,7 @@ def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
     from reachaudit.pipeline.profiles import load_profile
     from reachaudit.systems import load_system
 
-    loaded = {n: (load_system(n), load_profile(n)) for n in set(SEEDS.values())}
+    loaded = {k: (load_system(k[0]), load_profile(k[1])) for k in set(SEEDS.values())}
     while (item := tasks.get()) is not None:
         case, path = item
         system, profile = loaded[SEEDS[case.seed_log]]
