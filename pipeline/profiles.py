@@ -269,7 +269,7 @@ def apply_profile(profile: Profile, contents: LogContents) -> dict[str, Series]:
                 f"required topic {var.topic} (variable {var.name}) is not in the log; "
                 f"topics present: {present or 'none'}. Map your topics with --profile FILE"
                 + (
-                    " (for PX4: --profile px4-quadrotor)."
+                    " (the built-in profile for PX4 ULog files: px4-quadrotor)."
                     if contents.container == "PX4 ULog"
                     else "."
                 ),
