@@ -169,16 +169,9 @@ class Solution:
 
 
 def _shared(table: np.ndarray) -> np.ndarray:
-    """A node-last table (..., N) as (..., 1) when every node has the same values."""
+    """A node-last table (..., N) as (..., 1) when every node has the same values: the
+    layout :func:`lax_friedrichs` reads."""
     return np.ascontiguousarray(table[..., :1]) if np.all(table == table[..., :1]) else table
-
-
-def _node_last(table: np.ndarray) -> np.ndarray:
-    """A per-node table (N, ...) as (..., N), or (..., 1) when every node has the same
-    values: the layout :func:`lax_friedrichs` reads."""
-    if np.all(table == table[:1]):
-        table = table[:1]
-    return np.ascontiguousarray(np.moveaxis(table, 0, -1))
 
 
 @dataclass
@@ -229,7 +222,8 @@ class Problem:
             h[:, a:b], l[a:b] = hc.T, system.l_batch(X)
             g[:, :, a:b], gd[:, :, a:b] = np.moveaxis(gc, 0, -1), np.moveaxis(gdc, 0, -1)
         g, gd = _shared(g), _shared(gd)
-        dm, dh = (_node_last(a[:, None]).astype(t) for a in (dm, dh))
+        dm, dh = (_shared(np.ascontiguousarray(np.moveaxis(a[:, None], 0, -1), dtype=t))
+                  for a in (dm, dh))  # fmt: skip
         return cls(grid, h, g, gd, um.astype(t), uh.astype(t), dm, dh, l.reshape(grid.shape),
                    float(np.max(rates)), column_kinds(g), column_kinds(gd), rates)  # fmt: skip
 
