@@ -175,7 +175,7 @@ def scan_chunk(buf: np.ndarray) -> tuple[np.ndarray, int]:
     conn, log time [ns], data offset, data length (conn and time -1 where absent), and
     the byte offset of the first damaged record, or -1. Every read is bounds-checked."""
     end = buf.shape[0]
-    out = np.empty((max(1, end // 8), 5), np.int64)
+    out = np.empty((min(1024, end // 16 + 1), 5), np.int64)  # a record takes >= 16 bytes
     n, pos = 0, 0
     OP, CONN, TIME = (111, 112), (99, 111, 110, 110), (116, 105, 109, 101)
     while pos < end:
@@ -208,6 +208,10 @@ def scan_chunk(buf: np.ndarray) -> tuple[np.ndarray, int]:
         length = _u32(buf, hend)
         if op < 0 or data + length > end or (op == OP_MSG_DATA and (conn < 0 or time < 0)):
             return out[:n], pos
+        if n == out.shape[0]:  # grown by doubling: memory follows the records found
+            grown = np.empty((2 * n, 5), np.int64)
+            grown[:n] = out
+            out = grown
         out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = op, conn, time, data, length
         n += 1
         pos = data + length

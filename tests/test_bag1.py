@@ -54,3 +54,40 @@ def test_a_damaged_bag_is_left_to_rosbags(tmp_path) -> None:
     path.write_bytes(BAGS[0].read_bytes()[:5000])
     with pytest.raises(bag1.BagLayoutError):
         list(bag1.messages(path, {"/cartpole/cmd"}))
+
+
+def _record(fields: dict[bytes, bytes], data: bytes) -> bytes:
+    import struct
+
+    header = b"".join(struct.pack("<I", len(k) + 1 + len(v)) + k + b"=" + v
+                      for k, v in fields.items())  # fmt: skip
+    return struct.pack("<I", len(header)) + header + struct.pack("<I", len(data)) + data
+
+
+def test_the_chunk_scan_finds_every_record_and_the_first_damaged_one() -> None:
+    """5000 message records (more than the scan's first buffer) in a varied field order,
+    with a connection record among them; then the same chunk cut inside a record."""
+    import struct
+
+    import numpy as np
+
+    parts, want = [], []
+    for i in range(5000):
+        fields = {b"op": b"\x02", b"conn": struct.pack("<I", i % 3),
+                  b"time": struct.pack("<II", 1000 + i, 7 * i)}  # fmt: skip
+        if i % 2:
+            fields = dict(reversed(list(fields.items())))
+        at = sum(map(len, parts))
+        parts.append(_record(fields, bytes([i % 256]) * (i % 11)))
+        want.append((2, i % 3, (1000 + i) * 1_000_000_000 + 7 * i, at + len(parts[-1]) - i % 11,
+                     i % 11))  # fmt: skip
+        if i == 2500:
+            parts.append(_record({b"op": b"\x07", b"conn": struct.pack("<I", 9)}, b"topic"))
+    chunk = b"".join(parts)
+    rows, bad = bag1.scan_chunk(np.frombuffer(chunk, np.uint8))
+    assert bad == -1
+    got = [tuple(r) for r in rows.tolist() if r[0] == 2]
+    assert got == want and sum(1 for r in rows.tolist() if r[0] == 7) == 1
+    cut = len(chunk) - 3
+    rows, bad = bag1.scan_chunk(np.frombuffer(chunk[:cut], np.uint8))
+    assert bad == len(chunk) - len(parts[-1]) and len(rows) == len(parts) - 1
