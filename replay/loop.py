@@ -39,6 +39,18 @@ def state_noise(system: System, noisy: bool) -> np.ndarray:
     return np.zeros(system.nx) if value is None else np.asarray(value, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class Observation:
+    """What the supervisor was given at one control tick, beside its :class:`Decision`:
+    the desired control (m,), the causal estimate of the disturbance (k, NaN until the
+    estimator's window is full) and the bound ``D`` it was judged against (k each)."""
+
+    desired: np.ndarray
+    d: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
 @dataclass
 class SupervisedLoop:
     """The ``supervise`` hook of :func:`reachaudit.replay.simulator.simulate_flight`.
@@ -55,6 +67,7 @@ class SupervisedLoop:
     log_noise: np.ndarray | None = None
     window: float = 0.2
     decisions: list[Decision] = field(default_factory=list)
+    observations: list[Observation] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         system = self.supervisor.system
@@ -67,6 +80,7 @@ class SupervisedLoop:
         self.supervisor.reset()
         self.estimator.reset()
         self.decisions.clear()
+        self.observations.clear()
         self._boxes: deque[np.ndarray] = deque()
         self._sum = np.zeros((2, self.supervisor.system.nd))
 
@@ -94,4 +108,5 @@ class SupervisedLoop:
         decision = self.supervisor.decide(x, u, measured)
         self.estimator.hold(decision.u)
         self.decisions.append(decision)
+        self.observations.append(Observation(np.array(u, dtype=np.float64), d, lo, hi))
         return decision.u

@@ -181,6 +181,25 @@ def test_supervised_replay_stays_in_K_when_D0_covers_the_disturbance(flights, qu
         assert QUAD.l_batch(flight.x).min() < 0  # the recorded flight did leave K
 
 
+def test_the_trace_keeps_what_the_supervisor_was_given(flights, quad_kernel) -> None:
+    """Per tick: the desired control (the applied one wherever the supervisor let it
+    act, not where u* took over), the causal disturbance estimate (NaN only until its
+    window fills) and the bound it was judged against, which D0 is here."""
+    root, recorded = flights
+    flight = recorded[0]
+    plant = truth_plant(root / "logs" / "truth.json", flight.flight_id)
+    sup = Supervisor("validated", QUAD, quad_kernel, DisturbanceBound(QUAD))
+    tr = replay_flight(QUAD, flight, plant, sup).trace
+    safe, u, want = tr["safe"].to_numpy(), tr["u"].to_numpy(), tr["u_desired"].to_numpy()
+    assert np.array_equal(u[~safe], want[~safe])
+    assert np.any(u[safe] != want[safe])
+    d = tr["d_meas_accel"].to_numpy()
+    first = int(np.argmax(np.isfinite(d)))
+    assert 0 < first < 20 and np.all(np.isfinite(d[first:]))
+    assert np.allclose(tr["D_lo_accel"], QUAD.d_prior_lo[0])
+    assert np.allclose(tr["D_hi_accel"], QUAD.d_prior_hi[0])
+
+
 def test_recorded_plant_replays_the_logged_residual(flights) -> None:
     """Commands replayed on nominal + recorded residual follow the log closely."""
     _, recorded = flights
