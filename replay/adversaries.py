@@ -111,7 +111,9 @@ def stress(
     loop.reset()
     truth = simulate_flight(system, {}, duration=duration, seed=seed, noise=False,
                             supervise=loop, adversary=adversary)  # fmt: skip
-    return metrics(system, truth, tick_trace(system, truth, loop), sup, "truth")
+    return metrics(
+        system, truth, tick_trace(system, truth, loop.decisions, loop.observations), sup, "truth"
+    )
 
 
 #: What a stress test's learned kernel is learned from: two simulated flights (of this

@@ -40,10 +40,10 @@ from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
 from .events import episodes, events, outside_K, recorded_events
-from .loop import SupervisedLoop, state_noise
+from .loop import Observation, SupervisedLoop, state_noise
 from .pgsd import LinearPolicy
 from .simulator import Adversary, Extra, Truth, simulate_flight
-from .supervisors import Supervisor
+from .supervisors import Decision, Supervisor
 
 PLANTS = ("learned", "learned-mean", "recorded", "truth")
 DESIRED = ("controller", "recorded")
@@ -293,18 +293,25 @@ def replay_flight(
         table=plant.table if plant.name in ("learned", "learned-mean") else None,
         adversary=adversary,
     )
-    trace = tick_trace(system, truth, loop)
+    trace = tick_trace(
+        system, truth, *(([], None) if loop is None else (loop.decisions, loop.observations))
+    )
     name = "none" if supervisor is None else supervisor.kind
     return Replay(flight.flight_id, name, plant.name, trace, truth,
                   metrics(system, truth, trace, supervisor, plant.name))  # fmt: skip
 
 
-def tick_trace(system: System, truth: Truth, loop: SupervisedLoop | None) -> pl.DataFrame:
-    """Per control tick: the true state at the tick, the applied controls and, with a
-    supervisor, what it was given and decided: ``<u>_desired``, ``d_meas_<c>`` (its causal
-    estimate), ``D_lo_<c>`` and ``D_hi_<c>`` (the bound it judged it against), ``safe``,
-    ``V``, ``V_L``, ``margin``, ``raised``, ``predicted``."""
-    decisions = [] if loop is None else loop.decisions
+def tick_trace(
+    system: System,
+    truth: Truth,
+    decisions: list[Decision],
+    observations: list[Observation] | None = None,
+) -> pl.DataFrame:
+    """Per control tick: the true state at the tick, the applied controls, the
+    supervisor's ``decisions`` (``safe``, ``V``, ``V_L``, ``margin``, ``raised``,
+    ``predicted``) and, with ``observations``, what it was given: ``<u>_desired``,
+    ``d_meas_<c>`` (its causal estimate), ``D_lo_<c>`` and ``D_hi_<c>`` (the bound it
+    judged that estimate against)."""
     per_tick = len(truth.t) // len(truth.cmd_t)
     X = truth.x[::per_tick][: len(truth.cmd_t)]
     cols: dict[str, Any] = {"t": truth.cmd_t}
@@ -319,13 +326,13 @@ def tick_trace(system: System, truth: Truth, loop: SupervisedLoop | None) -> pl.
         cols["margin"] = np.array([d.margin for d in decisions])
         cols["raised"] = np.array([d.raised for d in decisions])
         cols["predicted"] = np.array([d.predicted for d in decisions])
-        seen = loop.observations
+    if observations:
         for i, n in enumerate(system.control_names):
-            cols[f"{n}_desired"] = np.array([o.desired[i] for o in seen])
+            cols[f"{n}_desired"] = np.array([o.desired[i] for o in observations])
         for j, c in enumerate(system.channel_names):
-            cols[f"d_meas_{c}"] = np.array([o.d[j] for o in seen])
-            cols[f"D_lo_{c}"] = np.array([o.lo[j] for o in seen])
-            cols[f"D_hi_{c}"] = np.array([o.hi[j] for o in seen])
+            cols[f"d_meas_{c}"] = np.array([o.d[j] for o in observations])
+            cols[f"D_lo_{c}"] = np.array([o.lo[j] for o in observations])
+            cols[f"D_hi_{c}"] = np.array([o.hi[j] for o in observations])
     return pl.DataFrame(cols)
 
 
