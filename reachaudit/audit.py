@@ -23,7 +23,7 @@ import numpy as np
 import polars as pl
 
 from . import __version__
-from .core.cache import Cache, copy_out, digest
+from .core.cache import Cache, code_digest, copy_out, digest
 from .core.errors import InputError
 from .core.executors import Done, Executor, SerialExecutor, every_value, run_stage
 from .core.outputs import finite, sha256_file, write_json, write_parquet
@@ -165,6 +165,7 @@ def _versions() -> dict[str, str]:
 
     return {
         "reachaudit": __version__,
+        "reachaudit_source_sha256": code_digest(),
         "python": platform.python_version(),
         "numpy": np.__version__,
         "numba": numba.__version__,

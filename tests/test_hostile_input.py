@@ -403,3 +403,28 @@ def test_a_run_that_fails_at_once_leaves_no_new_folder(tmp_path: Path) -> None:
     out = tmp_path / "new"
     res = runner.invoke(app, ["paper", "fig2", "--out", str(out)])
     assert res.exit_code == 2 and not out.exists()
+
+
+def test_a_cache_key_follows_the_source_code(tmp_path: Path, monkeypatch) -> None:
+    """Results are keyed by a digest of the package's source, not only by its version
+    string (which has not changed since the first commit): editing one source file gives
+    every result a new key, restoring it the old one."""
+    import sys
+
+    from reachaudit.core import cache
+
+    pkg = tmp_path / "fakepkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "page.html.j2").write_text("<p>{{ x }}</p>")
+    (pkg / "sub" / "mod.py").write_text("A = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(cache, "PACKAGES", ("fakepkg",))
+    keys = []
+    for text in ("A = 1\n", "A = 2\n", "A = 1\n"):
+        (pkg / "sub" / "mod.py").write_text(text)
+        cache.code_digest.cache_clear()
+        keys.append((cache.code_digest(), cache.digest("ingest", "abc")))
+    cache.code_digest.cache_clear()
+    sys.modules.pop("fakepkg", None)
+    assert keys[0] == keys[2] and keys[0][0] != keys[1][0] and keys[0][1] != keys[1][1]

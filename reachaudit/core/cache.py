@@ -1,7 +1,8 @@
 """A content-addressed cache of intermediate results (one folder per result).
 
 A result's key is the SHA-256 of everything it depends on: input file hashes, settings,
-the code version and the system's digest. It is built in a temporary folder and renamed
+the code version with the digest of the package's source (:func:`code_digest`) and the
+system's digest. It is built in a temporary folder and renamed
 into place when complete, so an interrupted run never leaves a result that looks done.
 The folder's files are listed with their SHA-256 in :data:`INDEX`; a reused result is
 checked against that list first, and a result that fails the check (a truncated, edited
@@ -12,6 +13,7 @@ accidental edits, not against someone who can rewrite both the files and the ind
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import logging
 import os
@@ -19,6 +21,7 @@ import shutil
 import socket
 import time
 from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +37,31 @@ INDEX = ".index.json"
 FOREIGN_TMP_AGE = 86_400.0
 
 
+#: The packages whose source decides every result, and the files of theirs that count.
+PACKAGES = ("reachaudit", "reachaudit.systems", "reachaudit.pipeline", "reachaudit.kernels",
+            "reachaudit.replay", "reachaudit.reports")  # fmt: skip
+SOURCES = ("*.py", "*.j2")
+
+
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of the package's source files (path and bytes, in path order): the code
+    version of a result, which ``__version__`` alone is not (it changes by hand, if at
+    all), so a cache never serves a result computed by other code."""
+    h = hashlib.sha256()
+    for name in PACKAGES:
+        spec = importlib.util.find_spec(name)
+        for root in spec.submodule_search_locations if spec else ():
+            files = sorted(f for pattern in SOURCES for f in Path(root).rglob(pattern))
+            for f in files:
+                h.update(f"{name}/{f.relative_to(root).as_posix()}\0".encode())
+                h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
 def digest(*parts: Any) -> str:
-    """A stable key for JSON-able parts (plus the code version)."""
-    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    """A stable key for JSON-able parts (plus the code version and its source digest)."""
+    text = json.dumps([__version__, code_digest(), *parts], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
