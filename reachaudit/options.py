@@ -55,7 +55,9 @@ SystemOpt = Annotated[
         help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file.",
     ),
 ]
-LogsArg = Annotated[list[Path], typer.Argument(help="Log files or ROS 2 bag folders.")]
+LogsArg = Annotated[
+    list[Path], typer.Argument(help="Log files (MCAP, ROS 1 bag, PX4 ULog) or ROS 2 bag folders.")
+]
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.")]
 ProfileOpt = Annotated[
     str | None,
@@ -136,7 +138,10 @@ BagCompressionOpt = Annotated[
 
 # learn
 OrderedLogsArg = Annotated[
-    list[Path], typer.Argument(help="Log files or ROS 2 bag folders, in flight order.")
+    list[Path],
+    typer.Argument(
+        help="Log files (MCAP, ROS 1 bag, PX4 ULog) or ROS 2 bag folders, in flight order."
+    ),
 ]
 WarmStartOpt = Annotated[
     bool,
