@@ -350,8 +350,8 @@ def flight_tables(
         flags["nan"] = ~np.all(np.isfinite(d), axis=1)
         causes = ("nan", "contact", "saturation", "edge")  # the first that applies
         code = np.zeros(len(t), dtype=np.int8)
-        for k, name in enumerate(causes, start=1):
-            code[flags[name] & (code == 0)] = k
+        for number, name in enumerate(causes, start=1):
+            code[flags[name] & (code == 0)] = number
 
         for i, n in enumerate(system.state_names):
             sig[n] = Xm[:, i] if n in derived else (_wrap(raw[n]) if periodic[n] else raw[n])
