@@ -3,10 +3,10 @@
 A topic is named by its ULog message name; a multi-instance topic's instance 0 is the
 bare name and instance k is ``name[k]`` (``battery_status[1]``). A field is a key of the
 message (``z``, ``previous.x``); an array field is its base name (``output``, for
-``output[0]`` .. ``output[15]``) and an array of structs's member ``esc[].esc_rpm``, one
-array per message. Times are the messages'
-``timestamp``, microseconds since boot, as integer nanoseconds; ``timestamp_sample``
-(when the sample was taken), where a message has it, serves as its header stamp.
+``output[0]`` .. ``output[15]``) and a member of an array of structs is
+``esc[].esc_rpm``, one array per message. Times are the messages' ``timestamp``,
+microseconds since boot, as integer nanoseconds; ``timestamp_sample`` (when the sample
+was taken), where a message has it, serves as its header stamp.
 
 pyulog reads past damage without raising: it re-synchronises and drops what it cannot
 parse, and a file cut short simply ends. This reader walks the file's message headers
