@@ -520,6 +520,38 @@ def _replay_task(task: ReplayTask) -> tuple[str, bool]:
     return str(cache.get_or_build("replay", task.key, build)), bool(cache.built)
 
 
+def load_flight(
+    system: System,
+    flight_id: str,
+    replay: Path,
+    ingest: Path,
+    log: str,
+    info: KernelInfo,
+    name: str,
+) -> FlightAudit:
+    """Audited flight ``flight_id`` from its replay folder (``metrics.json``, a trace per
+    supervisor) and its ingest folder (the recorded flight), replayed under ``info``."""
+    flight = RecordedFlight.load(system, ingest, log)
+    metrics = json.loads((replay / "metrics.json").read_text())
+    traces = {k: pl.read_parquet(replay / f"{k}.parquet") for k in SUPERVISORS}
+    traces["recorded"] = pl.DataFrame(
+        {
+            "t": flight.t,
+            **{n: flight.x[:, j] for j, n in enumerate(system.state_names)},
+            **({"ref": flight.ref} if flight.ref is not None else {}),
+        }
+    )
+    verdicts, reasons = {}, {}
+    for kind, m in metrics.items():
+        if kind == "recorded":
+            bad = m["violations"] > 0 or m["collisions"] > 0
+            verdicts[kind] = "FAIL" if bad else "PASS"
+            reasons[kind] = verdict(m)[1] if bad else "stayed in K, no collision"
+        else:
+            verdicts[kind], reasons[kind] = verdict(m, info.converged)
+    return FlightAudit(flight_id, name, log, info.index, metrics, verdicts, reasons, traces)
+
+
 def _replays(
     system: System,
     ingested: IngestResult,
@@ -550,30 +582,8 @@ def _replays(
         if not d.ok:
             failures.append({"flight": f.flight_id, "error": str(d.error)})
             continue
-        flight = RecordedFlight.load(system, f.folder, str(f.log))
         target = out / "replay" / f.flight_id
         copy_out(Path(d.value), target)
-        metrics = json.loads((target / "metrics.json").read_text())
-        traces = {k: pl.read_parquet(target / f"{k}.parquet") for k in SUPERVISORS}
-        traces["recorded"] = pl.DataFrame(
-            {
-                "t": flight.t,
-                **{n: flight.x[:, j] for j, n in enumerate(system.state_names)},
-                **({"ref": flight.ref} if flight.ref is not None else {}),
-            }
-        )
-        verdicts, reasons = {}, {}
-        for kind, m in metrics.items():
-            if kind == "recorded":
-                bad = m["violations"] > 0 or m["collisions"] > 0
-                verdicts[kind] = "FAIL" if bad else "PASS"
-                reasons[kind] = verdict(m)[1] if bad else "stayed in K, no collision"
-            else:
-                verdicts[kind], reasons[kind] = verdict(m, info.converged)
         name = str(f.report.get("flight_name", f.flight_id))
-        audits.append(
-            FlightAudit(
-                f.flight_id, name, str(f.log), info.index, metrics, verdicts, reasons, traces
-            )
-        )
+        audits.append(load_flight(system, f.flight_id, target, f.folder, str(f.log), info, name))
     return audits, failures

@@ -616,6 +616,43 @@ def gap(
     raise typer.Exit(_run(body, out, "gap"))
 
 
+@app.command()
+def compare(
+    audits: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Output folders of `reachaudit audit` (one or more).", show_default=False
+        ),
+    ],
+    out: opt.OutOpt,
+    flight: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--flight",
+            "-f",
+            help="A flight to compare (repeat): its id, or "
+            "<audit folder name>/<id>. Default: every flight of one audit, or the "
+            "flights several audits share.",
+        ),
+    ] = None,
+) -> None:
+    """Put two or more audited flights side by side on the same axes.
+
+    Flights of one audit against each other, or one flight audited twice (another
+    system variant, grid or rule) against itself: DIR/compare.html.
+
+    Example: reachaudit compare audit-a/ audit-b/ --flight quadrotor_s7_f002 --out cmp/
+    """
+    from .compare import run_compare
+
+    def body() -> int:
+        path = run_compare(audits, flight or [], out)
+        err.print(f"wrote {path}")
+        return 0
+
+    raise typer.Exit(_run(body, out, "compare"))
+
+
 @app.command("gap-validate", hidden=True)
 def gap_validate(
     out: opt.OutOpt,

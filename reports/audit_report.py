@@ -1,9 +1,11 @@
-"""The audit's reports: one self-contained HTML file, a PDF with the same content, and
-machine-readable ``summary.json`` and ``junit.xml``.
+"""The audit's reports: one self-contained interactive HTML file, a PDF with the same
+sections, and machine-readable ``summary.json`` and ``junit.xml``.
 
-The HTML works offline: no script, no external resource; figures are PNG data URIs and
-element ids are numbered, never derived from names found in a log. Every string from a
-log goes through jinja2's autoescaping (HTML) or is reduced to Latin-1 text (PDF).
+The HTML works offline: its only scripts are the inlined BokehJS and the page's loader,
+its figures Bokeh documents in JSON (escaped, :func:`interactive.script_json`) or PNG data
+URIs; element ids are numbered, never derived from names found in a log. Every string
+from a log goes through jinja2's autoescaping, Bokeh's escaping of tooltip and table text
+(HTML) or is reduced to Latin-1 text (PDF).
 """
 
 from __future__ import annotations
@@ -11,24 +13,20 @@ from __future__ import annotations
 import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any
-
-from fpdf import FPDF
 
 from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_bytes, write_json
 from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
 from ..systems.tables import DisturbanceTable
-from .figures import (
-    disturbance_figure,
-    png_bytes,
-    section_point,
-    slices_figure,
-    trajectory_figure,
-)
+from .figures import disturbance_figure, flight_figure, png_bytes, section_point, slices_figure
+from .interactive import Embedded, bokeh_js, embed, flight_height
+from .interactive import flight_figure as interactive_flight
+from .overview import overview_figure, overview_height
+from .panels import FlightPanels, flight_panels
+from .pdf import FlowingPDF
 from .render import Figure, latin1, templates
 
 SUPERVISOR_ORDER = ("recorded", "standard", "validated")
@@ -47,7 +45,8 @@ METRICS = (
 )
 
 
-def _fmt(value: Any, spec: str) -> str:
+def fmt(value: Any, spec: str) -> str:
+    """``value`` formatted with ``spec``; '-' for none."""
     if value is None:
         return "-"
     try:
@@ -69,40 +68,55 @@ def _spread(n: int, most: int = MOST_CURVES) -> list[int]:
 
 
 @dataclass(frozen=True)
-class FigureTask:
-    """One flight's trace figure: its title and the traces per run."""
+class FlightFigures:
+    """One flight's figures: what the panels show, its number (1-based) and title."""
 
+    index: int
     title: str
-    traces: dict[str, Any]
+    panels: FlightPanels
 
 
-def _flight_png(system: Any, task: FigureTask) -> bytes:
-    """Worker: one flight's trace figure as PNG bytes."""
-    return png_bytes(trajectory_figure(system, task.traces, task.title, shade="validated"))
+#: How to read a flight's figure (HTML and PDF).
+FLIGHT_HOW = (
+    "On one time axis (drag to zoom into an interval; the panels follow each other): the "
+    "recorded flight (grey, dotted) against K and its counterfactual re-runs under the "
+    "standard (orange, dashed) and the validated (blue, solid) supervisor on the learned "
+    "plant, crosses at exits from K with their cause on hover; V of each re-run with the "
+    "validated supervisor's critical level V_L; the disturbance the validated supervisor "
+    "measured against the band D(x) it judged it with, triangles where it contracted; the "
+    "desired and the applied control, shaded where the safe control u* acted. Vertical "
+    "dashed lines mark a re-run's exits on every panel. Beside: the re-runs in the plane "
+    "of the first two states over the boundary of the safe set they were replayed under."
+)
+
+
+def _render_flight(task: FlightFigures) -> tuple[bytes, Embedded]:
+    """Worker: one flight's PNG (for the PDF) and interactive figure (for the HTML)."""
+    png = png_bytes(flight_figure(task.panels, task.title))
+    item = embed(interactive_flight(task.panels), f"flight-{task.index}-panels",
+                 flight_height(task.panels))  # fmt: skip
+    return png, item
 
 
 def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, Any]:
     """Every figure of the report, rendered once for HTML and PDF; the per-flight ones
     on ``executor``."""
     system = result.system
-    tasks = [
-        FigureTask(f"{f.flight_id}: under Omega_{f.omega}",
-                   {k: f.traces[k] for k in ("recorded", "standard", "validated")})
-        for f in result.flights
-    ]  # fmt: skip
+    kernel = {k.index: k for k in result.kernels}
+    sets: dict[int, SafeSet] = {}
+    tasks = []
+    for i, f in enumerate(result.flights, start=1):
+        if f.omega in kernel and f.omega not in sets:
+            sets[f.omega] = SafeSet.load(kernel[f.omega].path)
+        safe = sets.get(f.omega)
+        tasks.append(FlightFigures(i, f"{f.flight_id}: under Omega_{f.omega}",
+                                   flight_panels(system, f, safe)))  # fmt: skip
     labels = [f.flight_id for f in result.flights]
-    done = run_stage(executor, partial(_flight_png, system), tasks, "figures", labels, reporter)
-    pngs = every_value(done, labels, "drawing the figures")
+    done = run_stage(executor, _render_flight, tasks, "figures", labels, reporter)
+    rendered = every_value(done, labels, "drawing the figures")
     flights = [
-        Figure(
-            png,
-            f"{system.tracked or system.state_names[0]} along the flight",
-            "The recorded flight (grey) against K (dashed) and its counterfactual re-runs "
-            "under the standard (red) and the validated (blue) supervisor on the learned "
-            "plant; shading marks where the validated supervisor applied the safe control, "
-            "triangles its contractions.",
-        )
-        for png in pngs
+        Figure(png, f"{system.tracked or system.state_names[0]} along the flight", FLIGHT_HOW)
+        for png, _ in rendered
     ]
     shown = [result.kernels[i] for i in _spread(len(result.kernels))]
     sets = {f"Omega_{k.index} ({k.source})": (SafeSet.load(k.path), 0.0) for k in shown}
@@ -141,7 +155,9 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
                     "band is the D(x) the safe sets are computed with.",
                 )
             )
-    return {"flights": flights, "kernels": kernels, "gps": gps}
+    overview = embed(overview_figure(result), "overview-figure", overview_height(result))
+    return {"flights": flights, "items": [item for _, item in rendered], "kernels": kernels,
+            "gps": gps, "overview": overview}  # fmt: skip
 
 
 def _rows(result: Any) -> list[dict[str, Any]]:
@@ -156,7 +172,7 @@ def _rows(result: Any) -> list[dict[str, Any]]:
                     "kind": kind,
                     "verdict": f.verdicts.get(kind, "-"),
                     "reason": f.reasons.get(kind, ""),
-                    "values": [_fmt(m.get(key), spec) for key, _, spec in METRICS],
+                    "values": [fmt(m.get(key), spec) for key, _, spec in METRICS],
                     "events": m.get("events", []),
                 }
             )
@@ -184,8 +200,8 @@ def _calibration(result: Any) -> list[dict[str, Any]]:
                     "flights": ", ".join(b["flights"]),
                     "held_out": cal.get("flight", "-"),
                     "channel": channel,
-                    "inside": _fmt(c.get("inside_m_sigma"), "{:.1%}"),
-                    "rms": _fmt(c.get("rms_residual_minus_mu"), "{:.3f}"),
+                    "inside": fmt(c.get("inside_m_sigma"), "{:.1%}"),
+                    "rms": fmt(c.get("rms_residual_minus_mu"), "{:.3f}"),
                 }
             )
     return out
@@ -198,10 +214,17 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
     """The self-contained HTML report, written atomically."""
     env = templates()
     html = env.get_template(TEMPLATE).render(
+        bokeh=bokeh_js(),
+        flight_how=FLIGHT_HOW,
         system=result.system.name,
         rows=_rows(result),
         metrics=[m[1] for m in METRICS],
-        figures=figures,
+        figures={
+            "flights": figures["items"],
+            "overview": figures["overview"],
+            "kernels": figures["kernels"],
+            "gps": figures["gps"],
+        },
         kernels=result.kernels,
         calibration=_calibration(result),
         failures=result.failures,
@@ -214,96 +237,57 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
 
 
 def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
-    """The PDF report with a bookmark per section, written atomically."""
-    import io
-
-    pdf = FPDF(orientation="P", unit="mm", format="A4")
-    pdf.set_auto_page_break(True, margin=15)
-    pdf.set_title(latin1(f"reachaudit safety audit: {result.system.name}"))
-    pdf.add_page()
-
-    def heading(text: str, level: int = 0) -> None:
-        pdf.start_section(latin1(text), level=level)
-        pdf.set_font("Helvetica", "B", 14 if level == 0 else 11)
-        pdf.multi_cell(0, 7, latin1(text), new_x="LMARGIN", new_y="NEXT")
-        pdf.set_font("Helvetica", "", 9)
-
-    def para(text: str) -> None:
-        pdf.set_font("Helvetica", "", 9)
-        pdf.multi_cell(0, 4.5, latin1(text), new_x="LMARGIN", new_y="NEXT")
-        pdf.ln(1)
-
-    def figure(fig: Figure) -> None:
-        pdf.image(io.BytesIO(fig.png), w=180)
-        pdf.set_font("Helvetica", "I", 8)
-        pdf.multi_cell(0, 4, latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT")
-        pdf.ln(2)
-        pdf.set_font("Helvetica", "", 9)
-
-    heading("Verdicts")
-    para(
-        f"System {result.system.name}; counterfactual plant: {result.plant}. "
-        "FAIL: the flight left K or collided; WARN: it stayed safe but the model was "
-        "contradicted or the safe control dominated; PASS: neither."
+    """The PDF report with a bookmark per section and flight, written atomically."""
+    doc = FlowingPDF(f"reachaudit safety audit: {result.system.name}")
+    pdf = doc.pdf
+    doc.heading("Verdicts")
+    doc.para(
+        f"System {result.system.name}; counterfactual plant: {result.plant}; "
+        f"{len(result.flights)} flight(s). FAIL: the flight left K or collided; WARN: it "
+        "stayed safe but the model was contradicted or the safe control dominated; PASS: "
+        "neither. Each flight's name links to its section."
     )
     rows = _rows(result)
     links = [pdf.add_link() for _ in rows]
-    with pdf.table(col_widths=(60, 30, 30, 30), text_align="LEFT") as table:
-        head = table.row()
-        for h in ("flight", *SUPERVISOR_ORDER):
-            head.cell(h)
-        for row, link in zip(rows, links, strict=True):
-            r = table.row()
-            r.cell(latin1(row["id"]), link=link)
-            for s in row["supervisors"]:
-                r.cell(s["verdict"])
+    doc.table(("flight", "safe set", *SUPERVISOR_ORDER),
+              [[r["id"], f"Omega_{r['omega']}", *(s["verdict"] for s in r["supervisors"])]
+               for r in rows], (50, 14, 12, 12, 12), links)  # fmt: skip
+    for f in result.failures:
+        doc.para(f"Could not be audited: {f.get('log', f.get('flight', '?'))}: {f['error']}")
     for row, fig, link in zip(rows, figures["flights"], links, strict=True):
-        pdf.add_page()
-        pdf.set_link(link, page=pdf.page_no())
-        heading(f"Flight {row['id']}")
-        para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
-        figure(fig)
-        with pdf.table(text_align="LEFT", col_widths=(30, 14, 14, 14)) as table:
-            head = table.row()
-            for h in ("metric", *SUPERVISOR_ORDER):
-                head.cell(h)
-            for j, name in enumerate(m[1] for m in METRICS):
-                r = table.row()
-                r.cell(name)
-                for s in row["supervisors"]:
-                    r.cell(latin1(s["values"][j]))
+        # text first, then the figure: a flight's text fills what the last one left of a
+        # page, and the figure (under half a page) starts the next page only if need be
+        doc.heading(f"Flight {row['id']}", then=40.0)
+        pdf.set_link(link, page=pdf.page_no(), y=pdf.get_y())
+        doc.para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
         for s in row["supervisors"]:
-            para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
+            doc.para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
+        doc.table(("metric", *SUPERVISOR_ORDER),
+                  [[name, *(s["values"][j] for s in row["supervisors"])]
+                   for j, name in enumerate(m[1] for m in METRICS)], (40, 20, 20, 20))  # fmt: skip
+        doc.figure(fig)
         events = [(s["kind"], e) for s in row["supervisors"] for e in s["events"]]
         if events:
-            with pdf.table(text_align="LEFT", col_widths=(16, 14, 12, 12, 26, 70)) as table:
-                head = table.row()
-                for h in ("replay", "event", "time [s]", "depth", "cause", "detail"):
-                    head.cell(h)
-                for kind, e in events:
-                    r = table.row()
-                    for v in (kind, e["kind"], f"{e['t']:.2f}", f"{e['depth']:.3f}", e["cause"],
-                              e["detail"]):  # fmt: skip
-                        r.cell(latin1(str(v)))
-    pdf.add_page()
-    heading("Safe sets")
-    figure(figures["kernels"])
+            doc.table(("replay", "event", "time [s]", "depth", "cause", "detail"),
+                      [[k, e["kind"], f"{e['t']:.2f}", f"{e['depth']:.3f}", e["cause"],
+                        e["detail"]] for k, e in events], (16, 12, 12, 12, 28, 60))  # fmt: skip
+    doc.heading("Safe sets", then=doc.figure_height(figures["kernels"]))
+    doc.figure(figures["kernels"])
     for k in result.kernels:
-        para(
+        doc.para(
             f"Omega_{k.index} ({k.source}): volume {k.volume_fraction:.3f} of the grid, "
             f"{'converged' if k.converged else 'NOT converged'} after {k.iterations} steps."
         )
-    pdf.add_page()
-    heading("GP disturbance models")
+    first = figures["gps"][0] if figures["gps"] else None
+    doc.heading("GP disturbance models", then=doc.figure_height(first) if first else 0.0)
     for fig in figures["gps"]:
-        figure(fig)
+        doc.figure(fig)
     for c in _calibration(result):
-        para(
+        doc.para(
             f"batch {c['batch']} ({c['flights']}), channel {c['channel']}: {c['inside']} of "
             f"held-out flight {c['held_out']} inside mu +/- m sigma."
         )
-    pdf.add_page()
-    heading("Provenance")
+    doc.heading("Provenance", then=30.0)
     pdf.set_font("Courier", "", 7)
     pdf.multi_cell(
         0, 3.2, latin1(json.dumps(result.manifest, indent=1)), new_x="LMARGIN", new_y="NEXT"
@@ -326,6 +310,9 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "plant": result.plant,
         "unsafe": result.unsafe,
         "flights": {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights},
+        "flight_info": {
+            f.flight_id: {"name": f.name, "log": f.log, "omega": f.omega} for f in result.flights
+        },
         "failures": result.failures,
     }
     write_json(out / "summary.json", summary)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -22,6 +23,9 @@ from matplotlib.lines import Line2D
 from ..core.outputs import write_with
 from ..kernels.safeset import SafeSet
 from ..systems import System
+
+if TYPE_CHECKING:
+    from .panels import FlightPanels
 
 plt.rcParams.update({"svg.fonttype": "none", "figure.dpi": 100, "font.size": 9})
 COLOURS = {"recorded": "0.45", "standard": "tab:red", "validated": "tab:blue", "none": "0.3"}
@@ -106,6 +110,97 @@ def trajectory_figure(
     ax.set_ylabel(f"{name}")
     ax.set_title(title)
     fig.legend(loc="outside lower center", fontsize=7, ncols=4, frameon=False)
+    return fig
+
+
+def flight_figure(panels: FlightPanels, title: str) -> Figure:
+    """The PDF's view of one flight (the HTML's panels, static): on one time axis the
+    tracked state with K and the exits, V with V_L, each measured disturbance against
+    D(x), the desired against the applied control with the ``u*`` stretches; beside
+    them the phase portrait over the safe set's section."""
+    from .panels import STYLE
+
+    dash = {"dotted": ":", "dashed": "--", "solid": "-"}
+    runs = panels.runs
+    val = runs.get("validated")
+    channels = [c for c in panels.channels if val is not None and f"d_meas_{c}" in val.data.columns
+                and not val.data[f"d_meas_{c}"].is_nan().all()]  # fmt: skip
+    n = 3 + len(channels)
+    fig = plt.figure(figsize=(10.0, 1.45 * n + 0.7), layout="constrained")
+    grid = fig.add_gridspec(n, 2, width_ratios=(3.0, 1.25))
+    axes = [fig.add_subplot(grid[0, 0])]
+    axes += [fig.add_subplot(grid[i, 0], sharex=axes[0]) for i in range(1, n)]
+    phase = fig.add_subplot(grid[: min(2, n), 1])
+
+    def line(ax: plt.Axes, kind: str, x: str, y: str, **kw: object) -> None:
+        colour, style, width = STYLE[kind]
+        d = runs[kind].data
+        args = {"color": colour, "ls": dash[style], "lw": 0.8 * width, "label": kind}
+        ax.plot(d[x].to_numpy(), d[y].to_numpy(), **(args | kw))
+
+    name, top = panels.tracked, axes[0]
+    if panels.K is not None:
+        for v in panels.K:
+            top.axhline(v, color="k", lw=0.8, ls="-.")
+    ref = next((r for r in runs.values() if "ref" in r.data.columns), None)
+    if ref is not None:
+        top.plot(ref.data["t"].to_numpy(), ref.data["ref"].to_numpy(), color="#009E73", lw=0.8,
+                 label="reference")  # fmt: skip
+    for kind, run in runs.items():
+        line(top, kind, "t", name)
+        for e in run.events:
+            top.plot(e["t"], e["value"], "x" if e["kind"] == "exit" else "s", ms=6, mew=1.5,
+                     color=STYLE[kind][0])  # fmt: skip
+            if run.supervised:
+                for ax in axes:
+                    ax.axvline(e["t"], color=STYLE[kind][0], lw=0.9, ls="--")
+    top.set_ylabel(name)
+    top.legend(loc="upper right", fontsize=7, ncols=4)
+    axes[1].axhline(0.0, color="k", lw=0.8)
+    for kind, run in runs.items():
+        if run.supervised:
+            line(axes[1], kind, "t", "V")
+            line(axes[1], kind, "t", "V_L", lw=0.7, alpha=0.7, ls="-.", label=f"{kind}: V_L")
+    axes[1].set_ylabel("V")
+    axes[1].legend(loc="upper right", fontsize=7, ncols=4)
+    for ax, c in zip(axes[2:], channels, strict=False):
+        d = val.data  # type: ignore[union-attr]
+        t = d["t"].to_numpy()
+        ax.fill_between(t, d[f"D_lo_{c}"].to_numpy(), d[f"D_hi_{c}"].to_numpy(),
+                        color=STYLE["validated"][0], alpha=0.18, lw=0, label="D(x)")  # fmt: skip
+        ax.plot(t, d[f"d_meas_{c}"].to_numpy(), color="0.2", lw=0.7, label="measured d")
+        if val.raised.size:  # type: ignore[union-attr]
+            at = np.searchsorted(t, val.raised).clip(0, len(t) - 1)  # type: ignore[union-attr]
+            ax.plot(t[at], d[f"d_meas_{c}"].to_numpy()[at], "v", ms=4, color="#e7298a",
+                    label="contraction")  # fmt: skip
+        ax.set_ylabel(f"d_{c}")
+        ax.legend(loc="upper right", fontsize=7, ncols=3)
+    u, ctrl = panels.controls[0], axes[-1]
+    for kind, run in runs.items():
+        if run.supervised:
+            for k, (a, b) in enumerate(run.safe):
+                ctrl.axvspan(a, b, color=STYLE[kind][0], alpha=0.12, lw=0,
+                             label=f"{kind}: u* acted" if k == 0 else None)  # fmt: skip
+            if f"{u}_desired" in run.data.columns:
+                line(ctrl, kind, "t", f"{u}_desired", lw=0.6, alpha=0.6, ls="-",
+                     label=f"{kind}: desired")  # fmt: skip
+            line(ctrl, kind, "t", u, label=f"{kind}: applied")
+    ctrl.set_ylabel(u)
+    ctrl.set_xlabel("t [s]")
+    ctrl.legend(loc="upper right", fontsize=7, ncols=3)
+    sec = panels.section
+    if sec is not None:
+        for ln in sec.lines:
+            phase.plot(ln[:, 0], ln[:, 1], color="k", lw=1.0)
+        a, b = sec.names
+        for kind, run in runs.items():
+            if a in run.data.columns and b in run.data.columns:
+                line(phase, kind, a, b)
+        phase.set_xlabel(a)
+        phase.set_ylabel(b)
+        at = ", ".join(f"{k} = {v:g}" for k, v in sec.fixed.items())
+        phase.set_title(f"over Omega_{panels.omega} at {at}", fontsize=8)
+    fig.suptitle(title, fontsize=10)
     return fig
 
 

@@ -1,46 +1,186 @@
 """``gap.html`` and ``gap.pdf``: the sim-to-real gap diagnosis for a person.
 
 The verdict in one sentence, the ranking of every candidate with its held-out numbers,
-per channel the residual map before and after the selected effects, a flight's residual
-against the selected model, and the trajectory-level check.
+per channel the residual map before and after the selected effects, each flight's
+residual against the selected model, and the trajectory-level check. The HTML's maps
+and flights are interactive (:mod:`.interactive`): the two maps of a channel zoom
+together, and a flight's panels share one time axis.
 """
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
 
 import matplotlib.pyplot as plt
 import numpy as np
-from fpdf import FPDF
+from bokeh.layouts import column, row
+from bokeh.models import ColorBar, ColumnDataSource, HoverTool, LinearColorMapper, Range1d, Span
+from bokeh.palettes import RdBu11
+from bokeh.plotting import figure
 
 from ..core.outputs import write_bytes
 from ..pipeline.effects import FlightData
 from ..pipeline.gap import EffectSelector
 from ..systems import System
 from .figures import png_bytes
+from .interactive import Embedded, bokeh_js, embed, legend, time_figure
+from .panels import decimate
+from .pdf import FlowingPDF
 from .render import Figure, latin1, templates
+
+
+def _cells(
+    system: System, flights: list[FlightData], selector: EffectSelector
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, float]:
+    """The residual map of ``selector``'s channel: quantile bin edges of the first two GP
+    inputs, the mean residual per cell before and after the selected effects (NaN in
+    cells of fewer than 10 samples), the counts, and the colour scale's half range."""
+    c = system.channel_index(selector.channel)
+    dims = [system.state_index(n) for n in system.gp_inputs[:2]]
+    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
+    before = np.concatenate([f.D[f.valid, c] for f in flights])
+    after = before - np.concatenate([selector.predict(f)[f.valid] for f in flights])
+    edges = [np.quantile(X[:, j], np.linspace(0, 1, 13)) for j in range(2)]
+    counts, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges)
+    means = []
+    for values in (before, after):
+        sums, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges, weights=values)
+        means.append(np.where(counts >= 10, sums / np.maximum(counts, 1), np.nan))
+    vmax = float(np.quantile(np.abs(before), 0.95)) or 1.0
+    return edges, means[0], means[1], counts, vmax
+
+
+def _interactive_map(
+    system: System, flights: list[FlightData], selector: EffectSelector, key: str
+) -> Embedded:
+    """The two residual maps of a channel, zooming together; hover: mean and count."""
+    edges, before, after, counts, vmax = _cells(system, flights, selector)
+    ex, ey = edges
+    x = Range1d(float(ex[0]), float(ex[-1]))
+    y = Range1d(float(ey[0]), float(ey[-1]))
+    mapper = LinearColorMapper(
+        palette=list(reversed(RdBu11)), low=-vmax, high=vmax, nan_color="white"
+    )
+    i, j = np.meshgrid(np.arange(12), np.arange(12), indexing="ij")
+    plots = []
+    for values, title in ((before, "nominal model"), (after, "with the selected effects")):
+        source = ColumnDataSource(
+            {
+                "left": ex[i.ravel()],
+                "right": ex[i.ravel() + 1],
+                "bottom": ey[j.ravel()],
+                "top": ey[j.ravel() + 1],
+                "mean": values.ravel(),
+                "count": counts.ravel(),
+            }
+        )
+        p = figure(
+            x_range=x,
+            y_range=y,
+            width=430,
+            height=360,
+            title=title,
+            x_axis_label=system.gp_inputs[0],
+            y_axis_label=system.gp_inputs[1],
+            tools="box_zoom,pan,wheel_zoom,reset,save",
+        )
+        r = p.quad(
+            left="left",
+            right="right",
+            bottom="bottom",
+            top="top",
+            source=source,
+            fill_color={"field": "mean", "transform": mapper},
+            line_color=None,
+        )
+        p.add_tools(
+            HoverTool(
+                renderers=[r],
+                tooltips=[(f"mean d_{selector.channel}", "@mean{0.000}"), ("samples", "@count")],
+            )
+        )
+        p.toolbar.logo = None
+        plots.append(p)
+    plots[1].add_layout(ColorBar(color_mapper=mapper, title=f"mean d_{selector.channel}"), "right")
+    return embed(row(*plots), f"{key}-map", 380)
+
+
+def _interactive_flight(
+    system: System, flight: FlightData, selector: EffectSelector, key: str
+) -> Embedded:
+    """One flight's residual against the selected effects' prediction, what they leave,
+    and the GP inputs, on one time axis."""
+    c = system.channel_index(selector.channel)
+    d = np.where(flight.valid, flight.D[:, c], np.nan)
+    pred = selector.predict(flight)
+    inputs = [system.state_index(n) for n in system.gp_inputs]
+    cols = {"t": flight.t, "d": d, "pred": pred, "left": d - pred}
+    cols |= {system.state_names[k]: flight.X[:, k] for k in inputs}
+    idx = decimate([v for k, v in cols.items() if k != "t"])
+    source = ColumnDataSource({k: np.asarray(v)[idx].astype(np.float32) for k, v in cols.items()})
+    t0, t1 = float(flight.t[0]), float(flight.t[-1])
+    x = Range1d(t0, t1, bounds=(t0, t1))
+    cursor = Span(dimension="height", line_dash="dotted", line_color="#444444")
+    names = " + ".join(k.name for k in selector.selected_) or "no effect selected"
+    ch = selector.channel
+    top = time_figure(
+        x,
+        cursor,
+        f"d_{ch}",
+        f"{flight.flight_id}: residual d_{ch} against the selected effects ({names})",
+    )
+    items = [
+        (
+            "residual (valid samples)",
+            [top.line("t", "d", source=source, line_color="#555555", line_width=0.8)],
+        )
+    ]
+    if selector.selected_:
+        items.append(
+            (names, [top.line("t", "pred", source=source, line_color="#D55E00", line_width=1.4)])
+        )
+    legend(top, items)
+    rest = time_figure(
+        x, cursor, f"d_{ch} - effects", "What the selected effects leave", height=160
+    )
+    rest.add_layout(Span(location=0.0, dimension="width", line_color="black"))
+    rest.line("t", "left", source=source, line_color="#0072B2", line_width=0.8)
+    states = time_figure(x, cursor, "state", "The states the residual is modelled on", height=160)
+    palette = ("#0072B2", "#009E73", "#CC79A7", "#E69F00", "#56B4E9")
+    legend(
+        states,
+        [
+            (
+                system.state_names[k],
+                [
+                    states.line(
+                        "t",
+                        system.state_names[k],
+                        source=source,
+                        line_color=palette[n % 5],
+                        line_width=1.0,
+                    )
+                ],
+            )
+            for n, k in enumerate(inputs)
+        ],
+    )
+    plots = [top, rest, states]
+    for n, p in enumerate(plots):
+        p.name = f"time-panel-{n}"
+    return embed(column(*plots, sizing_mode="stretch_width"), f"{key}-trace", 190 + 2 * 160 + 90)
 
 
 def _map_figure(system: System, flights: list[FlightData], selector: EffectSelector) -> Figure:
     """Mean residual over the first two GP inputs, before and after the selected effects."""
     channel = selector.channel
-    c = system.channel_index(channel)
-    dims = [system.state_index(n) for n in system.gp_inputs[:2]]
-    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
-    before = np.concatenate([f.D[f.valid, c] for f in flights])
-    after = before - np.concatenate([selector.predict(f)[f.valid] for f in flights])
+    edges, before, after, _, vmax = _cells(system, flights, selector)
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2), layout="constrained", sharey=True)
-    edges = [np.quantile(X[:, j], np.linspace(0, 1, 13)) for j in range(2)]
-    vmax = float(np.quantile(np.abs(before), 0.95)) or 1.0
-    for ax, values, title in zip(
+    for ax, mean, title in zip(
         axes, (before, after), ("nominal model", "with the selected effects"), strict=True
     ):
-        sums, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges, weights=values)
-        counts, _, _ = np.histogram2d(X[:, 0], X[:, 1], bins=edges)
-        mean = np.where(counts >= 10, sums / np.maximum(counts, 1), np.nan)
         mesh = ax.pcolormesh(edges[0], edges[1], mean.T, cmap="RdBu_r", vmin=-vmax, vmax=vmax)
         ax.set_title(title)
         ax.set_xlabel(system.gp_inputs[0])
@@ -77,6 +217,40 @@ def _trace_figure(system: System, flight: FlightData, selector: EffectSelector) 
     )
 
 
+#: How to read the interactive maps and flights of the HTML.
+MAP_HOW = (
+    "Each cell is the mean residual of the samples in it (quantile bins, cells with fewer "
+    "than 10 samples blank; hover for the mean and the count): colour left of the selected "
+    "effects, pale right of them, means the effects explain the gap there. The two maps "
+    "zoom and pan together."
+)
+TRACE_HOW = (
+    "On one time axis (drag to zoom; the panels follow each other): the measured residual "
+    "against the selected effects' prediction with the fitted parameters, what they leave, "
+    "and the states the residual is modelled on."
+)
+
+
+def _html_channels(
+    system: System, flights: list[FlightData], selectors: dict[str, EffectSelector]
+) -> list[dict[str, Any]]:
+    """Per channel: its name, the interactive map and one interactive trace per flight."""
+    out = []
+    for n, (channel, selector) in enumerate(selectors.items(), start=1):
+        key = f"channel-{n}"
+        out.append(
+            {
+                "channel": channel,
+                "map": _interactive_map(system, flights, selector, key),
+                "flights": [
+                    (f.flight_id, _interactive_flight(system, f, selector, f"{key}-flight-{k}"))
+                    for k, f in enumerate(flights, start=1)
+                ],
+            }
+        )
+    return out
+
+
 def write_gap_reports(
     system: System,
     flights: list[FlightData],
@@ -86,63 +260,51 @@ def write_gap_reports(
 ) -> dict[str, Path]:
     """``gap.html`` and ``gap.pdf`` of ``doc`` (``gap.json``'s content) into ``out``,
     atomically; the figures draw each channel's fitted ``selectors``."""
-    figures = []
-    for selector in selectors.values():
-        figures.append(_map_figure(system, flights, selector))
-        figures.append(_trace_figure(system, flights[0], selector))
     env = templates()
     html = env.get_template("gap.html.j2").render(
-        doc=doc, figures=figures, raw=json.dumps(doc, indent=2)
+        doc=doc,
+        channels=_html_channels(system, flights, selectors),
+        map_how=MAP_HOW,
+        trace_how=TRACE_HOW,
+        bokeh=bokeh_js(),
+        raw=json.dumps(doc, indent=2),
     )
     write_bytes(out / "gap.html", html.encode())
 
-    pdf = FPDF(orientation="P", unit="mm", format="A4")
-    pdf.set_auto_page_break(True, margin=15)
-    pdf.set_title(latin1(f"reachaudit gap diagnosis: {system.name}"))
-    pdf.add_page()
-
-    def heading(text: str) -> None:
-        pdf.start_section(latin1(text))
-        pdf.set_font("Helvetica", "B", 14)
-        pdf.multi_cell(0, 7, latin1(text), new_x="LMARGIN", new_y="NEXT")
-        pdf.set_font("Helvetica", "", 9)
-
-    heading("Verdict")
-    pdf.multi_cell(0, 5, latin1(doc["verdict"]), new_x="LMARGIN", new_y="NEXT")
-    heading("Candidates")
-    with pdf.table(text_align="LEFT", col_widths=(30, 14, 12, 12, 16, 16, 16)) as table:
-        head = table.row()
-        for h in (
-            "effect",
-            "channel",
-            "selected",
-            "excited",
-            "held-out RMS before",
-            "after",
-            "explained",
+    pages = FlowingPDF(f"reachaudit gap diagnosis: {system.name}")
+    pdf = pages.pdf
+    pages.heading("Verdict")
+    pages.para(doc["verdict"])
+    pages.heading("Candidates")
+    pages.table(
+        ("effect", "channel", "selected", "excited", "held-out RMS before", "after", "explained"),
+        [
+            [
+                str("-" if v is None else v)
+                for v in (
+                    e["name"],
+                    e["channel"],
+                    "yes" if e["selected"] else "",
+                    "yes" if e["excited"] else "no",
+                    e["heldout_rms_before"],
+                    e["heldout_rms_after"],
+                    e["explained_fraction"],
+                )
+            ]
+            for e in doc["effects"]
+        ],
+        (30, 14, 12, 12, 16, 16, 16),
+    )
+    for selector in selectors.values():
+        for fig in (
+            _map_figure(system, flights, selector),
+            _trace_figure(system, flights[0], selector),
         ):
-            head.cell(h)
-        for e in doc["effects"]:
-            row = table.row()
-            for v in (
-                e["name"],
-                e["channel"],
-                "yes" if e["selected"] else "",
-                "yes" if e["excited"] else "no",
-                e["heldout_rms_before"],
-                e["heldout_rms_after"],
-                e["explained_fraction"],
-            ):
-                row.cell(latin1("-" if v is None else v))
-    for fig in figures:
-        pdf.add_page()
-        heading(fig.caption)
-        pdf.image(io.BytesIO(fig.png), w=180)
-        pdf.set_font("Helvetica", "I", 8)
-        pdf.multi_cell(0, 4, latin1(fig.how), new_x="LMARGIN", new_y="NEXT")
+            pages.heading(fig.caption, then=pages.figure_height(fig))
+            pages.figure(Figure(fig.png, "", fig.how), caption=False)
+            pages.para(fig.how)
     if "trajectory" in doc:
-        pdf.add_page()
-        heading("Trajectories")
+        pages.heading("Trajectories", then=30.0)
         pdf.set_font("Courier", "", 8)
         pdf.multi_cell(
             0, 3.5, latin1(json.dumps(doc["trajectory"], indent=1)), new_x="LMARGIN", new_y="NEXT"

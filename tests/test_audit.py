@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from browser import assert_linked_zoom, needs_chromium, rendered, report_page, zoom_time_axis
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
@@ -97,56 +98,73 @@ def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:
     assert "Verdicts" in reader.pages[0].extract_text()
 
 
-def test_a_hostile_flight_name_is_text_in_the_html(tmp_path: Path) -> None:
-    """A flight name from a log's metadata is escaped, never markup; folder names and
-    element ids never come from it."""
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory) -> Path:
+    """An audit of one flight whose log names it with hostile HTML."""
+    root = tmp_path_factory.mktemp("hostile")
     truth = simulate_flight(QUAD, {"ground_effect": 0.4}, duration=12.0, seed=4)
     messages = SENSORS["quadrotor_default"](QUAD, truth, np.random.default_rng(1), EPOCH_NS)
-    log = write_log(messages, tmp_path / "hostile.mcap", "mcap", {"flight_id": NASTY})
-    out = tmp_path / "h"
+    log = write_log(messages, root / "hostile.mcap", "mcap", {"flight_id": NASTY})
+    out = root / "h"
     res = CliRunner().invoke(app, ["audit", str(log), "--out", str(out)])
     assert res.exit_code in (0, 1), res.output
-    html = (out / "report.html").read_text()
-    assert "<script" not in html.lower()
-    assert "&lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;&amp;amp" in html
-    assert [p.name for p in (out / "replay").iterdir()] == ["_script_alert__x____script__amp"]
-    pdf = (out / "report.pdf").read_bytes()
+    return out
+
+
+def test_a_hostile_flight_name_is_text_in_the_html(hostile: Path) -> None:
+    """A flight name from a log's metadata is escaped, never markup, in the page and in
+    the figures' JSON (which sits in a script element); folder names and element ids
+    never come from it."""
+    html = (hostile / "report.html").read_text()
+    assert NASTY not in html and "<script>alert" not in html
+    assert "&lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;&amp;amp" in html  # the heading
+    assert "\\u003cscript\\u003ealert" in html  # the figures' JSON
+    from reachaudit.reports.interactive import bokeh_js
+
+    assert "</script" not in bokeh_js().lower()  # the inlined BokehJS cannot end its element
+    assert [p.name for p in (hostile / "replay").iterdir()] == ["_script_alert__x____script__amp"]
+    pdf = (hostile / "report.pdf").read_bytes()
     assert pdf.startswith(b"%PDF")
 
 
-CHROMIUM = Path("/usr/bin/chromium")
+@pytest.mark.browser
+@needs_chromium
+def test_a_hostile_flight_name_stays_text_in_the_browser(hostile: Path) -> None:
+    """In the page, the table and the figures the name is shown as text: no script of
+    it runs, no element of it exists."""
+    with report_page(hostile / "report.html") as visit:
+        page = visit.page
+        rendered(page, "overview-figure")
+        rendered(page, "flight-1-panels")
+        assert page.locator("#flight-1 h3").inner_text() == NASTY
+        cells = page.locator(".slick-cell", has_text='<script>alert("x")')
+        assert cells.count() >= 1  # the sortable table shows it as text
+        scripts = page.evaluate("() => document.querySelectorAll('script').length")
+        assert scripts == 2 + 2  # BokehJS, the loader, two figures' JSON
+    assert visit.dialogs == [] and visit.errors == [] and visit.external == []
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium (apt install chromium)")
+@needs_chromium
 def test_report_in_a_headless_browser(audited: Path) -> None:
-    """No network request, no console error, every section and figure shown."""
-    sync_api = pytest.importorskip("playwright.sync_api")
-    requests, errors = [], []
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                  "--no-first-run", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync"],
-        )  # fmt: skip
-        context = browser.new_context(offline=True)
-        page = context.new_page()
-        page.on("request", lambda r: requests.append(r.url))
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto((audited / "report.html").resolve().as_uri())
-        for section in ("verdicts", "flights", "safe-sets", "gp", "provenance"):
+    """No network request, no console error; the overview and a flight's panels are
+    drawn, and zooming the flight's time axis moves every one of its panels."""
+    with report_page(audited / "report.html") as visit:
+        page = visit.page
+        rendered(page, "overview-figure")
+        for section in ("overview", "flights", "safe-sets", "gp", "provenance"):
             assert page.locator(f"#{section}").is_visible(), section
+        rendered(page, "flight-1-panels")
+        before, after = zoom_time_axis(page, "flight-1-panels")
+        assert len(after) >= 4  # state, V, disturbance, control
+        assert_linked_zoom(before, after)
         images = page.locator("img")
-        assert images.count() >= 4
+        assert images.count() >= 2  # the safe sets and the GP, as PNG
         for i in range(images.count()):
             ok = images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0")
             assert ok, f"image {i} did not render"
         page.screenshot(path=str(audited / "report.png"), full_page=False)
-        browser.close()
-    external = [u for u in requests if not u.startswith(("file:", "data:"))]
-    assert external == [] and errors == []
+    assert visit.external == [] and visit.errors == [] and visit.dialogs == []
 
 
 def test_figures_of_a_campaign_draw_a_spread_of_its_sets() -> None:
