@@ -111,6 +111,80 @@ def hostile(tmp_path_factory) -> Path:
     return out
 
 
+def _page_use(page) -> tuple[float, list[float]]:
+    """The lowest point any text or image reaches on ``page`` [pt from the bottom], and
+    the widths [pt] of the images drawn on it."""
+    lows, widths = [], []
+
+    def operator(op, args, cm, tm) -> None:
+        if op == b"Do":
+            lows.append(cm[5])
+            widths.append(cm[0])
+
+    def text(t, cm, tm, font, size) -> None:
+        if t.strip():
+            lows.append(tm[5] * cm[3] + cm[5])
+
+    page.extract_text(visitor_operand_before=operator, visitor_text=text)
+    return min(lows), widths
+
+
+def test_pdf_figures_take_the_full_width_and_no_page_is_mostly_empty(audited: Path) -> None:
+    """Every figure spans the text width (A4 less two 12 mm margins); on every page but
+    the last, text or figures reach the lower half."""
+    pypdf = pytest.importorskip("pypdf")
+    reader = pypdf.PdfReader(audited / "report.pdf")
+    full = (210.0 - 2 * 12.0) / 25.4 * 72.0
+    figures = 0
+    for n, page in enumerate(reader.pages):
+        low, widths = _page_use(page)
+        height = float(page.mediabox.height)
+        if n < len(reader.pages) - 1:
+            assert low < 0.5 * height, f"page {n + 1} ends {1 - low / height:.0%} down"
+        assert all(w == pytest.approx(full, rel=1e-3) for w in widths), widths
+        figures += len(widths)
+    assert figures >= 2 + 2  # a figure per flight, the safe sets, the GP
+
+
+def test_compare_puts_audited_flights_on_one_time_axis(audited: Path, hostile: Path,
+                                                        tmp_path: Path) -> None:  # fmt: skip
+    """``reachaudit compare``: the flights of one audit by default; flights of two audits
+    named with --flight; a folder that is no audit, or a flight that is in none, is a
+    clear usage error."""
+    out = tmp_path / "cmp"
+    res = CliRunner().invoke(app, ["compare", str(audited), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    html = (out / "compare.html").read_text()
+    ids = list(json.loads((audited / "summary.json").read_text())["flights"])
+    assert all(f"{audited.name}/{i}" in html for i in ids)
+    assert html.count('class="FAIL"') + html.count('class="PASS"') + html.count(
+        'class="WARN"') == 3 * len(ids)  # fmt: skip
+    res = CliRunner().invoke(app, ["compare", str(audited), str(hostile), "--out", str(out)])
+    assert res.exit_code == 2 and "share no flight" in res.output
+    both = ["--flight", f"{audited.name}/{ids[0]}", "--flight", "_script_alert__x____script__amp"]
+    res = CliRunner().invoke(app, ["compare", str(audited), str(hostile), *both, "--out",
+                                   str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, ["compare", str(tmp_path), "--out", str(out)])
+    assert res.exit_code == 2 and "not an audit's output folder" in " ".join(res.output.split())
+    res = CliRunner().invoke(app, ["compare", str(audited), "--flight", "nope", "--out",
+                                   str(out)])  # fmt: skip
+    assert res.exit_code == 2 and "no flight nope" in " ".join(res.output.split())
+
+
+@pytest.mark.browser
+@needs_chromium
+def test_compare_in_a_headless_browser(audited: Path, tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["compare", str(audited), "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    with report_page(tmp_path / "compare.html") as visit:
+        rendered(visit.page, "compare-figure")
+        before, after = zoom_time_axis(visit.page, "compare-figure")
+        assert len(after) == 4
+        assert_linked_zoom(before, after)
+    assert visit.external == [] and visit.errors == [] and visit.dialogs == []
+
+
 def test_a_hostile_flight_name_is_text_in_the_html(hostile: Path) -> None:
     """A flight name from a log's metadata is escaped, never markup, in the page and in
     the figures' JSON (which sits in a script element); folder names and element ids

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from browser import assert_linked_zoom, needs_chromium, rendered, report_page, zoom_time_axis
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
@@ -40,11 +41,19 @@ def _diagnose(system, root: Path, flights: int, effects: dict, seed: int, **kw) 
     return diagnose(base, load_flights(base, ingested)).doc
 
 
-def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: Path) -> None:
-    """The samples fly ground effect r = 0.4 m and linear drag c = 0.3 1/s."""
+@pytest.fixture(scope="module")
+def bundled_gap(tmp_path_factory) -> Path:
+    """``reachaudit gap`` on the bundled quadrotor flights."""
+    out = tmp_path_factory.mktemp("gap")
     logs = [str(p) for p in sorted((ROOT / "quadrotor").glob("*.mcap"))]
-    res = CliRunner().invoke(app, ["gap", *logs, "--out", str(tmp_path), "--json"])
+    res = CliRunner().invoke(app, ["gap", *logs, "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output  # no alarm: the truth holds no other effect
+    return out
+
+
+def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(bundled_gap: Path) -> None:
+    """The samples fly ground effect r = 0.4 m and linear drag c = 0.3 1/s."""
+    tmp_path = bundled_gap
     doc = json.loads((tmp_path / "gap.json").read_text())
     assert set(doc["selected"]) == {"ground_effect", "linear_drag"}
     assert not any(alarm(ch) for ch in doc["channels"].values())
@@ -73,10 +82,28 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(tmp_path: 
     assert {"contractions_before", "contractions_after"} <= set(safety)
     # the reports a person reads
     html = (tmp_path / "gap.html").read_text()
-    assert doc["verdict"].split(":")[0] in html and "<script" not in html
+    assert doc["verdict"].split(":")[0] in html and "channel-1-flight-3-trace" in html
     pypdf = pytest.importorskip("pypdf")
     titles = [o.title for o in pypdf.PdfReader(tmp_path / "gap.pdf").outline]
     assert titles[:2] == ["Verdict", "Candidates"]
+
+
+@pytest.mark.browser
+@needs_chromium
+def test_gap_report_in_a_headless_browser(bundled_gap: Path) -> None:
+    """The residual maps and a flight's panels are drawn offline with no console error;
+    the two maps of a channel zoom together and a flight's time panels follow a zoom."""
+    with report_page(bundled_gap / "gap.html") as visit:
+        page = visit.page
+        rendered(page, "channel-1-map")
+        rendered(page, "channel-1-flight-1-trace")
+        before, after = zoom_time_axis(page, "channel-1-flight-1-trace")
+        assert len(after) == 3
+        assert_linked_zoom(before, after)
+        assert page.get_attribute("#channel-1-flight-2-trace", "data-rendered") is None  # closed
+        page.locator("#channel-1-flight-2-trace").locator("xpath=../..").locator("summary").click()
+        rendered(page, "channel-1-flight-2-trace")
+    assert visit.external == [] and visit.errors == [] and visit.dialogs == []
 
 
 def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
