@@ -94,7 +94,7 @@ def _render_flight(task: FlightFigures) -> tuple[bytes, Embedded]:
     """Worker: one flight's PNG (for the PDF) and interactive figure (for the HTML)."""
     png = png_bytes(flight_figure(task.panels, task.title))
     item = embed(interactive_flight(task.panels), f"flight-{task.index}-panels",
-                 flight_height(task.panels))  # fmt: skip
+                 flight_height(task.panels), packed=True)  # fmt: skip
     return png, item
 
 

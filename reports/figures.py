@@ -126,8 +126,11 @@ def flight_figure(panels: FlightPanels, title: str) -> Figure:
     channels = [c for c in panels.channels if val is not None and f"d_meas_{c}" in val.data.columns
                 and not val.data[f"d_meas_{c}"].is_nan().all()]  # fmt: skip
     n = 3 + len(channels)
-    fig = plt.figure(figsize=(10.0, 1.45 * n + 0.7), layout="constrained")
-    grid = fig.add_gridspec(n, 2, width_ratios=(3.0, 1.25))
+    height = 1.45 * n + 0.7
+    fig = plt.figure(figsize=(10.0, height))  # fixed margins: a layout engine costs 0.7 s
+    grid = fig.add_gridspec(n, 2, width_ratios=(3.0, 1.25), left=0.065, right=0.985,
+                            bottom=0.5 / height, top=1 - 0.45 / height, hspace=0.28,
+                            wspace=0.16)  # fmt: skip
     axes = [fig.add_subplot(grid[0, 0])]
     axes += [fig.add_subplot(grid[i, 0], sharex=axes[0]) for i in range(1, n)]
     phase = fig.add_subplot(grid[: min(2, n), 1])
@@ -178,9 +181,11 @@ def flight_figure(panels: FlightPanels, title: str) -> Figure:
     u, ctrl = panels.controls[0], axes[-1]
     for kind, run in runs.items():
         if run.supervised:
-            for k, (a, b) in enumerate(run.safe):
-                ctrl.axvspan(a, b, color=STYLE[kind][0], alpha=0.12, lw=0,
-                             label=f"{kind}: u* acted" if k == 0 else None)  # fmt: skip
+            if run.safe:  # one collection, not a patch per stretch
+                lo, hi = panels.u_bounds
+                ctrl.broken_barh([(a, b - a) for a, b in run.safe], (lo, hi - lo),
+                                 color=STYLE[kind][0], alpha=0.12, lw=0,
+                                 label=f"{kind}: u* acted")  # fmt: skip
             if f"{u}_desired" in run.data.columns:
                 line(ctrl, kind, "t", f"{u}_desired", lw=0.6, alpha=0.6, ls="-",
                      label=f"{kind}: desired")  # fmt: skip

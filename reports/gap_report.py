@@ -104,7 +104,7 @@ def _interactive_map(
         p.toolbar.logo = None
         plots.append(p)
     plots[1].add_layout(ColorBar(color_mapper=mapper, title=f"mean d_{selector.channel}"), "right")
-    return embed(row(*plots), f"{key}-map", 380)
+    return embed(row(*plots), f"{key}-map", 380, packed=True)
 
 
 def _interactive_flight(
@@ -170,7 +170,8 @@ def _interactive_flight(
     plots = [top, rest, states]
     for n, p in enumerate(plots):
         p.name = f"time-panel-{n}"
-    return embed(column(*plots, sizing_mode="stretch_width"), f"{key}-trace", 190 + 2 * 160 + 90)
+    height = 190 + 2 * 160 + 90
+    return embed(column(*plots, sizing_mode="stretch_width"), f"{key}-trace", height, packed=True)
 
 
 def _map_figure(system: System, flights: list[FlightData], selector: EffectSelector) -> Figure:
@@ -261,9 +262,11 @@ def write_gap_reports(
     """``gap.html`` and ``gap.pdf`` of ``doc`` (``gap.json``'s content) into ``out``,
     atomically; the figures draw each channel's fitted ``selectors``."""
     env = templates()
+    channels = _html_channels(system, flights, selectors)
     html = env.get_template("gap.html.j2").render(
         doc=doc,
-        channels=_html_channels(system, flights, selectors),
+        channels=channels,
+        lazy=[c["map"] for c in channels] + [item for c in channels for _, item in c["flights"]],
         map_how=MAP_HOW,
         trace_how=TRACE_HOW,
         bokeh=bokeh_js(),

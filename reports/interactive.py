@@ -13,6 +13,8 @@ tool is switched on in the toolbar, and ``reset`` restores the whole flight.
 
 from __future__ import annotations
 
+import base64
+import gzip
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -61,22 +63,27 @@ def script_json(obj: Any) -> str:
 
 @dataclass(frozen=True)
 class Embedded:
-    """A figure ready for the page: the id of its placeholder and its document as
-    script-safe JSON; ``height`` [px] reserves the space it will take."""
+    """A figure ready for the page: the id of its placeholder, its document (script-safe
+    JSON, or base64 of its gzip when ``packed``) and the ``height`` [px] it will take."""
 
     id: str
-    json: str
+    text: str
     height: int
+    packed: bool = False
 
     @property
-    def size(self) -> int:
-        """Bytes of the figure's document in the page."""
-        return len(self.json)
+    def kind(self) -> str:
+        """The ``type`` of the script element that holds the document."""
+        return "application/gzip+base64" if self.packed else "application/json"
 
 
-def embed(model: Model, id: str, height: int) -> Embedded:
-    """``model`` as an :class:`Embedded` figure with placeholder ``id``."""
-    return Embedded(id, script_json(json_item(model)), height)
+def embed(model: Model, id: str, height: int, packed: bool = False) -> Embedded:
+    """``model`` as an :class:`Embedded` figure with placeholder ``id``; ``packed``: its
+    document gzipped (a third smaller; a page of many flights reads that much faster)."""
+    text = script_json(json_item(model))
+    if packed:
+        text = base64.b64encode(gzip.compress(text.encode(), 6, mtime=0)).decode()
+    return Embedded(id, text, height, packed)
 
 
 def time_figure(x_range: Range1d, cursor: Span, y_label: str, title: str, height: int = 190) -> Any:
@@ -97,22 +104,25 @@ def time_figure(x_range: Range1d, cursor: Span, y_label: str, title: str, height
     return p
 
 
-def legend(p: Any, items: list[tuple[str, list[Any]]]) -> None:
+def legend(p: Any, items: list[tuple[str, list[Any]]], inside: str | None = None) -> None:
     """A clickable legend (click hides a line) above ``p``, so that every panel's time
-    axis keeps the same width."""
+    axis keeps the same width; or ``inside`` it at that corner (``"bottom_right"``)."""
     if items:
-        p.add_layout(
-            Legend(
-                items=[LegendItem(label=label, renderers=r) for label, r in items],
-                orientation="horizontal",
-                click_policy="hide",
-                label_text_font_size="10px",
-                spacing=8,
-                padding=2,
-                margin=2,
-            ),
-            "above",
+        box = Legend(
+            items=[LegendItem(label=label, renderers=r) for label, r in items],
+            orientation="vertical" if inside else "horizontal",
+            click_policy="hide",
+            label_text_font_size="10px",
+            spacing=2 if inside else 8,
+            padding=2,
+            margin=2,
+            background_fill_alpha=0.7,
         )
+        if inside:
+            box.location = inside
+            p.add_layout(box)
+        else:
+            p.add_layout(box, "above")
 
 
 def sources(panels: FlightPanels) -> dict[str, ColumnDataSource]:

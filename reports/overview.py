@@ -164,7 +164,7 @@ def _coverage(result: Any) -> Any:
     nominal_line = p.line(
         [0, max(len(result.batches), 1)], [nominal, nominal], line_dash="dashed", line_color="black"
     )
-    legend(p, [*items, (f"Gaussian {nominal:.1%}", [nominal_line])])
+    legend(p, [*items, (f"Gaussian {nominal:.1%}", [nominal_line])], inside="bottom_right")
     p.toolbar.logo = None
     return p
 
@@ -247,6 +247,7 @@ def _table(result: Any) -> DataTable:
         sortable=True,
         reorderable=False,
         index_position=None,
+        autosize_mode="none",
         height=min(420, 30 + 26 * len(result.flights)),
         sizing_mode="stretch_width",
         name="flights-table",

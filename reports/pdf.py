@@ -56,19 +56,26 @@ class FlowingPDF:
         self.pdf.image(io.BytesIO(fig.png), w=self.pdf.epw)
         if caption:
             self.pdf.set_font("Helvetica", "I", 8)
-            self.pdf.multi_cell(0, 4, latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN",
-                                new_y="NEXT")
+            self.pdf.multi_cell(
+                0, 4, latin1(f"{fig.caption}. {fig.how}"), new_x="LMARGIN", new_y="NEXT"
+            )
         self.pdf.ln(2)
         self.pdf.set_font("Helvetica", "", 9)
 
-    def table(self, head: tuple[str, ...], rows: list[list[str]], widths: tuple[float, ...],
-              links: list[int] | None = None) -> None:
+    def table(
+        self,
+        head: tuple[str, ...],
+        rows: list[list[str]],
+        widths: tuple[float, ...],
+        links: list[int] | None = None,
+    ) -> None:
         """A table at the full width (``widths`` are relative), header repeated on each
         page; the first cell of row i links to ``links[i]``."""
         self.keep(5.0 * min(len(rows) + 1, 6))
         self.pdf.set_font("Helvetica", "", 8)
-        with self.pdf.table(col_widths=widths, text_align="LEFT", width=self.pdf.epw,
-                            line_height=4.2) as table:
+        with self.pdf.table(
+            col_widths=widths, text_align="LEFT", width=self.pdf.epw, line_height=4.2
+        ) as table:
             r = table.row()
             for h in head:
                 r.cell(latin1(h))
