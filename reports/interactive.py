@@ -37,6 +37,7 @@ from bokeh.models import (
 )
 from bokeh.plotting import figure
 from bokeh.resources import Resources
+from bokeh.settings import settings
 
 from .panels import STYLE, FlightPanels, Run
 
@@ -80,7 +81,13 @@ class Embedded:
 def embed(model: Model, id: str, height: int, packed: bool = False) -> Embedded:
     """``model`` as an :class:`Embedded` figure with placeholder ``id``; ``packed``: its
     document gzipped (a third smaller; a page of many flights reads that much faster)."""
-    text = script_json(json_item(model))
+    # Bokeh's document check costs a third of the serialisation (0.15-0.2 s a flight); the
+    # figures are fixed code, checked once by tests/test_reports.py, so it is skipped here
+    settings.perform_document_validation.set_value(False)
+    try:
+        text = script_json(json_item(model))
+    finally:
+        settings.perform_document_validation.unset_value()
     if packed:
         text = base64.b64encode(gzip.compress(text.encode(), 6, mtime=0)).decode()
     return Embedded(id, text, height, packed)
@@ -387,13 +394,14 @@ def _event_spans(panels: FlightPanels, plots: Sequence[Any]) -> None:
 def phase_portrait(panels: FlightPanels, src: dict[str, ColumnDataSource]) -> Any:
     """The runs in the plane of the first two states over the safe set's boundary."""
     sec = panels.section
-    a, b = sec.names if sec is not None else ("x0", "x1")
+    a, b = panels.plane
     where = ", ".join(f"{k} = {v:g}" for k, v in sec.fixed.items()) if sec else ""
+    title = f"Phase portrait over Omega_{panels.omega} at {where}" if sec else "Phase portrait"
     p = figure(
         width=480,
         height=420,
         tools="box_zoom,pan,wheel_zoom,reset,save",
-        title=f"Phase portrait over Omega_{panels.omega} at {where}",
+        title=title,
         x_axis_label=a,
         y_axis_label=b,
     )

@@ -119,6 +119,7 @@ class FlightPanels:
     runs: dict[str, Run]
     section: Section | None
     verdicts: dict[str, str]
+    plane: tuple[str, str] = ("", "")  # the phase portrait's states
 
     @property
     def span(self) -> tuple[float, float]:
@@ -212,4 +213,5 @@ def flight_panels(
         runs,
         None if safe is None else section(system, safe),
         dict(flight.verdicts),
+        (system.state_names[0], system.state_names[1]),
     )

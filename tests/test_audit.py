@@ -214,7 +214,7 @@ def test_a_hostile_flight_name_stays_text_in_the_browser(hostile: Path) -> None:
         cells = page.locator(".slick-cell", has_text='<script>alert("x")')
         assert cells.count() >= 1  # the sortable table shows it as text
         scripts = page.evaluate("() => document.querySelectorAll('script').length")
-        assert scripts == 2 + 2  # BokehJS, the loader, two figures' JSON
+        assert scripts == 5  # BokehJS, the loader, the overview and its call, a flight
     assert visit.dialogs == [] and visit.errors == [] and visit.external == []
 
 
@@ -228,6 +228,8 @@ def test_report_in_a_headless_browser(audited: Path) -> None:
         rendered(page, "overview-figure")
         for section in ("overview", "flights", "safe-sets", "gp", "provenance"):
             assert page.locator(f"#{section}").is_visible(), section
+        page.locator(".slick-row").nth(1).locator(".slick-cell").first.click()
+        page.wait_for_function("() => location.hash === '#flight-2'")  # a row goes to its flight
         rendered(page, "flight-1-panels")
         before, after = zoom_time_axis(page, "flight-1-panels")
         assert len(after) >= 4  # state, V, disturbance, control

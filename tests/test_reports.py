@@ -61,7 +61,7 @@ def _trace(n: int, rng: np.random.Generator) -> pl.DataFrame:
     t = np.arange(n) * 0.02
     safe = (np.sin(t / 3.0) > 0.9).astype(bool)
     raised = np.zeros(n, dtype=bool)
-    raised[[1234, 17_000]] = True
+    raised[[1234, min(17_000, n - 1)]] = True
     return pl.DataFrame(
         {
             "t": t,
@@ -137,3 +137,42 @@ def test_figure_json_cannot_close_its_script_element() -> None:
     text = script_json(hostile)
     assert "<" not in text and ">" not in text and "&" not in text
     assert json.loads(text) == hostile
+
+
+def test_the_figures_pass_bokeh_s_own_checks() -> None:
+    """The report skips Bokeh's document check for speed; here it runs, on a flight's
+    figure and the overview's kinds of glyph, and finds nothing."""
+    from bokeh.core.validation import check_integrity
+
+    from reachaudit.reports.interactive import flight_figure
+
+    rng = np.random.default_rng(0)
+    trace = _trace(3000, rng)
+    flight = SimpleNamespace(
+        flight_id="f1",
+        name="f1",
+        omega=0,
+        verdicts={},
+        traces={
+            "validated": trace,
+            "standard": trace,
+            "recorded": trace.select(["t", "z", "vz", "ref"]),
+        },
+        metrics={
+            "validated": {
+                "events": [
+                    {
+                        "kind": "collision",
+                        "t": 3.0,
+                        "depth": 0.1,
+                        "cause": "other",
+                        "detail": "",
+                        "duration": 0.1,
+                    }
+                ]
+            }
+        },
+    )
+    layout = flight_figure(flight_panels(QUAD, flight, None))
+    issues = check_integrity(list(layout.references()))
+    assert issues.error == [] and issues.warning == []
