@@ -108,46 +108,57 @@ def _interactive_map(
 
 
 def _interactive_flight(
-    system: System, flight: FlightData, selector: EffectSelector, key: str
+    system: System, flight: FlightData, selectors: dict[str, EffectSelector], key: str
 ) -> Embedded:
-    """One flight's residual against the selected effects' prediction, what they leave,
-    and the GP inputs, on one time axis."""
-    c = system.channel_index(selector.channel)
-    d = np.where(flight.valid, flight.D[:, c], np.nan)
-    pred = selector.predict(flight)
+    """One flight on one time axis: per channel its residual against the selected
+    effects' prediction and what they leave; then the states the residuals are modelled
+    on."""
     inputs = [system.state_index(n) for n in system.gp_inputs]
-    cols = {"t": flight.t, "d": d, "pred": pred, "left": d - pred}
+    cols: dict[str, np.ndarray] = {"t": flight.t}
+    for ch, selector in selectors.items():
+        d = np.where(flight.valid, flight.D[:, system.channel_index(ch)], np.nan)
+        pred = selector.predict(flight)
+        cols |= {f"d_{ch}": d, f"pred_{ch}": pred, f"left_{ch}": d - pred}
     cols |= {system.state_names[k]: flight.X[:, k] for k in inputs}
     idx = decimate([v for k, v in cols.items() if k != "t"])
     source = ColumnDataSource({k: np.asarray(v)[idx].astype(np.float32) for k, v in cols.items()})
     t0, t1 = float(flight.t[0]), float(flight.t[-1])
     x = Range1d(t0, t1, bounds=(t0, t1))
     cursor = Span(dimension="height", line_dash="dotted", line_color="#444444")
-    names = " + ".join(k.name for k in selector.selected_) or "no effect selected"
-    ch = selector.channel
-    top = time_figure(
-        x,
-        cursor,
-        f"d_{ch}",
-        f"{flight.flight_id}: residual d_{ch} against the selected effects ({names})",
-    )
-    items = [
-        (
-            "residual (valid samples)",
-            [top.line("t", "d", source=source, line_color="#555555", line_width=0.8)],
+    plots = []
+    for ch, selector in selectors.items():
+        names = " + ".join(k.name for k in selector.selected_) or "no effect selected"
+        top = time_figure(
+            x,
+            cursor,
+            f"d_{ch}",
+            f"{flight.flight_id}: residual d_{ch} against the selected effects ({names})",
         )
-    ]
-    if selector.selected_:
-        items.append(
-            (names, [top.line("t", "pred", source=source, line_color="#D55E00", line_width=1.4)])
+        items = [
+            (
+                "residual (valid samples)",
+                [top.line("t", f"d_{ch}", source=source, line_color="#555555", line_width=0.8)],
+            )
+        ]
+        if selector.selected_:
+            items.append(
+                (
+                    names,
+                    [
+                        top.line(
+                            "t", f"pred_{ch}", source=source, line_color="#D55E00", line_width=1.4
+                        )
+                    ],
+                )
+            )
+        legend(top, items)
+        rest = time_figure(
+            x, cursor, f"d_{ch} - effects", f"What the selected effects leave of d_{ch}", height=150
         )
-    legend(top, items)
-    rest = time_figure(
-        x, cursor, f"d_{ch} - effects", "What the selected effects leave", height=160
-    )
-    rest.add_layout(Span(location=0.0, dimension="width", line_color="black"))
-    rest.line("t", "left", source=source, line_color="#0072B2", line_width=0.8)
-    states = time_figure(x, cursor, "state", "The states the residual is modelled on", height=160)
+        rest.add_layout(Span(location=0.0, dimension="width", line_color="black"))
+        rest.line("t", f"left_{ch}", source=source, line_color="#0072B2", line_width=0.8)
+        plots += [top, rest]
+    states = time_figure(x, cursor, "state", "The states the residuals are modelled on", height=160)
     palette = ("#0072B2", "#009E73", "#CC79A7", "#E69F00", "#56B4E9")
     legend(
         states,
@@ -167,10 +178,10 @@ def _interactive_flight(
             for n, k in enumerate(inputs)
         ],
     )
-    plots = [top, rest, states]
+    plots.append(states)
     for n, p in enumerate(plots):
         p.name = f"time-panel-{n}"
-    height = 190 + 2 * 160 + 90
+    height = (190 + 150 + 60) * len(selectors) + 160 + 40
     return embed(column(*plots, sizing_mode="stretch_width"), f"{key}-trace", height, packed=True)
 
 
@@ -178,7 +189,8 @@ def _map_figure(system: System, flights: list[FlightData], selector: EffectSelec
     """Mean residual over the first two GP inputs, before and after the selected effects."""
     channel = selector.channel
     edges, before, after, _, vmax = _cells(system, flights, selector)
-    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2), layout="constrained", sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2), sharey=True)  # fixed margins: fast
+    fig.subplots_adjust(left=0.08, right=0.86, bottom=0.16, top=0.9, wspace=0.08)
     for ax, mean, title in zip(
         axes, (before, after), ("nominal model", "with the selected effects"), strict=True
     ):
@@ -186,7 +198,7 @@ def _map_figure(system: System, flights: list[FlightData], selector: EffectSelec
         ax.set_title(title)
         ax.set_xlabel(system.gp_inputs[0])
     axes[0].set_ylabel(system.gp_inputs[1])
-    fig.colorbar(mesh, ax=axes, label=f"mean d_{channel}")
+    fig.colorbar(mesh, cax=fig.add_axes((0.88, 0.16, 0.02, 0.74)), label=f"mean d_{channel}")
     return Figure(
         png_bytes(fig),
         f"Residual map of channel {channel}",
@@ -226,30 +238,25 @@ MAP_HOW = (
     "zoom and pan together."
 )
 TRACE_HOW = (
-    "On one time axis (drag to zoom; the panels follow each other): the measured residual "
-    "against the selected effects' prediction with the fitted parameters, what they leave, "
-    "and the states the residual is modelled on."
+    "On one time axis (drag to zoom; the panels follow each other): per channel the "
+    "measured residual against the selected effects' prediction with the fitted "
+    "parameters and what they leave; then the states the residuals are modelled on."
 )
 
 
-def _html_channels(
+def _html_figures(
     system: System, flights: list[FlightData], selectors: dict[str, EffectSelector]
-) -> list[dict[str, Any]]:
-    """Per channel: its name, the interactive map and one interactive trace per flight."""
-    out = []
-    for n, (channel, selector) in enumerate(selectors.items(), start=1):
-        key = f"channel-{n}"
-        out.append(
-            {
-                "channel": channel,
-                "map": _interactive_map(system, flights, selector, key),
-                "flights": [
-                    (f.flight_id, _interactive_flight(system, f, selector, f"{key}-flight-{k}"))
-                    for k, f in enumerate(flights, start=1)
-                ],
-            }
-        )
-    return out
+) -> tuple[list[dict[str, Any]], list[tuple[str, Embedded]]]:
+    """Per channel its name and interactive map; per flight its interactive traces."""
+    maps = [
+        {"channel": ch, "map": _interactive_map(system, flights, sel, f"channel-{n}")}
+        for n, (ch, sel) in enumerate(selectors.items(), start=1)
+    ]
+    traces = [
+        (f.flight_id, _interactive_flight(system, f, selectors, f"flight-{k}"))
+        for k, f in enumerate(flights, start=1)
+    ]
+    return maps, traces
 
 
 def write_gap_reports(
@@ -262,11 +269,12 @@ def write_gap_reports(
     """``gap.html`` and ``gap.pdf`` of ``doc`` (``gap.json``'s content) into ``out``,
     atomically; the figures draw each channel's fitted ``selectors``."""
     env = templates()
-    channels = _html_channels(system, flights, selectors)
+    maps, traces = _html_figures(system, flights, selectors)
     html = env.get_template("gap.html.j2").render(
         doc=doc,
-        channels=channels,
-        lazy=[c["map"] for c in channels] + [item for c in channels for _, item in c["flights"]],
+        channels=maps,
+        traces=traces,
+        lazy=[c["map"] for c in maps] + [item for _, item in traces],
         map_how=MAP_HOW,
         trace_how=TRACE_HOW,
         bokeh=bokeh_js(),

@@ -82,7 +82,7 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(bundled_ga
     assert {"contractions_before", "contractions_after"} <= set(safety)
     # the reports a person reads
     html = (tmp_path / "gap.html").read_text()
-    assert doc["verdict"].split(":")[0] in html and "channel-1-flight-3-trace" in html
+    assert doc["verdict"].split(":")[0] in html and "flight-3-trace" in html
     pypdf = pytest.importorskip("pypdf")
     titles = [o.title for o in pypdf.PdfReader(tmp_path / "gap.pdf").outline]
     assert titles[:2] == ["Verdict", "Candidates"]
@@ -96,13 +96,13 @@ def test_gap_report_in_a_headless_browser(bundled_gap: Path) -> None:
     with report_page(bundled_gap / "gap.html") as visit:
         page = visit.page
         rendered(page, "channel-1-map")
-        rendered(page, "channel-1-flight-1-trace")
-        before, after = zoom_time_axis(page, "channel-1-flight-1-trace")
-        assert len(after) == 3
+        rendered(page, "flight-1-trace")
+        before, after = zoom_time_axis(page, "flight-1-trace")
+        assert len(after) == 2 * 2 + 1  # per channel residual and what is left; the states
         assert_linked_zoom(before, after)
-        assert page.get_attribute("#channel-1-flight-2-trace", "data-rendered") is None  # closed
-        page.locator("#channel-1-flight-2-trace").locator("xpath=../..").locator("summary").click()
-        rendered(page, "channel-1-flight-2-trace")
+        assert page.get_attribute("#flight-2-trace", "data-rendered") is None  # closed
+        page.locator("#flight-2-trace").locator("xpath=../..").locator("summary").click()
+        rendered(page, "flight-2-trace")
     assert visit.external == [] and visit.errors == [] and visit.dialogs == []
 
 
