@@ -128,9 +128,13 @@ def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:
             f"{len(chosen)} flights: at most {MOST_FLIGHTS} can be told apart on "
             "one set of axes; name them with --flight"
         )
-    systems = {a.system.digest for a, _ in chosen}
+    # variants of one system (another K, D0 or grid) share its states and controls
+    systems = {(a.system.state_names, a.system.control_names) for a, _ in chosen}
     if len(systems) > 1:
-        raise UsageError("these audits are of different systems; compare flights of one system")
+        raise UsageError(
+            "these audits are of systems with different states or controls; "
+            "compare flights of one system (or of its variants)"
+        )
     return [
         Compared(
             f"{label[id(a)]}/{fid}", a.system, a.flights[fid], a.safe_sets.get(a.flights[fid].omega)

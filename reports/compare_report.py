@@ -2,7 +2,8 @@
 
 Time runs from each flight's start, so that flights recorded at different times line
 up; colour tells the flights apart and the line style the run (recorded dotted, standard
-dashed, validated solid). The panels share one time axis; the phase portrait overlays
+dashed, validated solid). K is drawn as the first flight's system has it (variants of a
+system may differ there). The panels share one time axis; the phase portrait overlays
 each flight's validated re-run on the boundary of the safe set it was replayed under.
 """
 
