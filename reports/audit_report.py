@@ -22,8 +22,9 @@ from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
 from ..systems.tables import DisturbanceTable
 from .figures import disturbance_figure, flight_figure, png_bytes, section_point, slices_figure
-from .interactive import Embedded, bokeh_js, embed, flight_height
-from .interactive import flight_figure as interactive_flight
+from .flight_view import flight_figure as interactive_flight
+from .flight_view import flight_height
+from .interactive import Embedded, bokeh_js, embed
 from .overview import overview_figure, overview_height
 from .panels import FlightPanels, flight_panels
 from .pdf import FlowingPDF

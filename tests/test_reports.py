@@ -144,7 +144,7 @@ def test_the_figures_pass_bokeh_s_own_checks() -> None:
     figure and the overview's kinds of glyph, and finds nothing."""
     from bokeh.core.validation import check_integrity
 
-    from reachaudit.reports.interactive import flight_figure
+    from reachaudit.reports.flight_view import flight_figure
 
     rng = np.random.default_rng(0)
     trace = _trace(3000, rng)
