@@ -232,8 +232,13 @@ def serial_gaps(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) 
     return outs
 
 
-# the safety check (two GP fits and kernels, about a minute) on one parallel executor only
-@pytest.mark.parametrize(("kind", "safety"), [("processes", True), ("dask", False)])
+# the safety check (two GP fits and kernels, about a minute) on one parallel executor only;
+# the in-process Dask run (52 s) is opt-in (`-m slow`) to keep the default run under 15
+# minutes: the audit on Dask is checked by the external-scheduler test below
+@pytest.mark.parametrize(
+    ("kind", "safety"),
+    [("processes", True), pytest.param("dask", False, marks=pytest.mark.slow)],
+)
 def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
     kind: str,
     safety: bool,
