@@ -24,12 +24,33 @@ MOST_FLIGHTS = 8
 
 @dataclass
 class AuditFolder:
-    """One audit's output folder, read back: its system and flights by id."""
+    """One audit's output folder, read back: its system and, by flight id, what
+    ``summary.json`` says of each flight (name, log, safe set); :meth:`flight` reads a
+    flight's traces only when it is compared."""
 
     path: Path
     system: System
-    flights: dict[str, FlightAudit]
-    safe_sets: dict[int, SafeSet]
+    flights: dict[str, dict]
+
+    def flight(self, fid: str) -> tuple[FlightAudit, SafeSet]:
+        """Flight ``fid`` with the safe set it was replayed under."""
+        meta = self.flights[fid]
+        k = int(meta["omega"])
+        path = self.path / "kernels" / f"omega_{k}.npz"
+        safe = SafeSet.load(path)
+        kernel = KernelInfo(
+            k, "", path, safe.volume_fraction, safe.converged, safe.iterations, 0.0, None
+        )
+        audited = load_flight(
+            self.system,
+            fid,
+            self.path / "replay" / fid,
+            self.path / "ingest" / fid,
+            str(meta["log"]),
+            kernel,
+            str(meta["name"]),
+        )
+        return audited, safe
 
 
 def _json(path: Path) -> dict:
@@ -65,32 +86,7 @@ def load_audit(folder: Path) -> AuditFolder:
             f"{folder}: written by an older reachaudit (no flight_info in "
             "summary.json); re-run the audit"
         )
-    flights, sets = {}, {}
-    for fid, meta in info.items():
-        k = int(meta["omega"])
-        if k not in sets:
-            sets[k] = SafeSet.load(folder / "kernels" / f"omega_{k}.npz")
-        safe = sets[k]
-        kernel = KernelInfo(
-            k,
-            "",
-            folder / "kernels" / f"omega_{k}.npz",
-            safe.volume_fraction,
-            safe.converged,
-            safe.iterations,
-            0.0,
-            None,
-        )
-        flights[fid] = load_flight(
-            system,
-            fid,
-            folder / "replay" / fid,
-            folder / "ingest" / fid,
-            str(meta["log"]),
-            kernel,
-            str(meta["name"]),
-        )
-    return AuditFolder(folder, system, flights, sets)
+    return AuditFolder(folder, system, dict(info))
 
 
 def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:
@@ -135,12 +131,7 @@ def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:
             "these audits are of systems with different states or controls; "
             "compare flights of one system (or of its variants)"
         )
-    return [
-        Compared(
-            f"{label[id(a)]}/{fid}", a.system, a.flights[fid], a.safe_sets.get(a.flights[fid].omega)
-        )
-        for a, fid in chosen
-    ]
+    return [Compared(f"{label[id(a)]}/{fid}", a.system, *a.flight(fid)) for a, fid in chosen]
 
 
 def run_compare(folders: list[Path], flights: list[str], out: Path) -> Path:
