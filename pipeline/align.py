@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from .profiles import Series
 
@@ -84,18 +85,7 @@ def segments(series: list[Clean], min_length: float) -> list[tuple[float, float]
     start = max(s.t[0] for s in series)
     end = min(s.t[-1] for s in series)
     pieces = [(start, end)] if end > start else []
-    for gap in sorted(g for s in series for g in s.gaps):
-        nxt = []
-        for a, b in pieces:
-            if gap[1] <= a or gap[0] >= b:
-                nxt.append((a, b))
-                continue
-            if gap[0] > a:
-                nxt.append((a, gap[0]))
-            if gap[1] < b:
-                nxt.append((gap[1], b))
-        pieces = nxt
-    return [(a, b) for a, b in pieces if b - a >= min_length]
+    return cut(pieces, [g for s in series for g in s.gaps], min_length)
 
 
 def grid(segment: tuple[float, float], rate: float) -> np.ndarray:
@@ -138,3 +128,63 @@ def bin_average(series: Clean, t: np.ndarray, dt: float) -> np.ndarray:
         return cumulative[i] + vk[i] * (x - tk[i])
 
     return (integral(t + dt / 2) - integral(t - dt / 2)) / dt
+
+
+@njit(cache=True)
+def _lag_at_steps(tk: np.ndarray, vk: np.ndarray, tau: float) -> np.ndarray:
+    """The first-order lag ``y' = (v - y) / tau`` of the held command ``vk`` (from times
+    ``tk``) at those times, exactly, starting at rest on the first command."""
+    y = np.empty(len(vk))
+    y[0] = vk[0]
+    for i in range(len(vk) - 1):
+        a = np.exp(-(tk[i + 1] - tk[i]) / tau)
+        y[i + 1] = vk[i] + (y[i] - vk[i]) * a
+    return y
+
+
+def lag(series: Clean, t: np.ndarray, tau: float) -> np.ndarray:
+    """What a first-order lag with time constant ``tau`` [s] makes of a held command,
+    at ``t`` (exact between the command's steps): the motors' response to a thrust
+    command that the log does not record. NaN outside the command's span and gaps."""
+    tk, vk = series.t, series.v
+    yk = _lag_at_steps(tk, vk, float(tau))
+    i = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, len(tk) - 1)
+    out = vk[i] + (yk[i] - vk[i]) * np.exp(-np.maximum(t - tk[i], 0.0) / tau)
+    outside = (t < tk[0]) | (t > tk[-1])
+    for a, b in series.gaps:
+        outside |= (t > a) & (t < b)
+    out[outside] = np.nan
+    return out
+
+
+def held_intervals(series: Clean, end: float) -> list[tuple[float, float]]:
+    """Where a held 0/1 series is 1: ``[t_i, t_(i+1))`` for each message that says 1,
+    the last one up to ``end`` [s], merged."""
+    out: list[tuple[float, float]] = []
+    stops = np.r_[series.t[1:], max(end, series.t[-1])] if len(series.t) else np.empty(0)
+    for a, b, on in zip(series.t, stops, series.v, strict=True):
+        if on < 0.5:
+            continue
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], float(b))
+        else:
+            out.append((float(a), float(b)))
+    return out
+
+
+def cut(pieces: list[tuple[float, float]], holes: list[tuple[float, float]],
+        min_length: float) -> list[tuple[float, float]]:  # fmt: skip
+    """``pieces`` less ``holes`` (both lists of [a, b] in s), keeping pieces of at least
+    ``min_length``."""
+    for h0, h1 in sorted(holes):
+        nxt = []
+        for a, b in pieces:
+            if h1 <= a or h0 >= b:
+                nxt.append((a, b))
+                continue
+            if h0 > a:
+                nxt.append((a, h0))
+            if h1 < b:
+                nxt.append((h1, b))
+        pieces = nxt
+    return [(a, b) for a, b in pieces if b - a >= min_length]

@@ -26,7 +26,7 @@ from ..core.runs import RESERVED
 from ..systems import System
 from .batches import BatchSettings, make_batches
 from .containers import LogError, check_log_path, read_log
-from .profiles import Profile, ProfileError, apply_profile
+from .profiles import Profile, ProfileError, apply_exclusions, apply_profile
 from .residuals import FlightTables, flight_tables
 
 
@@ -91,7 +91,9 @@ def ingest_one(
     series = apply_profile(profile, contents)
     if not series:
         raise LogError(path, "the profile found none of its topics in the log")
-    tables = flight_tables(system, profile, series, str(path))
+    tables = flight_tables(
+        system, profile, series, str(path), exclusions=apply_exclusions(profile, contents)
+    )
     info = {
         "container": contents.container,
         "partial": contents.partial,

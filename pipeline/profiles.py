@@ -21,8 +21,9 @@ from .limits import MiB, ReadLimits
 
 _KEYS = {
     "topic", "field", "reduce", "index", "select", "scale", "offset", "time", "hold",
-    "optional", "derivative_of", "use", "unit",
+    "optional", "derivative_of", "use", "unit", "lag_of", "time_constant",
 }  # fmt: skip
+_EXCLUDE_KEYS = {"topic", "field", "equals", "not_equals", "reason", "time"}
 #: The highest resampling rate a profile may ask for [Hz].
 MAX_RATE = 10_000.0
 #: A header stamp further than this from the log time is not the recorder's clock.
@@ -50,6 +51,8 @@ class Variable:
     optional: bool = False
     derivative_of: str | None = None
     use: str = "log"  # with both a topic and derivative_of: which one the residuals take
+    lag_of: str | None = None  # a state estimated from a command through a first-order lag
+    time_constant: str | None = None  # the system constant [s] of that lag
 
     def fields(self) -> list[str]:
         """Field paths to read from the topic."""
@@ -62,6 +65,26 @@ class Variable:
 
 
 @dataclass(frozen=True)
+class Exclusion:
+    """A rule that takes time out of the audited flight (landed, disarmed): where the
+    ``topic``'s ``field`` equals ``equals`` (or differs from ``not_equals``), held from
+    each message to the next, the flight is not flight; ``reason`` names it."""
+
+    topic: str
+    field: str
+    reason: str
+    equals: float | None = None
+    not_equals: float | None = None
+    time: str = "auto"
+
+    def excluded(self, values: np.ndarray) -> np.ndarray:
+        """Whether each message's value (N,) puts the vehicle out of flight."""
+        if self.equals is not None:
+            return values == self.equals
+        return values != self.not_equals
+
+
+@dataclass(frozen=True)
 class Profile:
     """A mapping from topics to the variables of one system."""
 
@@ -71,6 +94,7 @@ class Profile:
     variables: dict[str, Variable]
     source: str
     text: str = field(repr=False, default="")
+    exclusions: tuple[Exclusion, ...] = ()
     limits: ReadLimits = field(default_factory=ReadLimits)
 
     def requests(self) -> dict[str, list[str]]:
@@ -80,6 +104,10 @@ class Profile:
             if v.topic is not None:
                 out.setdefault(v.topic, [])
                 out[v.topic] += [f for f in v.fields() if f not in out[v.topic]]
+        for e in self.exclusions:
+            out.setdefault(e.topic, [])
+            if e.field not in out[e.topic]:
+                out[e.topic].append(e.field)
         return out
 
 
@@ -118,8 +146,13 @@ def load_profile(profile: str | Path) -> Profile:
             raise ProfileError(f"{vwhere}: unknown keys {sorted(unknown)}")
         if ("topic" in spec) != ("field" in spec):
             raise ProfileError(f"{vwhere}: give both topic and field, or neither")
-        if "topic" not in spec and "derivative_of" not in spec:
-            raise ProfileError(f"{vwhere}: needs a topic and field, or derivative_of")
+        if "topic" not in spec and "derivative_of" not in spec and "lag_of" not in spec:
+            raise ProfileError(f"{vwhere}: needs a topic and field, derivative_of or lag_of")
+        if ("lag_of" in spec) != ("time_constant" in spec) or ("lag_of" in spec and "topic" in spec):
+            raise ProfileError(
+                f"{vwhere}: lag_of (the command) and time_constant (the system constant of "
+                "the lag [s]) go together, without a topic"
+            )
         reduce = spec.get("reduce")
         if reduce not in (None, "mean", "select", "index"):
             raise ProfileError(f"{vwhere}: reduce must be mean, select or index")
@@ -144,10 +177,14 @@ def load_profile(profile: str | Path) -> Profile:
             optional=bool(spec.get("optional", False)),
             derivative_of=spec.get("derivative_of"),
             use=spec.get("use", "log"),
+            lag_of=spec.get("lag_of"),
+            time_constant=spec.get("time_constant"),
         )
     for v in variables.values():
         if v.derivative_of is not None and v.derivative_of not in variables:
             raise ProfileError(f"{where}: {v.name} is the derivative of unknown {v.derivative_of}")
+        if v.lag_of is not None and variables.get(v.lag_of, v).topic is None:
+            raise ProfileError(f"{where}: {v.name} lags {v.lag_of}, which no topic gives")
     if "system" not in doc:
         raise ProfileError(f"{where}: missing 'system'")
     rate = doc.get("rate", 100.0)
@@ -161,7 +198,32 @@ def load_profile(profile: str | Path) -> Profile:
         source=where,
         text=text,
         limits=_limits(doc.get("limits", {}), where),
+        exclusions=_exclusions(doc.get("exclude", []), where),
     )
+
+
+def _exclusions(items: Any, where: str) -> tuple[Exclusion, ...]:
+    """``[[exclude]]`` tables: topic, field, equals or not_equals, reason, time."""
+    if not isinstance(items, list):
+        raise ProfileError(f"{where}: exclude must be an array of tables ([[exclude]])")
+    out = []
+    for i, e in enumerate(items):
+        ewhere = f"{where}: exclude[{i}]"
+        if not isinstance(e, dict) or set(e) - _EXCLUDE_KEYS:
+            raise ProfileError(f"{ewhere}: keys are {sorted(_EXCLUDE_KEYS)}")
+        if not {"topic", "field", "reason"} <= set(e) or ("equals" in e) == ("not_equals" in e):
+            raise ProfileError(f"{ewhere}: needs topic, field, reason and equals or not_equals")
+        if e.get("time", "auto") not in ("auto", "header", "log"):
+            raise ProfileError(f"{ewhere}: time must be auto, header or log")
+        out.append(
+            Exclusion(
+                str(e["topic"]), str(e["field"]), str(e["reason"]),
+                float(e["equals"]) if "equals" in e else None,
+                float(e["not_equals"]) if "not_equals" in e else None,
+                str(e.get("time", "auto")),
+            )  # fmt: skip
+        )
+    return tuple(out)
 
 
 def _limits(table: Any, where: str) -> ReadLimits:
@@ -248,6 +310,22 @@ def _times(var: Variable, data: Any, path: Path) -> tuple[np.ndarray, str, list[
         if np.any(stamp == 0):
             warnings.append(f"{var.topic}: {int(np.sum(stamp == 0))} zero header stamps dropped")
     return stamp, "header", warnings
+
+
+def apply_exclusions(profile: Profile, contents: LogContents) -> list[Series]:
+    """Per exclusion rule whose topic the log has, a held series that is 1 where the
+    vehicle is out of flight (landed, disarmed) and 0 in flight; ``name`` is the reason."""
+    out = []
+    for e in profile.exclusions:
+        data = contents.topics.get(e.topic)
+        if data is None or len(data.log_ns) == 0 or e.field not in data.fields:
+            continue
+        var = Variable(e.reason, e.topic, e.field, time=e.time)
+        values = _reduce(var, data.fields[e.field], None, str(contents.path))
+        t_ns, source, warnings = _times(var, data, contents.path)
+        flags = e.excluded(values).astype(np.float64)
+        out.append(Series(e.reason, e.topic, t_ns, flags, source, True, warnings))
+    return out
 
 
 def apply_profile(profile: Profile, contents: LogContents) -> dict[str, Series]:

@@ -13,6 +13,7 @@ saturation and at segment edges are flagged, not dropped.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import polars as pl
@@ -22,10 +23,13 @@ from ..core.errors import LimitError
 from ..systems import System
 from . import align, derivatives
 from .containers import LogError
-from .profiles import Profile, Series
+from .profiles import Profile, ProfileError, Series
 
 #: Samples within this many seconds of a saturated command are flagged.
 SATURATION_MARGIN_S = 0.05
+#: Above this fraction of a flight's samples outside the system's grid or at contact,
+#: ingestion warns: the system file does not describe the vehicle's envelope.
+ENVELOPE_WARNING = 0.02
 
 
 @dataclass
@@ -234,6 +238,94 @@ def _measure(
     return X_raw, X, Xdot, filt(u_bin, sigma, dt, 0), d
 
 
+def _exclude(
+    segs: list[tuple[float, float]],
+    exclusions: list[Series],
+    t0_ns: int,
+    min_segment_s: float,
+    report: dict[str, object],
+    path: str,
+) -> list[tuple[float, float]]:
+    """``segs`` less the time out of flight; the excluded stretches go into ``report``."""
+    end = max(b for _, b in segs)
+    holes: list[tuple[float, float, str]] = []
+    for e in exclusions:
+        c = align.clean(e, t0_ns, (-np.inf, np.inf))
+        holes += [(a, b, e.name) for a, b in align.held_intervals(c, end)]
+    report["excluded"] = [
+        {"reason": r, "start_s": round(a, 6), "end_s": round(b, 6)} for a, b, r in sorted(holes)
+    ]
+    if not holes:
+        return segs
+    kept = align.cut(segs, [(a, b) for a, b, _ in holes], min_segment_s)
+    if not kept:
+        why = ", ".join(sorted({r for *_, r in holes}))
+        raise LogError(
+            path,
+            f"no stretch of at least {min_segment_s} s in flight: the profile's exclude "
+            f"rules ({why}) cover the rest of the log",
+        )
+    seconds = sum(b - a for a, b in segs) - sum(b - a for a, b in kept)
+    cast(list, report["warnings"]).append(
+        f"{seconds:.1f} s taken out of the audited flight "
+        f"({', '.join(sorted({r for *_, r in holes}))}; the profile's exclude rules): "
+        f"{sum(b - a for a, b in kept):.1f} s of flight remain"
+    )
+    return kept
+
+
+def _envelope(system: System, signals: pl.DataFrame) -> dict[str, object]:
+    """Where the flight went against the system: per state the fraction of samples
+    outside the grid and its range; the fraction at contact (floor, ceiling, end stop)."""
+    names = [n for n in system.state_names if n in signals.columns]
+    if len(names) < system.nx:
+        return {}
+    X = signals.select(system.state_names).to_numpy().astype(np.float64)
+    X = X[np.isfinite(X).all(axis=1)]
+    if not len(X):
+        return {}
+    out: dict[str, object] = {"samples": len(X)}
+    for i, n in enumerate(system.state_names):
+        if system.periodic[i]:
+            continue
+        lo, hi = system.grid_min[i], system.grid_max[i]
+        out[n] = {
+            "outside_grid_fraction": round(float(np.mean((X[:, i] < lo) | (X[:, i] > hi))), 4),
+            "min": round(float(X[:, i].min()), 6),
+            "max": round(float(X[:, i].max()), 6),
+            "grid": [float(lo), float(hi)],
+        }
+    out["contact_fraction"] = round(float(np.mean(system.contact_batch(X))), 4)
+    return out
+
+
+def _envelope_warnings(system: System, env: dict[str, object]) -> list[str]:
+    """A warning per state the flight leaves the grid along, and for contact, above
+    :data:`ENVELOPE_WARNING` of its samples: the figure and the remedy."""
+    remedy = (
+        f"describe the vehicle with its own bounds: copy the system file ({system.source}) "
+        "and change [grid] and [constraint] (see docs/systems.md)"
+    )
+    out = []
+    for n in system.state_names:
+        info = env.get(n)
+        if isinstance(info, dict) and info["outside_grid_fraction"] > ENVELOPE_WARNING:
+            out.append(
+                f"{100 * info['outside_grid_fraction']:.0f}% of the flight's samples are "
+                f"outside system {system.name!r}'s grid in {n} (the flight spans "
+                f"{info['min']:.3g} to {info['max']:.3g}, the grid {info['grid'][0]:g} to "
+                f"{info['grid'][1]:g}): {remedy}"
+            )
+    contact = env.get("contact_fraction", 0.0)
+    if isinstance(contact, float) and contact > ENVELOPE_WARNING:
+        out.append(
+            f"{100 * contact:.0f}% of the flight's samples are at contact with a wall of "
+            f"system {system.name!r} (its [constraint] contact rule) and their residuals are "
+            f"masked: if the vehicle flew there freely, {remedy}"
+        )
+    return out
+
+
 def flight_tables(
     system: System,
     profile: Profile,
@@ -241,8 +333,13 @@ def flight_tables(
     path: str,
     max_gap_periods: float = 3.0,
     min_segment_s: float = 1.0,
+    exclusions: list[Series] | None = None,
 ) -> FlightTables:
-    """Signals and residuals of one flight from its variables' series."""
+    """Signals and residuals of one flight from its variables' series.
+
+    ``exclusions`` (from :func:`~reachaudit.pipeline.profiles.apply_exclusions`) take the
+    time the vehicle was out of flight (landed, disarmed) out of every segment.
+    """
     report: dict[str, object] = {"warnings": []}
     warnings: list[str] = report["warnings"]  # type: ignore[assignment]
     t0_ns = int(min(s.t_ns.min() for s in series.values() if len(s.t_ns)))
@@ -276,8 +373,18 @@ def flight_tables(
         v for v in profile.variables.values()
         if v.derivative_of is not None and v.name in series and v.derivative_of in series
     ]  # fmt: skip
+    lagged = {
+        v.name: v for v in profile.variables.values()
+        if v.lag_of is not None and v.name not in series and v.lag_of in series
+    }  # fmt: skip
+    for v in lagged.values():
+        if v.time_constant not in system.constants:
+            raise ProfileError(
+                f"{profile.source}: {v.name}: time_constant {v.time_constant!r} is not a "
+                f"constant of system {system.name!r}"
+            )
     needed = [*system.state_names, *system.control_names]
-    missing = [n for n in needed if n not in series and n not in derived]
+    missing = [n for n in needed if n not in series and n not in derived and n not in lagged]
     required = [n for n, v in profile.variables.items() if n in series and not v.optional]
     segs = align.segments([cleaned[n] for n in required], min_segment_s)
     if not segs:
@@ -287,6 +394,7 @@ def flight_tables(
             f"{min_segment_s} s where every required variable ({', '.join(required)}) "
             "is present without gaps",
         )
+    segs = _exclude(segs, exclusions or [], t0_ns, min_segment_s, report, path)
     rate = profile.rate
     dt = 1.0 / rate
     samples = sum((b - a) * rate for a, b in segs)
@@ -301,6 +409,8 @@ def flight_tables(
     for k, seg in enumerate(segs):
         t = align.grid(seg, rate)
         raw = {n: align.resample(c, t) for n, c in cleaned.items()}
+        for n, v in lagged.items():
+            raw[n] = align.lag(cleaned[v.lag_of], t, system.constants[v.time_constant])
         sig = {"t": t, "segment": np.full(len(t), k, dtype=np.int32)}
         seg_report: dict[str, object] = {
             "segment": k,
@@ -378,6 +488,14 @@ def flight_tables(
         )
     report["segments"] = seg_reports
     report["rate_hz"] = rate
+    report["lagged"] = {
+        n: {"of": v.lag_of, "time_constant": v.time_constant,
+            "seconds": system.constants[v.time_constant]}
+        for n, v in lagged.items()
+    }  # fmt: skip
+    if sig_frames:
+        report["envelope"] = _envelope(system, pl.concat(sig_frames, how="diagonal_relaxed"))
+        warnings += _envelope_warnings(system, report["envelope"])
     report["rows"] = int(sum(f.height for f in sig_frames))
     if missing:
         warnings.append(f"residuals not computed: the profile maps no {', '.join(missing)}")

@@ -70,6 +70,18 @@ class AltitudeTracking:
         return {"ref": self.path(t)[0]}
 
 
+class ThrustTracking(AltitudeTracking):
+    """:class:`AltitudeTracking` for a vehicle commanded in normalised collective thrust
+    (``quadrotor_thrust``): ``u = (a - g) / kT``, the thrust that gives acceleration ``a``
+    in steady state (the motors' lag is left to the feedback)."""
+
+    def command(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Normalised thrust command."""
+        r, rd, rdd = self.path(t)
+        a = rdd + self.kz * (r - x[0]) + self.kv * (rd - x[1])
+        return np.array([(a - self.g) / self.kT])
+
+
 def linearise(system: System, x0: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians ``A = df/dx``, ``B = df/du`` of the nominal model at (x0, u0), d = 0."""
     d0 = np.zeros(system.nd)
@@ -173,4 +185,5 @@ class SwingUpExploration:
 CONTROLLERS: dict[str, Callable[..., Any]] = {
     "altitude_tracking": AltitudeTracking,
     "swingup_exploration": SwingUpExploration,
+    "thrust_tracking": ThrustTracking,
 }

@@ -98,6 +98,37 @@ def _command_messages(truth: Truth, clock: _Clock, topic: str) -> list[Message]:
     ]
 
 
+def _rotor_speed_messages(
+    system: System, truth: Truth, rng: np.random.Generator, clock: _Clock
+) -> list[Message]:
+    """``/quad/rotor_speed``: the four rotor speeds [rad/s] about their mean, the state w."""
+    noise = system.simulator.get("noise", {})
+    iw = system.state_index("w")
+    t = clock.regular(truth.settings["duration"], system.rates["rotor_speed"])
+    out: list[Message] = []
+    spread = rng.normal(0.0, noise.get("rotor_spread", 0.0), 4)
+    spread -= spread.mean()  # the four rotors differ; their mean is the state x3
+    w = (
+        _interp(truth, t, iw)[:, None]
+        + spread
+        + rng.normal(0.0, noise.get("rotor_speed", 0.0), (len(t), 4))
+    )
+    stamps, logs = clock.stamp_and_log(t)
+    names = [f"rotor_{k}" for k in range(4)]
+    for i in range(len(t)):
+        out.append(
+            Message(
+                "/quad/rotor_speed",
+                "sensor_msgs/msg/JointState",
+                int(logs[i]),
+                int(stamps[i]),
+                {"name": names, "velocity": w[i]},
+                frame_id="base_link",
+            )
+        )
+    return out
+
+
 def quadrotor_default(
     system: System, truth: Truth, rng: np.random.Generator, start_ns: int
 ) -> list[Message]:
@@ -106,7 +137,7 @@ def quadrotor_default(
     noise = cfg.get("noise", {})
     clock = _Clock(cfg, rng, start_ns)
     rates, duration = system.rates, truth.settings["duration"]
-    iz, iw = system.state_index("z"), system.state_index("w")
+    iz = system.state_index("z")
     out: list[Message] = []
 
     t = clock.regular(duration, rates["pose"])
@@ -131,28 +162,8 @@ def quadrotor_default(
             )
         )
 
-    t = clock.regular(duration, rates["rotor_speed"])
-    spread = rng.normal(0.0, noise.get("rotor_spread", 0.0), 4)
-    spread -= spread.mean()  # the four rotors differ; their mean is the state x3
-    w = (
-        _interp(truth, t, iw)[:, None]
-        + spread
-        + rng.normal(0.0, noise.get("rotor_speed", 0.0), (len(t), 4))
-    )
-    stamps, logs = clock.stamp_and_log(t)
-    names = [f"rotor_{k}" for k in range(4)]
-    for i in range(len(t)):
-        out.append(
-            Message(
-                "/quad/rotor_speed",
-                "sensor_msgs/msg/JointState",
-                int(logs[i]),
-                int(stamps[i]),
-                {"name": names, "velocity": w[i]},
-                frame_id="base_link",
-            )
-        )
-
+    if "w" in system.state_names:  # a vehicle with rotor-speed telemetry
+        out += _rotor_speed_messages(system, truth, rng, clock)
     out += _command_messages(truth, clock, "/quad/cmd")
 
     keep = clock.schedule(np.arange(len(truth.cmd_t)))

@@ -21,7 +21,7 @@ from ..core.errors import InputError
 from . import codegen, expr
 from .errors import SystemFileError
 
-BUILTIN = ("quadrotor", "cartpole")
+BUILTIN = ("quadrotor", "cartpole", "quadrotor_thrust")
 
 
 @dataclass(frozen=True)
