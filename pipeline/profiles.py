@@ -148,7 +148,8 @@ def load_profile(profile: str | Path) -> Profile:
             raise ProfileError(f"{vwhere}: give both topic and field, or neither")
         if "topic" not in spec and "derivative_of" not in spec and "lag_of" not in spec:
             raise ProfileError(f"{vwhere}: needs a topic and field, derivative_of or lag_of")
-        if ("lag_of" in spec) != ("time_constant" in spec) or ("lag_of" in spec and "topic" in spec):
+        lag = "lag_of" in spec
+        if lag != ("time_constant" in spec) or (lag and "topic" in spec):
             raise ProfileError(
                 f"{vwhere}: lag_of (the command) and time_constant (the system constant of "
                 "the lag [s]) go together, without a topic"
@@ -217,11 +218,13 @@ def _exclusions(items: Any, where: str) -> tuple[Exclusion, ...]:
             raise ProfileError(f"{ewhere}: time must be auto, header or log")
         out.append(
             Exclusion(
-                str(e["topic"]), str(e["field"]), str(e["reason"]),
+                str(e["topic"]),
+                str(e["field"]),
+                str(e["reason"]),
                 float(e["equals"]) if "equals" in e else None,
                 float(e["not_equals"]) if "not_equals" in e else None,
                 str(e.get("time", "auto")),
-            )  # fmt: skip
+            )
         )
     return tuple(out)
 
