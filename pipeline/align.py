@@ -142,6 +142,21 @@ def _lag_at_steps(tk: np.ndarray, vk: np.ndarray, tau: float) -> np.ndarray:
     return y
 
 
+@njit(cache=True)
+def lag_of_samples(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """The first-order lag ``y' = (u - y) / tau`` of a smooth signal sampled at ``t``
+    (linear between samples, exact for that), starting at rest on ``u[0]``: a sampled
+    signal held instead would lag by half a sample more."""
+    y = np.empty(len(u))
+    y[0] = u[0]
+    for i in range(len(u) - 1):
+        h = t[i + 1] - t[i]
+        a = np.exp(-h / tau)
+        slope = (u[i + 1] - u[i]) / h if h > 0 else 0.0
+        y[i + 1] = u[i + 1] - tau * slope + (y[i] - u[i] + tau * slope) * a
+    return y
+
+
 def lag(series: Clean, t: np.ndarray, tau: float) -> np.ndarray:
     """What a first-order lag with time constant ``tau`` [s] makes of a held command,
     at ``t`` (exact between the command's steps): the motors' response to a thrust

@@ -257,6 +257,55 @@ def ingest(
 
 
 @app.command()
+def identify(
+    logs: opt.LogsArg,
+    out: opt.OutOpt,
+    system: opt.SystemOpt = "quadrotor_thrust",
+    profile: opt.ProfileOpt = None,
+    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
+    jobs: opt.JobsOpt = None,
+    scheduler: opt.SchedulerOpt = None,
+    as_json: opt.JsonOpt = False,
+) -> None:
+    """Fit the nominal parameters a system file marks as identifiable to the logs.
+
+    Example: reachaudit identify flight.ulg --system quadrotor_thrust --profile px4-thrust
+    --out id/
+
+    Least squares on the residual equations (hover thrust, motor lag, drag for
+    quadrotor_thrust) with 95% intervals widened for the samples' correlation. Writes
+    OUT/identify.json (values, intervals, fit quality, warnings: a parameter at its bound,
+    one the flights do not excite, two they cannot tell apart), OUT/<system>.toml (the
+    system file with the values, for --system of every other command) and OUT/ingest/.
+    """
+    from .jobs import run_identify, system_and_profile
+
+    def body() -> int:
+        model, prof = system_and_profile(system, profile)
+        with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
+            result = run_identify(logs, model, prof, out, workers, reporter)
+        fit = result.fit
+        for name, v in fit.parameters.items():
+            lo, hi = v["ci95"]
+            err.print(f"{name} = {v['value']:.5g}  95% [{lo:.4g}, {hi:.4g}]  "
+                      f"(nominal {v['nominal']:.4g})")  # fmt: skip
+        for row, q in fit.quality["rows"].items():
+            err.print(f"{row}: RMS {q['rms_nominal']:.4g} -> {q['rms_identified']:.4g} "
+                      f"({fit.quality['samples']} samples, "
+                      f"{fit.quality['effective_samples']:g} effective)")  # fmt: skip
+        for w in fit.warnings:
+            err.print(f"[yellow]warning:[/] {escape(w)}")
+        err.print(f"system file: {result.system_file}\nreport: {result.report}")
+        if as_json:
+            typer.echo(json.dumps({"report": str(result.report),
+                                   "system_file": str(result.system_file),
+                                   **fit.as_dict()}, indent=2))  # fmt: skip
+        return 2 if result.ingested.failures else 0
+
+    raise typer.Exit(_run(body, out, "identify"))
+
+
+@app.command()
 def learn(
     logs: opt.OrderedLogsArg,
     out: opt.OutOpt,

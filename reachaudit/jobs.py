@@ -117,6 +117,72 @@ def run_learn(
 
 
 @dataclass(frozen=True)
+class IdentifyResult:
+    """An identify run: what was ingested, the fit, and the files written."""
+
+    ingested: IngestResult
+    fit: Any  # pipeline.identify.Identification
+    report: Path
+    system_file: Path
+
+
+def run_identify(
+    logs: list[Path],
+    system: System,
+    profile: Profile,
+    out: Path,
+    executor: Executor | None = None,
+    reporter: Reporter | None = None,
+) -> IdentifyResult:
+    """Ingest ``logs`` into ``out/ingest`` with the nominal ``system``, fit its
+    identifiable constants (:mod:`reachaudit.pipeline.identify`) and write
+    ``out/identify.json`` and ``out/<system>.toml`` (the system file with them)."""
+    import hashlib
+
+    from . import __version__
+    from .core.outputs import write_json, write_text
+    from .pipeline.identify import fit_parameters, identified_system_text
+
+    ingested = ingest_logs(logs, system, profile, out / "ingest", executor=executor,
+                           reporter=reporter)  # fmt: skip
+    tables = ingested.residual_tables()
+    if not tables:
+        why = "; ".join(f"{f['log']}: {f['error']}" for f in ingested.failures) or "; ".join(
+            f"{f.flight_id}: {w}" for f in ingested.flights for w in f.report["warnings"]
+            if w.startswith("residuals not computed")
+        )  # fmt: skip
+        raise UsageError(f"no flight with residuals to identify from ({why or 'see ingest.json'})")
+    fit = fit_parameters(system, profile, tables)
+    inputs = [{"log": str(f.log), "sha256": f.report["sha256"]} for f in ingested.flights
+              if f.residuals is not None]  # fmt: skip
+    doc = {
+        "reachaudit": __version__,
+        "system": system.name,
+        "system_source": system.source,
+        "system_digest": system.digest,
+        "profile": profile.name,
+        "inputs": inputs,
+        "failures": ingested.failures,
+        **fit.as_dict(),
+    }
+    report = write_json(out / "identify.json", doc, sort_keys=False)
+    lines = [
+        f"Identified by reachaudit {__version__} identify from {system.source} on:",
+        *(f"  {i['log']} (sha256 {i['sha256'][:16]})" for i in inputs),
+        "Values, 95% intervals, fit quality and warnings: identify.json beside this file.",
+        *(f"  {k} = {v['value']:.6g} in [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}]"
+          + ("" if v["excited"] and not v["at_bound"] else "  (see the warnings)")
+          for k, v in fit.parameters.items()),
+    ]  # fmt: skip
+    text = identified_system_text(system, fit.values(), "\n".join(lines))
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    system_file = write_text(out / f"{system.name}.toml", text)
+    doc["system_file"] = {"path": system_file.name, "sha256_16": digest}
+    write_json(out / "identify.json", doc, sort_keys=False)
+    return IdentifyResult(ingested, fit, report, system_file)
+
+
+@dataclass(frozen=True)
 class KernelSettings:
     """One kernel: the grid (None: the system file's), the solver's preset (``fast`` or
     ``accurate``), tolerance and precision; the control period [s] of the sampled-data

@@ -9,8 +9,11 @@ Nothing in a system file is ever passed to ``eval`` unchecked.
 from __future__ import annotations
 
 import ast
+import functools
 import math
 from collections.abc import Callable, Mapping
+
+import numpy as np
 
 from .errors import SystemFileError
 
@@ -34,6 +37,19 @@ FUNCTIONS: dict[str, str] = {
     "min": "min",
     "max": "max",
     "clip": "_clip",
+}
+
+
+#: The same functions over numpy arrays, element by element (:func:`vectorised`).
+NUMPY_FUNCTIONS: dict[str, str] = {
+    **{k: f"np.{k}" for k in ("sin", "cos", "tan", "sinh", "cosh", "tanh", "exp", "log")},
+    **{k: f"np.{k}" for k in ("sqrt", "abs", "sign", "clip")},
+    "asin": "np.arcsin",
+    "acos": "np.arccos",
+    "atan": "np.arctan",
+    "atan2": "np.arctan2",
+    "min": "_vmin",
+    "max": "_vmax",
 }
 
 
@@ -88,13 +104,17 @@ def translate(
     symbols: Mapping[str, str],
     where: str,
     delayed: Callable[[str, str], str] | None = None,
+    numpy: bool = False,
 ) -> str:
     """Translate a parsed expression into Python/Numba source.
 
     ``symbols`` maps each allowed name to the source it becomes (a local variable or a
     numeric literal). ``delayed(control, param)`` gives the source for the special form
-    ``delayed(u, tau)``; where it is ``None`` the form is not allowed.
+    ``delayed(u, tau)``; where it is ``None`` the form is not allowed. ``numpy``: the
+    source computes element by element over arrays (:data:`NUMPY_FUNCTIONS`,
+    ``np.where`` for ``a if c else b``).
     """
+    functions = NUMPY_FUNCTIONS if numpy else FUNCTIONS
 
     def go(n: ast.expr) -> str:
         if isinstance(n, ast.Constant):
@@ -115,6 +135,8 @@ def translate(
         if isinstance(n, ast.Compare) and len(n.ops) == 1 and type(n.ops[0]) in _CMPOPS:
             return f"({go(n.left)} {_CMPOPS[type(n.ops[0])]} {go(n.comparators[0])})"
         if isinstance(n, ast.IfExp):
+            if numpy:
+                return f"np.where({go(n.test)}, {go(n.body)}, {go(n.orelse)})"
             return f"({go(n.body)} if {go(n.test)} else {go(n.orelse)})"
         if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and not n.keywords:
             name = n.func.id
@@ -136,7 +158,7 @@ def translate(
                 raise SystemFileError(f"{where}: {name} takes at least 2 arguments")
             if arity is None and name not in ("min", "max") and len(n.args) != 1:
                 raise SystemFileError(f"{where}: {name} takes 1 argument")
-            return f"{FUNCTIONS[name]}({', '.join(go(a) for a in n.args)})"
+            return f"{functions[name]}({', '.join(go(a) for a in n.args)})"
         raise SystemFileError(f"{where}: {ast.unparse(n)!r} is not an allowed expression")
 
     return go(node)
@@ -151,3 +173,30 @@ def evaluate(text: str | float, values: Mapping[str, float], where: str) -> floa
         return float(eval(source, env, {"_v": dict(values)}))
     except (ArithmeticError, ValueError) as exc:
         raise SystemFileError(f"{where}: {text!r} cannot be evaluated: {exc}") from None
+
+
+def _vmin(*args: object) -> object:
+    return functools.reduce(np.minimum, args)
+
+
+def _vmax(*args: object) -> object:
+    return functools.reduce(np.maximum, args)
+
+
+def vectorised(text: str | float, names: list[str], where: str) -> Callable[..., np.ndarray]:
+    """An expression as a function of arrays: ``fn(values)`` with ``values`` mapping each
+    of ``names`` to a number or an array (N,) gives the expression's value, broadcast.
+
+    For the many evaluations of a fit (``reachaudit identify``), where the constants
+    change between calls and compiling each set would take seconds.
+    """
+    node = parse(text, where) if isinstance(text, str) else ast.Constant(float(text))
+    source = translate(node, {k: f"_v[{k!r}]" for k in names}, where, numpy=True)
+    code = compile(source, where, "eval")
+    env = {"np": np, "_vmin": _vmin, "_vmax": _vmax}
+
+    def fn(values: Mapping[str, object]) -> np.ndarray:
+        with np.errstate(all="ignore"):
+            return np.asarray(eval(code, env, {"_v": values}), dtype=np.float64)
+
+    return fn

@@ -201,7 +201,8 @@ def _require(table: dict[str, Any], key: str, where: str) -> Any:
     return table[key]
 
 
-def _resolve_constants(raw: dict[str, Any], where: str) -> dict[str, float]:
+def resolve_constants(raw: dict[str, Any], where: str) -> dict[str, float]:
+    """The constants' values from the file's numbers and expressions, in file order."""
     values: dict[str, float] = {}
     for name, text in raw.items():
         codegen.check_identifier(name, f"{where}: constants")
@@ -303,7 +304,7 @@ def _build(text: str, where: str, variant: str | None) -> System:
             old = simulator.get(key)
             both = isinstance(old, dict) and isinstance(value, dict)
             simulator[key] = {**old, **value} if both else value
-    constants = _resolve_constants(raw_constants, where)
+    constants = resolve_constants(raw_constants, where)
 
     states = _named_list(doc, "states", where)
     controls = _named_list(doc, "controls", where)
