@@ -133,9 +133,7 @@ class _Model:
         gd = np.array([[str(v) != "0" for v in row] for row in dyn["gd"]])
         self.rows = [i for i in range(system.nx) if gd[i].any()]
         self.h = {i: vectorised(str(dyn["h"][i]), names, f"h[{i}]") for i in self.rows}
-        self.g = {
-            i: [vectorised(str(v), names, f"g[{i}]") for v in dyn["g"][i]] for i in self.rows
-        }
+        self.g = {i: [vectorised(str(v), names, f"g[{i}]") for v in dyn["g"][i]] for i in self.rows}
 
     def rates(self, constants: dict[str, float], X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """``h_i + g_i u`` (N, len(rows)) of the channel rows at states X and controls U."""
@@ -146,9 +144,7 @@ class _Model:
             values[dn] = fn(values)
         out = np.empty((len(X), len(self.rows)))
         for k, i in enumerate(self.rows):
-            rate = self.h[i](values) + sum(
-                g(values) * U[:, j] for j, g in enumerate(self.g[i])
-            )
+            rate = self.h[i](values) + sum(g(values) * U[:, j] for j, g in enumerate(self.g[i]))
             out[:, k] = np.broadcast_to(rate, len(X))
         return out
 
@@ -291,7 +287,8 @@ def fit_parameters(
             warnings.append(
                 f"{b.name} is not excited by these flights: its 95% interval "
                 f"[{value - half:.4g}, {value + half:.4g}] is wider than a fifth of its "
-                f"search range [{b.lo:g}, {b.hi:g}]; fly a manoeuvre that moves it, or keep the nominal"
+                f"search range [{b.lo:g}, {b.hi:g}]; fly a manoeuvre that moves it, or keep "
+                "the nominal"
             )
     for a in range(p):
         for c in range(a + 1, p):
@@ -312,10 +309,14 @@ def fit_parameters(
         "rows": {},
         "correlation": {
             f"{names[a]}~{names[c]}": round(float(corr[a, c]), 4)
-            for a in range(p) for c in range(a + 1, p)
-        },  # fmt: skip
-        "optimizer": {"status": int(sol.status), "message": str(sol.message),
-                      "evaluations": int(sol.nfev)},  # fmt: skip
+            for a in range(p)
+            for c in range(a + 1, p)
+        },
+        "optimizer": {
+            "status": int(sol.status),
+            "message": str(sol.message),
+            "evaluations": int(sol.nfev),
+        },
     }
     for k, i in enumerate(model.rows):
         name = system.state_names[i]
