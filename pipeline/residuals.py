@@ -497,6 +497,7 @@ def flight_tables(
         report["envelope"] = _envelope(system, pl.concat(sig_frames, how="diagonal_relaxed"))
         warnings += _envelope_warnings(system, report["envelope"])
     report["rows"] = int(sum(f.height for f in sig_frames))
+    report["residuals_missing"] = missing
     if missing:
         warnings.append(f"residuals not computed: the profile maps no {', '.join(missing)}")
     if not sig_frames:

@@ -43,7 +43,15 @@ from .pipeline.learn import (
 )
 from .pipeline.profiles import Profile
 from .replay.batch import SupervisionSettings, replay_one
-from .replay.counterfactual import Plant, RecordedFlight, learned_plant
+from .replay.counterfactual import (
+    Plant,
+    RecordedFlight,
+    constraint_states,
+    learned_plant,
+    outcome_metrics,
+)
+from .replay.events import recorded_events
+from .replay.severity import exit_tolerance, shallow_reason, within_tolerance
 from .replay.supervisors import SUPERVISORS, DisturbanceBound
 from .systems import System
 from .systems.tables import DisturbanceTable
@@ -107,6 +115,23 @@ class FlightAudit:
     verdicts: dict[str, str]
     reasons: dict[str, str]
     traces: dict[str, pl.DataFrame] = field(repr=False)
+    #: The depth below which an exit is within the evidence (replay/severity.py).
+    tolerance: dict[str, float] | None = None
+
+
+@dataclass
+class UnauditedFlight:
+    """A flight that was read but could not be replayed: why, in words a user can act
+    on, and the flight as logged judged against K where its states allow (``recorded``
+    metrics, else None with ``verdict`` "NOT JUDGED")."""
+
+    flight_id: str
+    name: str
+    log: str
+    reason: str
+    recorded: dict[str, Any] | None
+    verdict: str
+    verdict_reason: str
 
 
 @dataclass
@@ -122,6 +147,12 @@ class AuditResult:
     manifest: dict[str, Any]
     plant: str
     ingested: IngestResult
+    unaudited: list[UnauditedFlight] = field(default_factory=list)
+
+    @property
+    def flights_audited(self) -> int:
+        """How many flights were replayed under the supervisors."""
+        return len(self.flights)
 
     @property
     def unsafe(self) -> bool:
@@ -137,23 +168,44 @@ def causes(metrics: dict[str, Any]) -> str:
     )
 
 
-def verdict(metrics: dict[str, Any], converged: bool = True) -> tuple[str, str]:
-    """PASS / WARN / FAIL of one replay and why (each exit and collision with its cause)."""
-    if metrics["collisions"] > 0 or metrics["violations"] > 0:
+def verdict(
+    metrics: dict[str, Any], converged: bool = True, tolerance: dict[str, float] | None = None
+) -> tuple[str, str]:
+    """PASS / WARN / FAIL of one replay and why (each exit and collision with its cause).
+
+    Exits from K no deeper than ``tolerance`` (:func:`~reachaudit.replay.severity.
+    exit_tolerance`) without a collision are a WARN, not a FAIL."""
+    notes = []
+    if within_tolerance(metrics, tolerance):
+        assert tolerance is not None
+        notes.append(shallow_reason(metrics, tolerance) + ": " + causes(metrics))
+    elif metrics["collisions"] > 0 or metrics["violations"] > 0:
         return "FAIL", (
             f"{metrics['violations']} exit(s) from K ({metrics['time_outside_K']:.2f} s, "
             f"{metrics['worst_depth']:.3f} deep), {metrics['collisions']} collision(s): "
             + causes(metrics)
         )
-    notes = []
     if not converged:
         notes.append("its safe set did not converge")
     if metrics.get("contractions", 0) > 0:
         notes.append(f"{metrics['contractions']} contraction(s): the model was contradicted")
     if metrics.get("safe_control_fraction", 0.0) > 0.5:
         notes.append(f"safe control {100 * metrics['safe_control_fraction']:.0f}% of the time")
+    said = f" ({metrics['desired_note']})" if metrics.get("desired_note") else ""
     if notes:
-        return "WARN", "; ".join(notes)
+        return "WARN", "; ".join(notes) + said
+    return "PASS", "stayed in K, no collision" + said
+
+
+def recorded_verdict(
+    metrics: dict[str, Any], tolerance: dict[str, float] | None = None
+) -> tuple[str, str]:
+    """PASS / WARN / FAIL of the flight as logged (no model, no supervisor)."""
+    if within_tolerance(metrics, tolerance):
+        assert tolerance is not None
+        return "WARN", shallow_reason(metrics, tolerance) + ": " + causes(metrics)
+    if metrics["violations"] > 0 or metrics["collisions"] > 0:
+        return "FAIL", verdict(metrics)[1]
     return "PASS", "stayed in K, no collision"
 
 
@@ -205,10 +257,6 @@ def run_audit(
         executor=executor, cache=cache, reporter=reporter,
     )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
-    if not ingested.flights:
-        raise InputError(
-            "no log could be read: " + "; ".join(f["error"] for f in ingested.failures)
-        )
 
     t = time.perf_counter()
     tables, batch_reports = _learn(system, ingested, out, cache, settings, executor, reporter)
@@ -223,6 +271,9 @@ def run_audit(
     flights, failures = _replays(
         system, ingested, kernels, plant, out, cache, settings, executor, reporter
     )
+    grid = Grid.for_system(system, settings.grid)
+    unaudited = [_unaudited(system, profile, f, grid) for f in ingested.flights
+                 if f.residuals is None]  # fmt: skip
     timings["replay"] = time.perf_counter() - t
 
     doc = {
@@ -230,6 +281,7 @@ def run_audit(
         "plant": plant.name,
         "flights": {f.flight_id: f.metrics for f in flights},
         "failures": failures,
+        "unaudited": {u.flight_id: u.reason for u in unaudited},
     }
     write_json(out / "replay.json", finite(doc), sort_keys=True, strict=True)
     manifest = {
@@ -264,7 +316,58 @@ def run_audit(
         manifest,
         plant.name,
         ingested,
+        unaudited,
     )
+
+
+def unaudited_reason(system: System, profile: Profile, report: dict[str, Any]) -> str:
+    """Why an ingested flight could not be replayed, naming each variable the residual
+    lacks, where the profile looks for it, and what to do."""
+    parts = []
+    for n in report.get("residuals_missing", []):
+        v = profile.variables.get(n)
+        unit = dict(zip(system.state_names, system.state_units, strict=True)).get(n, "")
+        what = f"{n}" + (f" [{unit}]" if unit else "")
+        if v is None or v.topic is None:
+            parts.append(f"{what}: profile {profile.name!r} maps it to no topic; add "
+                         f"[variables.{n}] with the topic and field that carry it")  # fmt: skip
+        else:
+            parts.append(f"{what}: profile {profile.name!r} reads it from {v.topic} "
+                         f"(field {v.field}), which this log does not carry; map "
+                         f"[variables.{n}] to the topic that has it")  # fmt: skip
+    if not parts:
+        return "no residuals were computed: see the flight's warnings in ingest/ingest.json"
+    hint = ""
+    if system.name == "quadrotor" and "w" in report.get("residuals_missing", []):
+        hint = (
+            "; a log without rotor-speed telemetry is audited with --system "
+            "quadrotor_thrust, whose input is the thrust command (PX4: --profile px4-thrust; "
+            "`reachaudit identify` first fits its hover thrust and motor lag)"
+        )
+    return (
+        "no residual, so no disturbance model and no replay: the model needs "
+        + "; ".join(parts)
+        + hint
+    )
+
+
+def _unaudited(system: System, profile: Profile, flight: Any, grid: Grid) -> UnauditedFlight:
+    """A flight without residuals: why, and the flight as logged judged against K."""
+    reason = unaudited_reason(system, profile, flight.report)
+    name = str(flight.report.get("flight_name", flight.flight_id))
+    signals = pl.read_parquet(flight.folder / "signals.parquet")
+    try:
+        t, X = constraint_states(system, signals)
+    except InputError as exc:
+        return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, None,
+                               "NOT JUDGED", f"not judged against K: {exc}")  # fmt: skip
+    metrics = outcome_metrics(system, t, X, None) | {
+        "events": recorded_events(system, t, X),
+        "plant": "recorded",
+    }
+    tolerance = exit_tolerance(system, grid, X)
+    v, why = recorded_verdict(metrics, tolerance)
+    return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, metrics, v, why)
 
 
 @dataclass(frozen=True)
@@ -528,10 +631,13 @@ def load_flight(
     log: str,
     info: KernelInfo,
     name: str,
+    grid: Grid | None = None,
 ) -> FlightAudit:
     """Audited flight ``flight_id`` from its replay folder (``metrics.json``, a trace per
-    supervisor) and its ingest folder (the recorded flight), replayed under ``info``."""
+    supervisor) and its ingest folder (the recorded flight), replayed under ``info``; on
+    ``grid`` (default: the system's) the depth an exit must pass to be a FAIL."""
     flight = RecordedFlight.load(system, ingest, log)
+    tolerance = exit_tolerance(system, grid or Grid.for_system(system), flight.x)
     metrics = json.loads((replay / "metrics.json").read_text())
     traces = {k: pl.read_parquet(replay / f"{k}.parquet") for k in SUPERVISORS}
     traces["recorded"] = pl.DataFrame(
@@ -544,12 +650,11 @@ def load_flight(
     verdicts, reasons = {}, {}
     for kind, m in metrics.items():
         if kind == "recorded":
-            bad = m["violations"] > 0 or m["collisions"] > 0
-            verdicts[kind] = "FAIL" if bad else "PASS"
-            reasons[kind] = verdict(m)[1] if bad else "stayed in K, no collision"
+            verdicts[kind], reasons[kind] = recorded_verdict(m, tolerance)
         else:
-            verdicts[kind], reasons[kind] = verdict(m, info.converged)
-    return FlightAudit(flight_id, name, log, info.index, metrics, verdicts, reasons, traces)
+            verdicts[kind], reasons[kind] = verdict(m, info.converged, tolerance)
+    return FlightAudit(flight_id, name, log, info.index, metrics, verdicts, reasons, traces,
+                       tolerance)  # fmt: skip
 
 
 def _replays(
@@ -566,7 +671,8 @@ def _replays(
     """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors."""
     plant_key = None if plant.table is None else sha256_file(Path(plant.table.path))
     tasks, infos = [], []
-    for i, f in enumerate(ingested.flights):
+    replayable = [f for f in ingested.flights if f.residuals is not None]
+    for i, f in enumerate(replayable):
         info = kernels[min(i, len(kernels) - 1)]
         key = digest("replay", system.digest, sha256_file(f.folder / "signals.parquet"),
                      sha256_file(info.path), plant.name, plant_key, settings.desired,
@@ -575,15 +681,17 @@ def _replays(
                                 settings))  # fmt: skip
         infos.append(info)
     labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in
-              zip(ingested.flights, infos, strict=True)]  # fmt: skip
+              zip(replayable, infos, strict=True)]  # fmt: skip
     done = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels)
     audits, failures = [], []
-    for f, info, d in zip(ingested.flights, infos, done, strict=True):
+    grid = Grid.for_system(system, settings.grid)
+    for f, info, d in zip(replayable, infos, done, strict=True):
         if not d.ok:
             failures.append({"flight": f.flight_id, "error": str(d.error)})
             continue
         target = out / "replay" / f.flight_id
         copy_out(Path(d.value), target)
         name = str(f.report.get("flight_name", f.flight_id))
-        audits.append(load_flight(system, f.flight_id, target, f.folder, str(f.log), info, name))
+        audits.append(load_flight(system, f.flight_id, target, f.folder, str(f.log), info, name,
+                                  grid))  # fmt: skip
     return audits, failures

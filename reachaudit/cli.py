@@ -538,6 +538,9 @@ def _audit(
     for f in result.flights:
         cells = "  ".join(f"{k} [{colour[v]}]{v}[/]" for k, v in f.verdicts.items())
         err.print(f"{f.flight_id} (Omega_{f.omega})  {cells}")
+    for u in result.unaudited:
+        err.print(f"[yellow]not audited[/] {escape(u.flight_id)}: {escape(u.reason)}; "
+                  f"as logged: {u.verdict} ({escape(u.verdict_reason)})")  # fmt: skip
     built, reused = result.manifest["cache"]["built"], result.manifest["cache"]["reused"]
     err.print(f"audit in {time.perf_counter() - start:.0f} s (computed {built}, reused {reused}); "
               f"report: {files['html']}, {files['pdf']}")  # fmt: skip
@@ -569,6 +572,7 @@ def audit(
     Example: reachaudit audit data/sample/quadrotor/*.mcap --system quadrotor --out audit/
     """
     from .audit import AuditSettings
+    from .reports.audit_report import headline
 
     def body() -> int:
         _check_rule(rule, threshold)
@@ -578,11 +582,17 @@ def audit(
             result, files = _audit(logs, system, profile, out, settings, workers, reporter)
         if as_json:
             typer.echo(
-                json.dumps({k: str(v) for k, v in files.items()} | {"unsafe": result.unsafe})
+                json.dumps(
+                    {k: str(v) for k, v in files.items()}
+                    | {"unsafe": result.unsafe, "flights_audited": result.flights_audited}
+                )
             )
+        if result.flights_audited == 0:
+            err.print(f"[red]{escape(headline(result))}[/]")
+            return 2
         if result.unsafe:
             return 1
-        return 2 if result.failures else 0
+        return 2 if result.failures or result.unaudited else 0
 
     raise typer.Exit(_run(body, out, "audit"))
 

@@ -49,6 +49,7 @@ class AuditFolder:
             str(meta["log"]),
             kernel,
             str(meta["name"]),
+            safe.grid,
         )
         return audited, safe
 

@@ -68,10 +68,11 @@ class RecordedFlight:
 
     @classmethod
     def from_tables(
-        cls, system: System, flight_id: str, signals: pl.DataFrame, residuals: pl.DataFrame,
-        log: str = "",
+        cls, system: System, flight_id: str, signals: pl.DataFrame,
+        residuals: pl.DataFrame | None, log: str = "",
     ) -> RecordedFlight:  # fmt: skip
-        """From an ingested flight's ``signals`` and ``residuals`` tables (CLI.md)."""
+        """From an ingested flight's ``signals`` and ``residuals`` tables (CLI.md); without
+        residuals the flight has no measured disturbance (it can be judged, not replayed)."""
         missing = [c for c in ("t", *system.state_names, *system.control_names) if c not in signals]
         if missing:
             raise InputError(f"{flight_id}: signals lack {missing}")
@@ -86,6 +87,8 @@ class RecordedFlight:
             r = signals["ref"].to_numpy().astype(np.float64)[rows]
             ok = np.isfinite(r)
             ref = np.interp(t, t[ok], r[ok]) if ok.sum() >= 3 else None
+        if residuals is None:
+            residuals = pl.DataFrame(schema={"t": pl.Float64, "valid": pl.Boolean})
         d = np.zeros((residuals.height, system.nd))
         for k, c in enumerate(system.channel_names):
             if f"d_{c}" in residuals.columns:
@@ -98,9 +101,10 @@ class RecordedFlight:
     def load(cls, system: System, folder: Path, log: str = "") -> RecordedFlight:
         """From an ingest output folder ``<out>/<flight>/``."""
         folder = Path(folder)
+        residuals = folder / "residuals.parquet"
         return cls.from_tables(
             system, folder.name, pl.read_parquet(folder / "signals.parquet"),
-            pl.read_parquet(folder / "residuals.parquet"), log,
+            pl.read_parquet(residuals) if residuals.exists() else None, log,
         )  # fmt: skip
 
     @property
@@ -211,16 +215,27 @@ class RecordedCommands:
         return {} if self.task is None else self.task.reference(t)
 
 
+#: What a replay that was asked to re-run the task controller says when the log has no
+#: reference for it.
+NO_REFERENCE = (
+    "the log has no reference ('ref'), so the task controller could not be re-run: the "
+    "recorded commands were replayed as the desired control"
+)
+
+
+def _can_rerun(system: System, flight: RecordedFlight) -> bool:
+    """Whether the system's task controller can fly this flight's task: it needs no
+    reference, or the log has one."""
+    cls = CONTROLLERS[system.simulator["controller"]]
+    return flight.ref is not None or not getattr(cls, "needs_reference", False)
+
+
 def _task_controller(system: System, flight: RecordedFlight, seed: int) -> Controller:
-    """The system's task controller flying the flight's logged task."""
+    """The system's task controller flying the flight's logged task (where
+    :func:`_can_rerun`)."""
     cfg = system.simulator
     cls = CONTROLLERS[cfg["controller"]]
     reference = None if flight.ref is None else (flight.t, flight.ref)
-    if reference is None and getattr(cls, "needs_reference", False):
-        raise InputError(
-            f"{flight.flight_id}: the log has no 'ref' signal, so the task controller cannot "
-            "be re-run; replay with the recorded commands (--desired recorded)"
-        )
     rng = np.random.default_rng([seed, 2])
     return cls(system, cfg.get("gains", {}), rng, float(flight.t[-1]), reference=reference)
 
@@ -259,6 +274,7 @@ def replay_flight(
     """
     if desired not in DESIRED:
         raise InputError(f"desired {desired!r}: use one of {', '.join(DESIRED)}")
+    requested = desired
     if policy is not None and desired != "controller":
         raise InputError("a learned policy replaces the task controller: desired 'controller'")
     if plant.name == "truth":
@@ -266,7 +282,10 @@ def replay_flight(
         controller = policy if desired == "controller" else RecordedCommands(flight, None)
         initial, start, duration = None, 0.0, plant.duration
     else:
-        task = policy or _task_controller(system, flight, seed)
+        rerun = _can_rerun(system, flight)
+        if policy is None and desired == "controller" and not rerun:
+            desired = "recorded"  # no task to re-run: said in the metrics
+        task = policy or (_task_controller(system, flight, seed) if rerun else None)
         controller = task if desired == "controller" else RecordedCommands(flight, task)
         initial, start, duration = flight.x[0], float(flight.t[0]), flight.duration
     noisy = plant.name == "truth" and plant.noise
@@ -297,8 +316,11 @@ def replay_flight(
         system, truth, *(([], None) if loop is None else (loop.decisions, loop.observations))
     )
     name = "none" if supervisor is None else supervisor.kind
-    return Replay(flight.flight_id, name, plant.name, trace, truth,
-                  metrics(system, truth, trace, supervisor, plant.name))  # fmt: skip
+    out = metrics(system, truth, trace, supervisor, plant.name)
+    out["desired"] = desired
+    if desired != requested:
+        out["desired_note"] = NO_REFERENCE
+    return Replay(flight.flight_id, name, plant.name, trace, truth, out)
 
 
 def tick_trace(
@@ -384,6 +406,38 @@ def metrics(
         "events": events(system, truth, trace, supervisor),
     }
     return out
+
+
+def constraint_states(system: System, signals: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Times (N,) and states (N, n) of a logged flight for judging it against K from its
+    states alone. A state the log lacks is set to its grid's centre where neither ``l``
+    nor the collision set depends on it (the quadrotor's K is on z only, so a log
+    without rotor speeds is still judged); otherwise :class:`InputError` names it."""
+    t = signals["t"].to_numpy()
+    X = np.empty((len(t), system.nx))
+    absent = []
+    for i, n in enumerate(system.state_names):
+        if n in signals.columns:
+            X[:, i] = signals[n].to_numpy().astype(np.float64)
+        else:
+            X[:, i] = 0.5 * (system.grid_min[i] + system.grid_max[i])
+            absent.append(i)
+    rows = np.isfinite(X).all(axis=1)
+    t, X = t[rows], X[rows]
+    for i in absent:
+        for end in (system.grid_min[i], system.grid_max[i]):
+            moved = X.copy()
+            moved[:, i] = end
+            if not (np.array_equal(system.l_batch(moved), system.l_batch(X))
+                    and np.array_equal(system.collision_batch(moved),
+                                       system.collision_batch(X))):  # fmt: skip
+                raise InputError(
+                    f"the log has no {system.state_names[i]!r}, on which system "
+                    f"{system.name!r}'s constraint depends"
+                )
+    if len(t) < 3:
+        raise InputError("fewer than 3 samples with the states the constraint needs")
+    return t, X
 
 
 def recorded_metrics(system: System, flight: RecordedFlight, safe_set: Any) -> dict[str, Any]:

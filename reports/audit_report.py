@@ -20,6 +20,7 @@ from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_bytes, write_json
 from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
+from ..replay.supervisors import SUPERVISORS
 from ..systems.tables import DisturbanceTable
 from .figures import disturbance_figure, flight_figure, png_bytes, section_point, slices_figure
 from .flight_view import flight_figure as interactive_flight
@@ -232,6 +233,10 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
         manifest=json.dumps(result.manifest, indent=2),
         plant=result.plant,
         unsafe=result.unsafe,
+        headline=headline(result),
+        audited=result.flights_audited,
+        unaudited=result.unaudited,
+        severity=SEVERITY_RULE,
     )
     write_bytes(path, html.encode())
     return path
@@ -242,17 +247,19 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     doc = FlowingPDF(f"reachaudit safety audit: {result.system.name}")
     pdf = doc.pdf
     doc.heading("Verdicts")
+    doc.para(headline(result))
     doc.para(
-        f"System {result.system.name}; counterfactual plant: {result.plant}; "
-        f"{len(result.flights)} flight(s). FAIL: the flight left K or collided; WARN: it "
-        "stayed safe but the model was contradicted or the safe control dominated; PASS: "
-        "neither. Each flight's name links to its section."
+        f"System {result.system.name}; counterfactual plant: {result.plant}. "
+        f"{SEVERITY_RULE} Each flight's name links to its section."
     )
     rows = _rows(result)
     links = [pdf.add_link() for _ in rows]
     doc.table(("flight", "safe set", *SUPERVISOR_ORDER),
               [[r["id"], f"Omega_{r['omega']}", *(s["verdict"] for s in r["supervisors"])]
                for r in rows], (50, 14, 12, 12, 12), links)  # fmt: skip
+    for u in result.unaudited:
+        doc.para(f"Not audited: {u.flight_id}: {u.reason}. The flight as logged: "
+                 f"{u.verdict} - {u.verdict_reason}")  # fmt: skip
     for f in result.failures:
         doc.para(f"Could not be audited: {f.get('log', f.get('flight', '?'))}: {f['error']}")
     for row, fig, link in zip(rows, figures["flights"], links, strict=True):
@@ -303,17 +310,63 @@ def _summary(flight: Any, kind: str) -> dict[str, Any]:
     return {"verdict": flight.verdicts[kind], "reason": flight.reasons[kind], "events": events}
 
 
+#: How a verdict weighs an exit from K (README, report and summary.json say the same).
+SEVERITY_RULE = (
+    "FAIL: a collision, or an exit from K deeper than what the evidence resolves (the "
+    "larger of half a grid cell and twice the state estimate's noise, measured per flight: "
+    "flight_info.exit_tolerance); WARN: only exits within that, a contradicted model "
+    "(contractions), safe control more than half the time, or a safe set that did not "
+    "converge; PASS: none of these. Exit code 1 only for a FAIL of a supervised replay."
+)
+
+
+def headline(result: Any) -> str:
+    """The one line a reviewer reads first: how many flights were audited and whether
+    any supervised replay failed; never "safe" when nothing was audited."""
+    total = result.flights_audited + len(result.unaudited)
+    if result.flights_audited == 0:
+        why = [f"{u.flight_id}: {u.reason}" for u in result.unaudited]
+        why += [f"{f.get('log', f.get('flight', '?'))}: {f['error']}" for f in result.failures]
+        return "No flight audited: " + ("; ".join(why) or "no log was given")
+    fails = sum(f.verdicts.get(k) == "FAIL" for f in result.flights for k in SUPERVISORS)
+    warns = sum(f.verdicts.get(k) == "WARN" for f in result.flights for k in SUPERVISORS)
+    line = f"{result.flights_audited} of {total} flight(s) audited"
+    if result.unaudited:
+        line += f" ({len(result.unaudited)} could not be replayed: see below)"
+    if fails:
+        return line + f"; {fails} supervised replay(s) left K beyond the tolerance or collided."
+    return line + (f"; no supervised replay failed ({warns} warning(s))." if warns else
+                   "; no supervised replay left K or collided.")  # fmt: skip
+
+
 def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
     """``summary.json`` (every verdict) and ``junit.xml`` (a test case per flight and
     supervisor, failures as failures)."""
+    flights = {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights}
+    info = {
+        f.flight_id: {"name": f.name, "log": f.log, "omega": f.omega, "audited": True,
+                      "exit_tolerance": f.tolerance}
+        for f in result.flights
+    }  # fmt: skip
+    for u in result.unaudited:
+        flights[u.flight_id] = {
+            "recorded": {"verdict": u.verdict, "reason": u.verdict_reason,
+                         "events": (u.recorded or {}).get("events", [])}
+        }  # fmt: skip
+        info[u.flight_id] = {"name": u.name, "log": u.log, "audited": False, "reason": u.reason}
+    for fail in result.failures:
+        where = str(fail.get("flight", fail.get("log", "?")))
+        info.setdefault(where, {"log": fail.get("log", ""), "audited": False,
+                                "reason": fail["error"]})  # fmt: skip
     summary = {
         "system": result.system.name,
         "plant": result.plant,
+        "flights_audited": result.flights_audited,
+        "headline": headline(result),
         "unsafe": result.unsafe,
-        "flights": {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights},
-        "flight_info": {
-            f.flight_id: {"name": f.name, "log": f.log, "omega": f.omega} for f in result.flights
-        },
+        "severity_rule": SEVERITY_RULE,
+        "flights": flights,
+        "flight_info": info,
         "failures": result.failures,
     }
     write_json(out / "summary.json", summary)
@@ -321,9 +374,9 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
     suite = ET.Element(
         "testsuite",
         name=f"reachaudit {result.system.name}",
-        tests=str(len(cases) + len(result.failures)),
+        tests=str(len(cases) + len(result.failures) + len(result.unaudited)),
         failures=str(sum(f.verdicts[k] == "FAIL" for f, k in cases)),
-        errors=str(len(result.failures)),
+        errors=str(len(result.failures) + len(result.unaudited)),
     )
     for f, k in cases:
         case = ET.SubElement(suite, "testcase", classname=f.flight_id, name=k)
@@ -336,6 +389,9 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
             suite, "testcase", classname=fail.get("flight", fail.get("log", "?")), name="ingest"
         )
         ET.SubElement(case, "error", message=fail["error"])
+    for u in result.unaudited:
+        case = ET.SubElement(suite, "testcase", classname=u.flight_id, name="audit")
+        ET.SubElement(case, "error", message=f"not audited: {u.reason}")
     xml = ET.tostring(suite, encoding="utf-8", xml_declaration=True)
     write_bytes(out / "junit.xml", xml)
     return out / "summary.json", out / "junit.xml"

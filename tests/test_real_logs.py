@@ -126,7 +126,10 @@ def test_px4_ulog_with_the_px4_profile_reads_the_estimator_s_climb_rate(tmp_path
     want = -lp.data["vz"][inside]  # NED: down is positive
     got = np.interp(t_log[inside], t, vz)
     assert np.sqrt(np.mean((got - want) ** 2)) < 0.02  # m/s
-    assert signals["z"].max() == pytest.approx(-lp.data["z"].min(), abs=0.01)  # 1.18 m up
+    # the 1.15 s between the land detector's take-off and landing (the rest is excluded)
+    assert signals["z"].max() == pytest.approx(-lp.data["z"][inside].min(), abs=0.01)
+    assert {e["reason"] for e in flight["excluded"]} == {"landed", "disarmed"}
+    assert t[-1] - t[0] == pytest.approx(1.15, abs=0.02)
     (check,) = (s["consistency"]["vz"] for s in flight["segments"])
     assert check["correlation"] < 0.3  # measured 0.06: the estimator's outputs disagree
     assert any("the logged vz and the derivative of the logged z disagree" in w
