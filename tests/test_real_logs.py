@@ -152,7 +152,12 @@ def test_damaged_ulogs_give_a_clear_error_or_a_partial_flight(tmp_path, cut, out
     bad = tmp_path / "bad.ulg"
     bad.write_bytes(cut((REAL / ULG).read_bytes()))
     out = tmp_path / "out"
-    result = ingest_logs([bad], load_system("quadrotor"), load_profile("px4-quadrotor"), out)
+    # the damage, not the flight's segments: the land detector's rules left out (the first
+    # half of the hop is all on the ground)
+    text = (REPO / "data" / "profiles" / "px4-quadrotor.toml").read_text()
+    profile = tmp_path / "px4.toml"
+    profile.write_text(text[: text.index("\n# Time on the ground")])
+    result = ingest_logs([bad], load_system("quadrotor"), load_profile(profile), out)
     if outcome == "partial":
         (flight,) = result.flights
         assert flight.report["partial"]
