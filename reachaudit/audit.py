@@ -257,6 +257,15 @@ def run_audit(
         executor=executor, cache=cache, reporter=reporter,
     )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
+    if not ingested.flights:
+        from .reports.audit_report import write_summary
+
+        nothing = AuditResult(system, out, [], [], [], ingested.failures, {}, "none", ingested)
+        write_summary(nothing, out)  # flights_audited 0 and each log's reason, for CI
+        raise InputError(
+            "no flight audited: no log could be read: "
+            + "; ".join(f"{f['log']}: {f['error']}" for f in ingested.failures)
+        )
 
     t = time.perf_counter()
     tables, batch_reports = _learn(system, ingested, out, cache, settings, executor, reporter)

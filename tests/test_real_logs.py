@@ -48,7 +48,7 @@ def test_cognipilot_mcap_mocap_altitude_with_dropouts(tmp_path) -> None:
 def test_hydra_joint_states_with_empty_velocity_and_zero_stamps(tmp_path) -> None:
     result, doc = _ingest(
         tmp_path, "jsk_hydra_2015-01-12-17-06-03.bag", "cartpole",
-        str(PROFILES / "jsk_hydra.toml"),
+        "jsk-hydra",
     )  # fmt: skip
     assert not result.failures, result.failures
     (flight,) = doc["flights"]
