@@ -19,9 +19,11 @@ left over is coloured), so the Gauss-Newton covariance ``s^2 (J^T J)^-1`` is wid
 the residuals' integrated autocorrelation time ``t_int = 1 + 2 sum_k rho_k`` (summed over
 the initial positive sequence): ``N / t_int`` is the effective number of independent
 samples. Intervals are ``theta +/- 1.96 sigma``; derived constants get theirs by the
-delta method. A parameter that ends at its bound, whose 95% half-width is more than a
-tenth of its range (the flights do not excite it), or that is correlated above 0.95 with
-another (the data cannot tell them apart) is warned about.
+delta method. A parameter that ends at its bound, or whose 95% half-width is more than a
+tenth of its range (the flights do not excite it), is kept at its nominal value and the
+others are fitted again without it, until every free parameter is determined: the system
+file written never carries a value the data did not support. Two parameters correlated
+above 0.95 in the first fit (the data cannot tell them apart) are warned about.
 """
 
 from __future__ import annotations
@@ -61,16 +63,17 @@ class Bound:
 
 @dataclass
 class Identification:
-    """What a fit found: per parameter the value, sigma and 95% interval, the nominal
-    start, derived constants, fit quality and warnings."""
+    """What a fit found: per parameter the value, sigma and 95% interval (or, where the
+    data do not determine it, ``identified: false``, the nominal and ``when_free``: what
+    the fit gave with it free), derived constants, fit quality and warnings."""
 
-    parameters: dict[str, dict[str, float | bool]]
+    parameters: dict[str, dict[str, Any]]
     derived: dict[str, dict[str, float]]
     quality: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
 
     def values(self) -> dict[str, float]:
-        """The identified value of each parameter."""
+        """Each parameter's value in the system file written: identified, or nominal."""
         return {k: float(v["value"]) for k, v in self.parameters.items()}
 
     def as_dict(self) -> dict[str, Any]:
@@ -240,75 +243,107 @@ def fit_parameters(
     scale = 1.4826 * np.median(np.abs(nominal - med), axis=0)
     scale = np.where(scale > 0, scale, 1.0)
 
-    def fun(theta: np.ndarray) -> np.ndarray:
-        return (np.concatenate(errors(theta)) / scale).ravel()
+    def solve(free: list[int]) -> tuple[np.ndarray, np.ndarray, float, Any]:
+        """Least squares over the ``free`` parameters, the others at their nominal: the
+        full parameter vector, the free ones' covariance (widened) and the fit."""
 
-    start = np.clip(theta0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
-    sol = scipy.optimize.least_squares(fun, start, bounds=(lo, hi), x_scale="jac", method="trf")
-    theta = sol.x
-    r = sol.fun
-    n, p = len(r), len(theta)
-    per_piece = [e / scale for e in errors(theta)]
-    t_int = float(np.mean([_integrated_time(e[:, k]) for e in per_piece if len(e) > 8
-                           for k in range(e.shape[1])] or [1.0]))  # fmt: skip
-    J = sol.jac
-    s2 = float(r @ r) / max(n - p, 1)
-    try:
-        cov = np.linalg.inv(J.T @ J) * s2 * t_int
-    except np.linalg.LinAlgError:
-        cov = np.full((p, p), np.inf)
-    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, np.inf))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(sigma, sigma)
+        def fun(part: np.ndarray) -> np.ndarray:
+            theta = theta0.copy()
+            theta[free] = part
+            return (np.concatenate(errors(theta)) / scale).ravel()
 
-    warnings: list[str] = []
-    params: dict[str, dict[str, float | bool]] = {}
-    for k, b in enumerate(bounds):
-        value, sd = float(theta[k]), float(sigma[k])
-        at_bound = bool(min(value - b.lo, b.hi - value) <= 1e-3 * (b.hi - b.lo))
+        flo, fhi = lo[free], hi[free]
+        start = np.clip(theta0[free], flo + 1e-9 * (fhi - flo), fhi - 1e-9 * (fhi - flo))
+        sol = scipy.optimize.least_squares(fun, start, bounds=(flo, fhi), x_scale="jac")
+        theta = theta0.copy()
+        theta[free] = sol.x
+        per_piece = [e / scale for e in errors(theta)]
+        t_int = float(np.mean([_integrated_time(e[:, k]) for e in per_piece if len(e) > 8
+                               for k in range(e.shape[1])] or [1.0]))  # fmt: skip
+        s2 = float(sol.fun @ sol.fun) / max(len(sol.fun) - len(free), 1)
+        try:
+            cov = np.linalg.inv(sol.jac.T @ sol.jac) * s2 * t_int
+        except np.linalg.LinAlgError:
+            cov = np.full((len(free), len(free)), np.inf)
+        return theta, cov, t_int, sol
+
+    def judged(k: int, value: float, sd: float) -> dict[str, Any]:
+        b = bounds[k]
         half = Z95 * sd
-        excited = bool(np.isfinite(half) and half <= EXCITED * (b.hi - b.lo))
-        params[b.name] = {
+        return {
             "value": value,
             "sigma": sd,
             "ci95": [value - half, value + half],
-            "nominal": float(theta0[k]),
-            "min": b.lo,
-            "max": b.hi,
-            "at_bound": at_bound,
-            "excited": excited,
+            "at_bound": bool(min(value - b.lo, b.hi - value) <= 1e-3 * (b.hi - b.lo)),
+            "excited": bool(np.isfinite(half) and half <= EXCITED * (b.hi - b.lo)),
         }
-        if at_bound:
-            warnings.append(
-                f"{b.name} ends at its bound ({value:.4g} in [{b.lo:g}, {b.hi:g}]): the "
-                "flights pull it further than the model allows; its value is not an estimate"
-            )
-        if not excited:
-            warnings.append(
-                f"{b.name} is not excited by these flights: its 95% interval "
-                f"[{value - half:.4g}, {value + half:.4g}] is wider than a fifth of its "
-                f"search range [{b.lo:g}, {b.hi:g}]; fly a manoeuvre that moves it, or keep "
-                "the nominal"
-            )
-    for a in range(p):
-        for c in range(a + 1, p):
-            if np.isfinite(corr[a, c]) and abs(corr[a, c]) > CORRELATED:
+
+    # Fit all; fix at the nominal every parameter that ends at a bound or is not excited,
+    # and refit the others, until every free one is determined (or none is left).
+    free = list(range(len(names)))
+    warnings: list[str] = []
+    params: dict[str, dict[str, Any]] = {}
+    first_corr: np.ndarray | None = None
+    while True:
+        theta, cov, t_int, sol = solve(free)
+        sigma = np.sqrt(np.clip(np.diag(cov), 0.0, np.inf))
+        if first_corr is None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                first_corr = cov / np.outer(sigma, sigma)
+        verdicts = {k: judged(k, float(theta[k]), float(sigma[i])) for i, k in enumerate(free)}
+        bad = [k for k, v in verdicts.items() if v["at_bound"] or not v["excited"]]
+        for k in bad:
+            b, v = bounds[k], verdicts[k]
+            lo95, hi95 = v["ci95"]
+            why = (
+                f"ends at its bound ({v['value']:.4g} in [{b.lo:g}, {b.hi:g}]: the flights pull "
+                "it further than the model allows)" if v["at_bound"] else
+                f"is not excited by these flights (its 95% interval [{lo95:.4g}, {hi95:.4g}] "
+                f"is wider than a fifth of its search range [{b.lo:g}, {b.hi:g}])"
+            )  # fmt: skip
+            warnings.append(f"{b.name} {why}: kept at its nominal {theta0[k]:.4g}; fly a "
+                            "manoeuvre that moves it to identify it")  # fmt: skip
+            params[b.name] = {
+                "value": float(theta0[k]), "identified": False, "sigma": None,
+                "ci95": None, "nominal": float(theta0[k]), "min": b.lo, "max": b.hi,
+                "at_bound": v["at_bound"], "excited": v["excited"], "when_free": v,
+            }  # fmt: skip
+        if not bad or len(bad) == len(free):
+            break
+        free = [k for k in free if k not in bad]
+    for k, v in verdicts.items():
+        if k not in bad:
+            b = bounds[k]
+            params[b.name] = {**v, "identified": True, "nominal": float(theta0[k]),
+                              "min": b.lo, "max": b.hi}  # fmt: skip
+    params = {n: params[n] for n in names}
+    assert first_corr is not None
+    for a in range(len(names)):
+        for c in range(a + 1, len(names)):
+            rho = first_corr[a, c]
+            if np.isfinite(rho) and abs(rho) > CORRELATED:
                 warnings.append(
-                    f"{names[a]} and {names[c]} are correlated {corr[a, c]:+.3f}: these flights "
+                    f"{names[a]} and {names[c]} are correlated {rho:+.3f}: these flights "
                     "cannot tell them apart"
                 )
-
-    derived = _derived(system, raw, names, theta, cov)
+    fixed = [k for k in range(len(names)) if not params[names[k]]["identified"]]
+    cov_full = np.zeros((len(names), len(names)))
+    kept = [k for k in range(len(names)) if k not in fixed]
+    if kept:  # the last fit's free parameters are exactly the identified ones
+        cov_full[np.ix_(kept, kept)] = cov
+    n, p = len(sol.fun), len(names)
+    theta = np.array([params[nm]["value"] for nm in names])
+    derived = _derived(system, raw, names, theta, cov_full)
     fitted = np.concatenate(errors(theta))
     xdot = np.concatenate([Xdot[ok][:, model.rows] for *_, Xdot, ok in data.pieces])
     quality: dict[str, Any] = {
         "samples": int(n // len(model.rows)),
         "effective_samples": round(n / len(model.rows) / t_int, 1),
         "integrated_autocorrelation_time": round(t_int, 2),
-        "flights": sorted({p[0] for p in data.pieces}),
+        "flights": sorted({piece[0] for piece in data.pieces}),
         "rows": {},
         "correlation": {
-            f"{names[a]}~{names[c]}": round(float(corr[a, c]), 4)
+            f"{names[a]}~{names[c]}": round(float(first_corr[a, c]), 4)
             for a in range(p)
             for c in range(a + 1, p)
         },

@@ -30,6 +30,38 @@ from .profiles import Profile, ProfileError, apply_exclusions, apply_profile
 from .residuals import FlightTables, flight_tables
 
 
+def missing_reason(system: System, profile: Profile, report: dict[str, Any]) -> str:
+    """Why an ingested flight has no residuals (so no disturbance model, no replay and no
+    gap diagnosis), naming each variable it lacks, where ``profile`` looks for it, and
+    what to do; ``report`` is the flight's entry of ``ingest.json``."""
+    parts = []
+    for n in report.get("residuals_missing", []):
+        v = profile.variables.get(n)
+        unit = dict(zip(system.state_names, system.state_units, strict=True)).get(n, "")
+        what = f"{n}" + (f" [{unit}]" if unit else "")
+        if v is None or v.topic is None:
+            parts.append(f"{what}: profile {profile.name!r} maps it to no topic; add "
+                         f"[variables.{n}] with the topic and field that carry it")  # fmt: skip
+        else:
+            parts.append(f"{what}: profile {profile.name!r} reads it from {v.topic} "
+                         f"(field {v.field}), which this log does not carry; map "
+                         f"[variables.{n}] to the topic that has it")  # fmt: skip
+    if not parts:
+        return "no residuals were computed: see the flight's warnings in ingest/ingest.json"
+    hint = ""
+    if system.name == "quadrotor" and "w" in report.get("residuals_missing", []):
+        hint = (
+            "; a log without rotor-speed telemetry is audited with --system "
+            "quadrotor_thrust, whose input is the thrust command (PX4: --profile px4-thrust; "
+            "`reachaudit identify` first fits its hover thrust and motor lag)"
+        )
+    return (
+        "no residual, so no disturbance model and no replay: the model needs "
+        + "; ".join(parts)
+        + hint
+    )
+
+
 @dataclass
 class IngestedFlight:
     """One log that went through: where its tables are and its report."""
@@ -52,6 +84,18 @@ class IngestResult:
     batches: list[dict[str, Any]] = field(default_factory=list)
     #: The ingest folder the flights and batch files are in.
     folder: Path | None = None
+    #: The profile the logs were read with.
+    profile: Profile | None = None
+
+    def why_no_residuals(self, system: System) -> str:
+        """Per flight without residuals and per failed log, why, in one line."""
+        why = [
+            f"{f.flight_id}: " + (missing_reason(system, self.profile, f.report)
+                                  if self.profile else "no residuals")
+            for f in self.flights if f.residuals is None
+        ]  # fmt: skip
+        why += [f"{f['log']}: {f['error']}" for f in self.failures]
+        return "; ".join(why) or "no log was given"
 
     def residual_tables(self) -> list[tuple[str, pl.DataFrame]]:
         """(flight id, residual table) of the flights that have residuals, in order."""
@@ -187,7 +231,7 @@ def ingest_logs(
         )
     out.mkdir(parents=True, exist_ok=True)
     executor = executor or SerialExecutor()
-    result = IngestResult(folder=out)
+    result = IngestResult(folder=out, profile=profile)
     taken: set[str] = set()
     paths = [Path(p) for p in paths]
     tasks = [ReadTask(system, profile, p) for p in paths]

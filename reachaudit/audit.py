@@ -33,7 +33,7 @@ from .kernels.safeset import SafeSet
 from .kernels.sampled import SampledSettings
 from .kernels.solver import DisturbanceBox, SolverSettings, solve
 from .pipeline.batches import BatchSettings
-from .pipeline.ingest import IngestResult, ingest_logs
+from .pipeline.ingest import IngestResult, ingest_logs, missing_reason
 from .pipeline.learn import (
     BatchHyper,
     LearnSettings,
@@ -329,40 +329,9 @@ def run_audit(
     )
 
 
-def unaudited_reason(system: System, profile: Profile, report: dict[str, Any]) -> str:
-    """Why an ingested flight could not be replayed, naming each variable the residual
-    lacks, where the profile looks for it, and what to do."""
-    parts = []
-    for n in report.get("residuals_missing", []):
-        v = profile.variables.get(n)
-        unit = dict(zip(system.state_names, system.state_units, strict=True)).get(n, "")
-        what = f"{n}" + (f" [{unit}]" if unit else "")
-        if v is None or v.topic is None:
-            parts.append(f"{what}: profile {profile.name!r} maps it to no topic; add "
-                         f"[variables.{n}] with the topic and field that carry it")  # fmt: skip
-        else:
-            parts.append(f"{what}: profile {profile.name!r} reads it from {v.topic} "
-                         f"(field {v.field}), which this log does not carry; map "
-                         f"[variables.{n}] to the topic that has it")  # fmt: skip
-    if not parts:
-        return "no residuals were computed: see the flight's warnings in ingest/ingest.json"
-    hint = ""
-    if system.name == "quadrotor" and "w" in report.get("residuals_missing", []):
-        hint = (
-            "; a log without rotor-speed telemetry is audited with --system "
-            "quadrotor_thrust, whose input is the thrust command (PX4: --profile px4-thrust; "
-            "`reachaudit identify` first fits its hover thrust and motor lag)"
-        )
-    return (
-        "no residual, so no disturbance model and no replay: the model needs "
-        + "; ".join(parts)
-        + hint
-    )
-
-
 def _unaudited(system: System, profile: Profile, flight: Any, grid: Grid) -> UnauditedFlight:
     """A flight without residuals: why, and the flight as logged judged against K."""
-    reason = unaudited_reason(system, profile, flight.report)
+    reason = missing_reason(system, profile, flight.report)
     name = str(flight.report.get("flight_name", flight.flight_id))
     signals = pl.read_parquet(flight.folder / "signals.parquet")
     try:

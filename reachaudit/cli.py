@@ -286,9 +286,12 @@ def identify(
             result = run_identify(logs, model, prof, out, workers, reporter)
         fit = result.fit
         for name, v in fit.parameters.items():
-            lo, hi = v["ci95"]
-            err.print(f"{name} = {v['value']:.5g}  95% [{lo:.4g}, {hi:.4g}]  "
-                      f"(nominal {v['nominal']:.4g})")  # fmt: skip
+            if v["identified"]:
+                lo, hi = v["ci95"]
+                err.print(f"{name} = {v['value']:.5g}  95% [{lo:.4g}, {hi:.4g}]  "
+                          f"(nominal {v['nominal']:.4g})")  # fmt: skip
+            else:
+                err.print(f"{name} = {v['value']:.5g}  kept at the nominal (see the warnings)")
         for row, q in fit.quality["rows"].items():
             err.print(f"{row}: RMS {q['rms_nominal']:.4g} -> {q['rms_identified']:.4g} "
                       f"({fit.quality['samples']} samples, "

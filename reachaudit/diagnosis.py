@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .core.errors import InputError
 from .core.executors import Executor, SerialExecutor
 from .core.outputs import finite, write_json
 from .core.progress import Reporter
@@ -68,6 +69,10 @@ def run_gap(
     ``gap.pdf`` into ``out``; each stage runs on ``executor`` (one task per channel, flight,
     or side of the safety check)."""
     workers = executor or SerialExecutor()
+    if not ingested.residual_tables():
+        raise InputError(
+            "no flight with residuals to diagnose: " + ingested.why_no_residuals(system)
+        )
     flights = load_flights(system, ingested)
     folders = {f.flight_id: f.folder for f in ingested.flights}
     diagnosis = diagnose(system, flights, settings.selection, workers, reporter)

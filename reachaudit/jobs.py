@@ -147,11 +147,8 @@ def run_identify(
                            reporter=reporter)  # fmt: skip
     tables = ingested.residual_tables()
     if not tables:
-        why = "; ".join(f"{f['log']}: {f['error']}" for f in ingested.failures) or "; ".join(
-            f"{f.flight_id}: {w}" for f in ingested.flights for w in f.report["warnings"]
-            if w.startswith("residuals not computed")
-        )  # fmt: skip
-        raise UsageError(f"no flight with residuals to identify from ({why or 'see ingest.json'})")
+        raise UsageError("no flight with residuals to identify from: "
+                         + ingested.why_no_residuals(system))  # fmt: skip
     fit = fit_parameters(system, profile, tables)
     inputs = [{"log": str(f.log), "sha256": f.report["sha256"]} for f in ingested.flights
               if f.residuals is not None]  # fmt: skip
@@ -171,7 +168,7 @@ def run_identify(
         *(f"  {i['log']} (sha256 {i['sha256'][:16]})" for i in inputs),
         "Values, 95% intervals, fit quality and warnings: identify.json beside this file.",
         *(f"  {k} = {v['value']:.6g} in [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}]"
-          + ("" if v["excited"] and not v["at_bound"] else "  (see the warnings)")
+          if v["identified"] else f"  {k} = {v['value']:.6g}: nominal, not identified"
           for k, v in fit.parameters.items()),
     ]  # fmt: skip
     text = identified_system_text(system, fit.values(), "\n".join(lines))

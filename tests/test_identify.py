@@ -48,10 +48,14 @@ def test_identify_recovers_a_hover_thrust_8_percent_off_within_its_interval(thru
     _, out = thrust_off
     doc = json.loads((out / "identify.json").read_text())
     p = doc["parameters"]
-    truth = {"thr_hover": 0.5 / 1.08, "tau": 0.05, "cd": 0.0}
-    for name, value in truth.items():
+    for name, value in {"thr_hover": 0.5 / 1.08, "tau": 0.05}.items():
+        assert p[name]["identified"]
         lo, hi = p[name]["ci95"]
         assert lo <= value <= hi, (name, value, p[name])
+    # no drag in the plant: cd is 0, on its bound, so it is kept at its nominal 0 or
+    # identified with 0 inside its interval
+    cd = p["cd"]
+    assert cd["value"] == 0.0 if not cd["identified"] else cd["ci95"][0] <= 0.0 <= cd["ci95"][1]
     lo, hi = p["thr_hover"]["ci95"]
     assert not lo <= 0.5 <= hi
     assert hi - lo < 0.01  # a real estimate, not a range that holds anything
@@ -103,20 +107,25 @@ def test_lag_of_samples_is_exact_for_a_ramp_and_lag_exact_for_steps() -> None:
 
 
 @pytest.mark.skipif(not ULG.is_file(), reason=f"no real PX4 log at {ULG}")
-def test_identify_on_the_real_px4_hop_reports_intervals_and_that_it_is_not_excited(
+def test_identify_on_the_real_px4_hop_reports_intervals_and_keeps_what_it_cannot_fit(
     tmp_path,
 ) -> None:
     """The PX4 hop (1.1 s off the ground, thrust 0.07-0.26 against MPC_THR_HOVER 0.45):
     every parameter gets an interval and a fit quality, and the fit says it cannot pin
-    the hover thrust down rather than claim a value."""
+    the hover thrust down and keeps the nominal rather than claim a value."""
     system = load_system("quadrotor_thrust")
     result = run_identify([ULG], system, load_profile("px4-thrust"), tmp_path)
     doc = json.loads((tmp_path / "identify.json").read_text())
     for v in doc["parameters"].values():
-        assert len(v["ci95"]) == 2 and v["ci95"][0] <= v["value"] <= v["ci95"][1]
+        interval = v["ci95"] if v["identified"] else v["when_free"]["ci95"]
+        assert interval[0] < interval[1]
     assert doc["quality"]["samples"] > 50
     assert doc["quality"]["rows"]["xdot_vz"]["rms_identified"] >= 0
-    assert not doc["parameters"]["thr_hover"]["excited"]
-    assert any("thr_hover is not excited" in w for w in result.fit.warnings)
+    hover = doc["parameters"]["thr_hover"]
+    assert not hover["identified"] and not hover["when_free"]["excited"]
+    assert hover["value"] == 0.5  # the nominal, in the system file written
+    assert any("thr_hover is not excited" in w and "kept at its nominal" in w
+               for w in result.fit.warnings)  # fmt: skip
+    assert load_system(str(tmp_path / "quadrotor_thrust.toml")).constants["thr_hover"] == 0.5
     (flight,) = json.loads((tmp_path / "ingest" / "ingest.json").read_text())["flights"]
     assert {e["reason"] for e in flight["excluded"]} == {"landed", "disarmed"}

@@ -47,7 +47,7 @@ def px4(tmp_path_factory) -> dict[str, object]:
     codes["audit"] = _run("audit", str(PX4), "--system", system, "--profile", "px4-thrust",
                           "--grid", THRUST_GRID, "--out", str(out / "audit"))  # fmt: skip
     codes["gap"] = _run("gap", str(PX4), "--system", system, "--profile", "px4-thrust",
-                        "--out", str(out / "gap"))  # fmt: skip
+                        "--no-safety", "--out", str(out / "gap"))  # fmt: skip
     return {"out": out, "codes": codes}
 
 
@@ -128,7 +128,7 @@ def test_hydra_audits_and_its_millimetre_exits_are_warnings_not_failures(tmp_pat
             assert v["verdict"] == "WARN", (kind, v)
     assert code == (1 if summary["unsafe"] else 0)
     assert _run("gap", str(HYDRA), "--system", "cartpole", "--profile", "jsk-hydra",
-                "--out", str(tmp_path / "gap")) in (0, 1)  # fmt: skip
+                "--no-safety", "--out", str(tmp_path / "gap")) in (0, 1)  # fmt: skip
     assert (tmp_path / "gap" / "gap.json").is_file()
 
 
@@ -160,3 +160,14 @@ def test_ethz_jay_without_altitude_is_not_audited_and_names_the_missing_topic(tm
     (per,) = summary["flights"].values()
     assert per["recorded"]["verdict"] == "NOT JUDGED"
     assert "'z'" in per["recorded"]["reason"]
+
+
+def test_gap_without_residuals_names_what_to_map(tmp_path) -> None:
+    """gap on a log it cannot diagnose says which variable is missing and where the
+    profile looks for it, instead of "no flight with residuals"."""
+    result = runner.invoke(app, ["gap", str(JAY), "--system", "quadrotor_thrust", "--profile",
+                                 "ethz-jay", "--out", str(tmp_path / "gap")])  # fmt: skip
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())
+    assert "no flight with residuals to diagnose" in text
+    assert "z [m]" in text and "/jay/mavros/local_position/pose" in text
