@@ -162,9 +162,22 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
             "gps": gps, "overview": overview}  # fmt: skip
 
 
+def _ingest_notes(result: Any) -> dict[str, list[str]]:
+    """Per flight what ingestion says a reviewer should know: the time taken out of the
+    flight (landed, disarmed) and its warnings (envelope, inconsistent estimates)."""
+    out = {}
+    for f in result.ingested.flights:
+        spans = [f"{e['reason']} {max(e['start_s'], 0.0):.2f}-{e['end_s']:.2f} s"
+                 for e in f.report.get("excluded", [])]  # fmt: skip
+        notes = [f"not flight (the profile's exclude rules): {', '.join(spans)}"] if spans else []
+        out[f.flight_id] = notes + list(f.report.get("warnings", []))
+    return out
+
+
 def _rows(result: Any) -> list[dict[str, Any]]:
     """Per flight: id, anchor, the verdicts and metrics per supervisor, formatted."""
     rows = []
+    notes = _ingest_notes(result)
     for i, f in enumerate(result.flights, start=1):
         per = []
         for kind in SUPERVISOR_ORDER:
@@ -186,6 +199,7 @@ def _rows(result: Any) -> list[dict[str, Any]]:
                 "log": f.log,
                 "omega": f.omega,
                 "supervisors": per,
+                "notes": notes.get(f.flight_id, []),
             }
         )
     return rows
@@ -268,6 +282,8 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
         doc.heading(f"Flight {row['id']}", then=40.0)
         pdf.set_link(link, page=pdf.page_no(), y=pdf.get_y())
         doc.para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
+        for note in row["notes"]:
+            doc.para(f"Ingest: {note}")
         for s in row["supervisors"]:
             doc.para(f"{s['kind']}: {s['verdict']} - {s['reason']}")
         doc.table(("metric", *SUPERVISOR_ORDER),
