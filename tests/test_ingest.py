@@ -368,3 +368,59 @@ def test_profile_use_says_which_of_a_logged_pair_the_residuals_take(tmp_path) ->
         residual[use] = float(valid["d_accel"].median())
     assert residual["log"] == pytest.approx(0.3, abs=0.02)  # d/dt of the ramp
     assert residual["derivative"] == pytest.approx(0.0, abs=0.02)  # d^2 z / dt^2
+
+
+def test_a_flight_beyond_the_system_s_envelope_is_warned_about_with_the_figure() -> None:
+    """A climb to 5 m under the room-sized quadrotor (grid to 3.2 m, ceiling contact from
+    2.88 m): the samples outside the grid and at contact are counted and warned about with
+    the remedy, not masked silently; a flight inside the envelope gets no such warning."""
+    from reachaudit.pipeline.profiles import Series
+    from reachaudit.pipeline.residuals import flight_tables
+
+    quad = load_system("quadrotor")
+    profile = load_profile("quadrotor")
+    t_ns = np.arange(0, 20_000_000_000, 10_000_000, dtype=np.int64)
+    hover = float(np.sqrt(9.8 / 5.5556e-5))
+    warnings = {}
+    for top in (5.0, 2.0):
+        z = 1.0 + (top - 1.0) * 0.5 * (1 - np.cos(2 * np.pi * t_ns / 20e9))
+        values = {"z": z, "w": np.full(len(t_ns), hover), "u": np.full(len(t_ns), hover)}
+        series = {n: Series(n, n, t_ns, v, "log", n == "u") for n, v in values.items()}
+        tables = flight_tables(quad, profile, series, "climb")
+        env = tables.report["envelope"]
+        warnings[top] = [w for w in tables.report["warnings"] if "of the flight's samples" in w]
+        if top == 5.0:
+            outside = np.mean(z > 3.2)
+            assert env["z"]["outside_grid_fraction"] == pytest.approx(outside, abs=0.01)
+            assert env["contact_fraction"] >= outside
+    outside, contact = warnings[5.0]
+    assert "outside system 'quadrotor''s grid in z" in outside and "spans 1 to 5," in outside
+    assert "copy the system file" in outside and "[grid]" in outside
+    assert "at contact" in contact and "masked" in contact
+    assert warnings[2.0] == []
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[variables.thr]\nlag_of = "u"\n', "lag_of (the command) and time_constant"),
+        ('[variables.thr]\nlag_of = "u"\ntime_constant = "tau"\ntopic = "/t"\nfield = "x"\n',
+         "without a topic"),
+        ('[variables.thr]\nlag_of = "nothing"\ntime_constant = "tau"\n',
+         "lags nothing, which no topic gives"),
+        ('[[exclude]]\ntopic = "/land"\nfield = "landed"\nreason = "landed"\n',
+         "needs topic, field, reason and equals or not_equals"),
+        ('[[exclude]]\ntopic = "/l"\nfield = "f"\nreason = "r"\nequals = 1\nwhen = 2\n',
+         "keys are"),
+    ],
+    ids=["lag-without-constant", "lag-with-topic", "lag-of-unknown", "exclude-no-test",
+         "exclude-unknown-key"],
+)  # fmt: skip
+def test_bad_lag_and_exclude_keys_name_the_problem(tmp_path, text, message) -> None:
+    from reachaudit.pipeline.profiles import ProfileError
+
+    path = tmp_path / "p.toml"
+    path.write_text('system = "quadrotor_thrust"\n[variables.u]\ntopic = "/c"\nfield = "data"\n'
+                    + text)  # fmt: skip
+    with pytest.raises(ProfileError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        load_profile(path)
