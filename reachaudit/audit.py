@@ -48,9 +48,8 @@ from .replay.counterfactual import (
     RecordedFlight,
     constraint_states,
     learned_plant,
-    outcome_metrics,
+    logged_metrics,
 )
-from .replay.events import recorded_events
 from .replay.severity import exit_tolerance, shallow_reason, within_tolerance
 from .replay.supervisors import SUPERVISORS, DisturbanceBound
 from .systems import System
@@ -277,10 +276,10 @@ def run_audit(
 
     t = time.perf_counter()
     plant = learned_plant(DisturbanceTable.load(tables[-1], system) if tables else None)
-    flights, failures = _replays(
-        system, ingested, kernels, plant, out, cache, settings, executor, reporter
-    )
     grid = Grid.for_system(system, settings.grid)
+    flights, failures = _replays(
+        system, ingested, kernels, plant, out, cache, settings, executor, reporter, grid
+    )
     unaudited = [_unaudited(system, profile, f, grid) for f in ingested.flights
                  if f.residuals is None]  # fmt: skip
     timings["replay"] = time.perf_counter() - t
@@ -339,10 +338,7 @@ def _unaudited(system: System, profile: Profile, flight: Any, grid: Grid) -> Una
     except InputError as exc:
         return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, None,
                                "NOT JUDGED", f"not judged against K: {exc}")  # fmt: skip
-    metrics = outcome_metrics(system, t, X, None) | {
-        "events": recorded_events(system, t, X),
-        "plant": "recorded",
-    }
+    metrics = logged_metrics(system, t, X)
     tolerance = exit_tolerance(system, grid, X)
     v, why = recorded_verdict(metrics, tolerance)
     return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, metrics, v, why)
@@ -645,8 +641,10 @@ def _replays(
     settings: AuditSettings,
     executor: Executor,
     reporter: Reporter,
+    grid: Grid,
 ) -> tuple[list[FlightAudit], list[dict[str, str]]]:
-    """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors."""
+    """Flight k+1 under Omega_k (the last safe set for any later flight), both supervisors;
+    exits judged against ``grid``'s resolution."""
     plant_key = None if plant.table is None else sha256_file(Path(plant.table.path))
     tasks, infos = [], []
     replayable = [f for f in ingested.flights if f.residuals is not None]
@@ -662,7 +660,6 @@ def _replays(
               zip(replayable, infos, strict=True)]  # fmt: skip
     done = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels)
     audits, failures = [], []
-    grid = Grid.for_system(system, settings.grid)
     for f, info, d in zip(replayable, infos, done, strict=True):
         if not d.ok:
             failures.append({"flight": f.flight_id, "error": str(d.error)})

@@ -443,10 +443,22 @@ def constraint_states(system: System, signals: pl.DataFrame) -> tuple[np.ndarray
 def recorded_metrics(system: System, flight: RecordedFlight, safe_set: Any) -> dict[str, Any]:
     """The same metrics for the flight as logged (no counterfactual)."""
     V = safe_set.values(flight.x) if safe_set is not None else None
-    out = outcome_metrics(system, flight.t, flight.x, V)
+    return logged_metrics(system, flight.t, flight.x, V, flight.ref)
+
+
+def logged_metrics(
+    system: System,
+    t: np.ndarray,
+    X: np.ndarray,
+    V: np.ndarray | None = None,
+    ref: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """The replay metrics of a logged trajectory ``X`` (N, n) at times ``t``: its exits
+    and collisions as flown, no supervisor; V and the tracking cost where given."""
+    out = outcome_metrics(system, t, X, V)
     out |= {
         "safe_control_fraction": 0.0, "switches": 0, "contractions": 0, "final_V_L": 0.0,
-        "tracking_cost": tracking_cost(system, flight.x, flight.ref), "plant": "recorded",
-        "events": recorded_events(system, flight.t, flight.x),
+        "tracking_cost": tracking_cost(system, X, ref), "plant": "recorded",
+        "events": recorded_events(system, t, X),
     }  # fmt: skip
     return out

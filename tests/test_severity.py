@@ -8,8 +8,7 @@ import pytest
 
 from reachaudit.audit import recorded_verdict, verdict
 from reachaudit.kernels.grid import Grid
-from reachaudit.replay.counterfactual import outcome_metrics
-from reachaudit.replay.events import recorded_events
+from reachaudit.replay.counterfactual import logged_metrics
 from reachaudit.replay.severity import exit_tolerance
 from reachaudit.systems import load_system
 
@@ -28,7 +27,7 @@ def _flight(dip: float, seconds: float, noise: float = 0.0) -> tuple[np.ndarray,
 
 
 def _judge(t: np.ndarray, X: np.ndarray, tolerance: dict | None) -> tuple[str, str]:
-    metrics = outcome_metrics(QUAD, t, X, None) | {"events": recorded_events(QUAD, t, X)}
+    metrics = logged_metrics(QUAD, t, X)
     return recorded_verdict(metrics, tolerance)
 
 
@@ -63,7 +62,7 @@ def test_a_collision_is_a_fail_however_shallow() -> None:
     """Contact with the floor is never softened: a 1 mm collision is a FAIL."""
     t, X = _flight(0.0, 0.05)
     X[(t >= 5.0) & (t < 5.05), 0] = QUAD.constants["z_floor"] - 0.001
-    metrics = outcome_metrics(QUAD, t, X, None) | {"events": recorded_events(QUAD, t, X)}
+    metrics = logged_metrics(QUAD, t, X)
     assert metrics["collisions"] == 1
     tol = {"tolerance": 1.0, "grid": 1.0, "noise": 0.0}
     assert recorded_verdict(metrics, tol)[0] == "FAIL"
