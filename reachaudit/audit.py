@@ -155,7 +155,8 @@ class AuditResult:
 
     @property
     def unsafe(self) -> bool:
-        """Whether any counterfactual replay left K or collided."""
+        """Whether any counterfactual replay FAILed: collided, or left K deeper than the
+        evidence resolves (:mod:`reachaudit.replay.severity`)."""
         return any(f.verdicts.get(s) == "FAIL" for f in self.flights for s in SUPERVISORS)
 
 
