@@ -26,7 +26,9 @@ class FlightData:
 
     ``t`` (N,), states ``X`` (N, n), controls ``U`` (N, m), signals ``SIG`` (N, s),
     residuals ``D`` (N, k), ``valid`` (N,), ``segment`` (N,) ids and the smoothing
-    ``sigma`` (in samples) of each segment, sample period ``dt``.
+    ``sigma`` (in samples) of each segment, sample period ``dt``, and ``B`` (N, k) the
+    residuals' differentiation bias (:func:`~reachaudit.pipeline.residuals.
+    differentiation_bias`; zero where the log measures every state).
     """
 
     flight_id: str
@@ -39,6 +41,7 @@ class FlightData:
     segment: np.ndarray
     sigma: dict[int, float]
     dt: float
+    B: np.ndarray | None = None
 
     @classmethod
     def from_tables(
@@ -74,6 +77,14 @@ class FlightData:
                 for c in system.channel_names
             ]
         )
+        B = np.column_stack(
+            [
+                table[f"bias_{c}"].fill_null(0.0).to_numpy()
+                if f"bias_{c}" in table.columns
+                else np.zeros(table.height)
+                for c in system.channel_names
+            ]
+        )
         rate = float(report.get("rate_hz", 100.0))
         sigma = {
             int(s["segment"]): float(s["filter_sigma_s"]) * rate
@@ -95,6 +106,7 @@ class FlightData:
             else np.zeros(table.height, int),
             sigma,
             1.0 / rate,
+            np.nan_to_num(B),
         )
 
     def smooth(self, value: np.ndarray) -> np.ndarray:

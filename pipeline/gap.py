@@ -5,9 +5,11 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 * **where**: the residual binned over the GP's input states, each bin's mean with a
   standard error, the larger of the one from the *effective* sample count (samples over
   the residual's correlation lag) and the bin's own (its samples' correlation within the
-  bin), significant where ``|mean| > t SE`` (t: Student's, on the degrees of freedom of
-  the less certain error estimate, 5% two-sided over all bins, Bonferroni), above 10% of
-  the residual's RMS, and of the same sign in every flight that visits the bin (a
+  bin), significant where ``|mean| > t SE + |b|`` (t: Student's, on the degrees of freedom
+  of the less certain error estimate, 5% two-sided over all bins, Bonferroni; ``b`` the
+  bin's mean differentiation bias, the pipeline's own error where a state is
+  differentiated, :func:`~.residuals.differentiation_bias`), above 10% of the residual's
+  RMS (plus ``|b|``), and of the same sign in every flight that visits the bin (a
   systematic gap replicates; a chance one does not), judged once the log's command
   timing is corrected (always, selected or not); and the stretches of time where the
   online-validation margin would fall below ``lambda_L`` under the prior D0;
@@ -225,6 +227,11 @@ def where(
     dims = [system.state_index(n) for n in system.gp_inputs]
     X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
     r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
+    # the numerics' own share: what differentiating a state puts into the residual there
+    b = np.concatenate([
+        f.B[f.valid, channel] if f.B is not None else np.zeros(int(f.valid.sum()))
+        for f in flights
+    ])  # fmt: skip
     who = np.concatenate([np.full(int(f.valid.sum()), i) for i, f in enumerate(flights)])
     if r.size == 0:
         return []
@@ -275,7 +282,9 @@ def where(
         df = max(min(n_eff - 1, 3.0 * float(m.sum()) / window), 1.0)
         z = float(scipy.stats.t.isf(alpha, df))
         enough = settings.min_effective / 2 * lag
-        if abs(mean) > z * se and abs(mean) > floor and _replicates(r[m], who[m], mean, enough):
+        numerics = abs(float(b[m].mean()))
+        beyond = abs(mean) > z * se + numerics and abs(mean) > floor + numerics
+        if beyond and _replicates(r[m], who[m], mean, enough):
             out.append(
                 {
                     "channel": system.channel_names[channel],
@@ -284,6 +293,7 @@ def where(
                     "standard_error": round(float(se), 5),
                     "samples": int(m.sum()),
                     "effective_samples": round(float(n_eff), 1),
+                    "differentiation_bias": round(numerics, 5),
                 }
             )
     out.sort(key=lambda b: -abs(b["mean"]))

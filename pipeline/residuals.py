@@ -17,6 +17,7 @@ from typing import cast
 
 import numpy as np
 import polars as pl
+import scipy.interpolate
 from numba import njit
 
 from ..core.errors import LimitError
@@ -27,6 +28,8 @@ from .profiles import Profile, ProfileError, Series
 
 #: Samples within this many seconds of a saturated command are flagged.
 SATURATION_MARGIN_S = 0.05
+#: Above this fraction of a channel's residual RMS, a differentiation bias is warned of.
+BIAS_WARNING = 0.25
 #: Above this fraction of a flight's samples outside the system's grid or at contact,
 #: ingestion warns: the system file does not describe the vehicle's envelope.
 ENVELOPE_WARNING = 0.02
@@ -326,6 +329,58 @@ def _envelope_warnings(system: System, env: dict[str, object]) -> list[str]:
     return out
 
 
+def _bias_report(
+    system: System, d: np.ndarray, bias: np.ndarray, valid: np.ndarray
+) -> dict[str, dict[str, float]]:
+    """Per channel the differentiation bias's RMS and largest size on the valid samples,
+    beside the residual's RMS."""
+    out = {}
+    for j, c in enumerate(system.channel_names):
+        b, r = bias[valid, j], d[valid, j]
+        if b.size:
+            out[c] = {"rms": round(float(np.sqrt(np.mean(b**2))), 6),
+                      "max": round(float(np.abs(b).max()), 6),
+                      "residual_rms": round(float(np.sqrt(np.mean(r**2))), 6)}  # fmt: skip
+    return out
+
+
+def differentiation_bias(
+    system: System,
+    raw: dict[str, np.ndarray],
+    derived: dict[str, str],
+    u_bin: np.ndarray,
+    sigma: float,
+    dt: float,
+) -> np.ndarray:
+    """The residual's error (N, k) that differentiating states creates, signed, in the
+    channels' units: measured on a trajectory like the flight's, whose derivatives are
+    known exactly.
+
+    A state the log measures creates none (the model's terms are filtered with the
+    derivative's own kernel). A state differentiated from another (an empty velocity
+    array) does: the model's nonlinear terms are evaluated at a smoothed velocity (a
+    pole's ``thetadot^2`` in a fast swing), and a state-dependent projection meets a
+    smoothed acceleration. To measure it, each differentiated state's source is replaced
+    by a cubic spline through its smoothed samples, whose derivatives are exact; the
+    residual computed with those derivatives given as measured is the reference, the one
+    computed by differentiating the spline (as the flight was) differs from it by the
+    pipeline's own error on this flight's motion. Zero where nothing is differentiated.
+    """
+    if not derived:
+        return np.zeros((len(u_bin), system.nd))
+    t = np.arange(len(u_bin)) * dt
+    smooth = dict(raw)
+    exact = dict(raw)
+    for name, src in derived.items():
+        spline = scipy.interpolate.CubicSpline(t, derivatives.filt(raw[src], sigma, dt, 0))
+        smooth[src] = exact[src] = spline(t)
+        exact[name] = spline(t, 1)
+    reference = _measure(system, exact, {}, u_bin, sigma, dt)[4]
+    as_flown = _measure(system, {n: v for n, v in smooth.items() if n not in derived}, derived,
+                        u_bin, sigma, dt)[4]  # fmt: skip
+    return as_flown - reference
+
+
 def flight_tables(
     system: System,
     profile: Profile,
@@ -447,6 +502,7 @@ def flight_tables(
             [align.bin_average(cleaned[n], t, dt) for n in system.control_names]
         )
         X_raw, Xm, Xdot, U, d = _measure(system, raw, derived, u_bin, sigma, dt)
+        bias = differentiation_bias(system, raw, derived, u_bin, sigma, dt)
 
         flags: dict[str, np.ndarray] = {}
         # Impacts last a sample or two: test the raw samples, not the smoothed state.
@@ -474,6 +530,7 @@ def flight_tables(
         res |= {n: U[:, j] for j, n in enumerate(system.control_names)}
         res |= {f"xdot_{n}": Xdot[:, i] for i, n in enumerate(system.state_names)}
         res |= {f"d_{c}": d[:, j] for j, c in enumerate(system.channel_names)}
+        res |= {f"bias_{c}": bias[:, j] for j, c in enumerate(system.channel_names)}
         res["valid"] = code == 0
         res["flag"] = pl.Series(["", *causes]).gather(code)
         res_frames.append(pl.DataFrame(res))
@@ -484,8 +541,17 @@ def flight_tables(
                 "filter_sigma_s": round(sigma * dt, 5),
                 "valid_fraction": round(float(np.mean(code == 0)), 4),
                 "flagged": {n: int(m.sum()) for n, m in flags.items()},
+                "differentiation_bias": _bias_report(system, d, bias, code == 0),
             }
         )
+        for c, b in seg_reports[-1]["differentiation_bias"].items():  # type: ignore[union-attr]
+            if derived and b["rms"] > BIAS_WARNING * b["residual_rms"]:
+                warnings.append(
+                    f"segment {k}: differentiating {', '.join(derived)} biases the {c} "
+                    f"residual by {b['rms']:.3g} RMS (up to {b['max']:.3g}, against its RMS "
+                    f"of {b['residual_rms']:.3g}) where the log is fast: the gap diagnosis "
+                    "counts it as the numerics' own; log the velocities to remove it"
+                )
     report["segments"] = seg_reports
     report["rate_hz"] = rate
     report["lagged"] = {
