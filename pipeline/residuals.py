@@ -344,6 +344,26 @@ def _bias_report(
     return out
 
 
+def _bias_possible(
+    system: System, raw: dict[str, np.ndarray], derived: dict[str, str], u_bin: np.ndarray
+) -> bool:
+    """Whether differentiating can bias the residual at all: the projection varies along
+    the flight, or the channels' rows of the model depend on a differentiated state (the
+    paper's quadrotor: neither, so its differentiated climb rate costs nothing)."""
+    X = np.column_stack([raw[n] if n in raw else np.zeros(len(u_bin)) for n in system.state_names])
+    X[:, [system.state_index(n) for n in derived]] = 0.0
+    H, G, GD = system.dynamics_batch(X)
+    P = projection(GD, np.ones(system.nx))
+    if not np.allclose(P, P[:1]):
+        return True
+    moved = X.copy()
+    moved[:, [system.state_index(n) for n in derived]] = 1.0
+    H1, G1, GD1 = system.dynamics_batch(moved)
+    rows = np.any(P[0] != 0.0, axis=0)  # the rows a channel reads
+    return not (np.array_equal(GD1, GD) and np.array_equal(H1[:, rows], H[:, rows])
+                and np.array_equal(G1[:, rows], G[:, rows]))  # fmt: skip
+
+
 def differentiation_bias(
     system: System,
     raw: dict[str, np.ndarray],
@@ -366,7 +386,7 @@ def differentiation_bias(
     computed by differentiating the spline (as the flight was) differs from it by the
     pipeline's own error on this flight's motion. Zero where nothing is differentiated.
     """
-    if not derived:
+    if not derived or not _bias_possible(system, raw, derived, u_bin):
         return np.zeros((len(u_bin), system.nd))
     t = np.arange(len(u_bin)) * dt
     smooth = dict(raw)

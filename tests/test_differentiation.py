@@ -85,3 +85,15 @@ def test_a_real_effect_in_a_swing_is_still_found(tmp_path) -> None:
     doc = diagnose(CART, load_flights(CART, ingested)).doc
     assert doc["channels"]["pivot"]["selected"] == ["pivot_damping"], doc["verdict"]
     json.dumps(doc)  # the bins' differentiation_bias is plain JSON
+
+
+def test_a_model_that_does_not_read_the_differentiated_state_gets_no_bias(tmp_path) -> None:
+    """The paper's quadrotor differentiates its climb rate from the altitude, but its
+    channels' rows do not depend on it and its projection is constant: no bias, and no
+    cost (the measurement is skipped)."""
+    quad = load_system("quadrotor")
+    log = Path(__file__).resolve().parents[1] / "data" / "sample" / "quadrotor"
+    ingested = ingest_logs([sorted(log.glob("*.mcap"))[0]], quad, load_profile("quadrotor"),
+                           tmp_path)  # fmt: skip
+    (flight,) = ingested.flights
+    assert not flight.residuals["bias_accel"].any() and not flight.residuals["bias_rotor"].any()
