@@ -96,4 +96,5 @@ def test_a_model_that_does_not_read_the_differentiated_state_gets_no_bias(tmp_pa
     ingested = ingest_logs([sorted(log.glob("*.mcap"))[0]], quad, load_profile("quadrotor"),
                            tmp_path)  # fmt: skip
     (flight,) = ingested.flights
-    assert not flight.residuals["bias_accel"].any() and not flight.residuals["bias_rotor"].any()
+    for c in quad.channel_names:
+        assert np.all(flight.residuals[f"bias_{c}"].to_numpy() == 0.0)
