@@ -269,14 +269,13 @@ def identify(
 ) -> None:
     """Fit the nominal parameters a system file marks as identifiable to the logs.
 
-    Example: reachaudit identify flight.ulg --system quadrotor_thrust --profile px4-thrust
-    --out id/
+    Example: reachaudit identify flight.ulg --profile px4-thrust --out id/
 
-    Least squares on the residual equations (hover thrust, motor lag, drag for
-    quadrotor_thrust) with 95% intervals widened for the samples' correlation. Writes
-    OUT/identify.json (values, intervals, fit quality, warnings: a parameter at its bound,
-    one the flights do not excite, two they cannot tell apart), OUT/<system>.toml (the
-    system file with the values, for --system of every other command) and OUT/ingest/.
+    Least squares on the residual equations (quadrotor_thrust: hover thrust, motor lag,
+    drag), 95% intervals widened for the samples' correlation. Writes OUT/identify.json
+    (values, intervals, fit quality, warnings), OUT/<system>.toml (the system file with
+    the values, for --system of every other command) and OUT/ingest/. A parameter at its
+    bound or that the flights do not excite is kept at its nominal value.
     """
     from .jobs import run_identify, system_and_profile
 
