@@ -12,7 +12,9 @@ of row ``i``, so rows of different units weigh alike), and ``theta`` minimises
 ``sum r^2`` within its bounds (:func:`scipy.optimize.least_squares`, trust region). A
 state the profile estimates from a command (``lag_of``) is recomputed from the filtered
 command with each ``theta``'s time constant (the filter and the lag are both linear and
-time-invariant, so they commute).
+time-invariant, so they commute). The model is evaluated at the smoothed states: exact
+for terms linear in them (quadrotor_thrust's), an approximation of the residual's
+filtered terms (:mod:`.residuals`) for the others.
 
 The samples are correlated (every sample is a smoothed estimate, and the disturbance
 left over is coloured), so the Gauss-Newton covariance ``s^2 (J^T J)^-1`` is widened by
