@@ -87,7 +87,8 @@ def load_audit(folder: Path) -> AuditFolder:
             f"{folder}: written by an older reachaudit (no flight_info in "
             "summary.json); re-run the audit"
         )
-    return AuditFolder(folder, system, dict(info))
+    # a flight the audit could not replay has no traces to compare
+    return AuditFolder(folder, system, {k: v for k, v in info.items() if v.get("audited", True)})
 
 
 def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:

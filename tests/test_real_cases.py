@@ -14,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
+from reachaudit.compare import load_audit
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 PX4 = REAL / "px4_pyulog_sample_log_small.ulg"
@@ -100,6 +101,7 @@ def test_px4_hop_under_the_rotor_speed_model_is_not_audited_and_says_why(tmp_pat
     assert summary["headline"].startswith("No flight audited")
     html = (out / "report.html").read_text()
     assert "No flight audited" in html and "No supervised replay left K" not in html
+    assert load_audit(out).flights == {}  # compare sees no flight it could draw
 
 
 def test_an_audit_of_only_unreadable_logs_writes_a_summary_that_says_so(tmp_path) -> None:
