@@ -8,7 +8,8 @@ things blur that distance without any unsafe motion:
   moves by ``e_grid = max over samples of sum_i |l(x + dx_i/2 e_i) - l(x - dx_i/2 e_i)| / 2``;
 * the state estimate: a logged state carries the sensor's noise, ``sigma_i`` estimated
   from the flight's own samples (third differences, :func:`~reachaudit.pipeline.
-  derivatives.noise_std`), and ``l`` carries ``e_noise = 2 sqrt(sum_i (dl/dx_i sigma_i)^2)``
+  derivatives.noise_std`; a quantised encoder's rounding error where that is 0), and
+  ``l`` carries ``e_noise = 2 sqrt(sum_i (dl/dx_i sigma_i)^2)``
   (two standard deviations).
 
 An exit no deeper than ``max(e_grid, e_noise)`` with no collision is a WARN with its
@@ -41,10 +42,27 @@ def exit_tolerance(system: System, grid: Grid, X: np.ndarray) -> dict[str, float
         step[i] = 0.5 * grid.dx[i]
         change = np.abs(system.l_batch(X + step) - system.l_batch(X - step))
         half += 0.5 * change
-        sigma = noise_std(X[:, i]) if len(X) > 8 else 0.0
+        sigma = _noise(X[:, i]) if len(X) > 8 else 0.0
         noise += (change / grid.dx[i] * sigma) ** 2
     out = {"grid": float(half.max()), "noise": float(2.0 * np.sqrt(noise.max()))}
     return {"tolerance": max(out.values()), **out}
+
+
+#: A signal whose robust noise is 0 but that steps at least this often is quantised.
+QUANTISED = 0.05
+
+
+def _noise(x: np.ndarray) -> float:
+    """The state's noise: the robust estimate from third differences; where that is 0
+    but the signal steps often (a quantised encoder, mostly flat with one-count
+    flicker), the rounding error of its typical step ``q``, ``q / sqrt 12``. A clean
+    signal that steps rarely (an exit and its return) keeps 0."""
+    sigma = noise_std(x)
+    steps = np.abs(np.diff(x))
+    moving = steps > 0
+    if sigma == 0.0 and moving.mean() >= QUANTISED:
+        sigma = float(np.median(steps[moving])) / np.sqrt(12.0)
+    return sigma
 
 
 def within_tolerance(metrics: dict[str, Any], tolerance: dict[str, float] | None) -> bool:

@@ -78,3 +78,13 @@ def test_a_replay_s_shallow_exits_do_not_make_the_audit_unsafe() -> None:
     assert verdict(base | {"worst_depth": 0.004}, True, tol)[0] == "WARN"
     assert verdict(base | {"worst_depth": 0.1}, True, tol)[0] == "FAIL"
     assert verdict(base | {"worst_depth": 0.004}, True, None)[0] == "FAIL"
+
+
+def test_a_quantised_encoder_s_noise_is_not_zero() -> None:
+    """Positions in counts of 1 mm, mostly flat with single-count flicker: the robust
+    third-difference estimate is 0, the tolerance's noise term is not."""
+    grid = Grid.for_system(QUAD, (1601, 5, 5))
+    t, X = _flight(0.0, 0.0)
+    flicker = np.random.default_rng(1).random(len(t)) < 0.1
+    X[:, 0] = np.round((1.5 + 0.001 * flicker) / 0.001) * 0.001
+    assert exit_tolerance(QUAD, grid, X)["noise"] > 0.0002
