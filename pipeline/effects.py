@@ -20,6 +20,20 @@ from ..systems import Effect, System
 from . import derivatives
 
 
+def signal_matrix(system: System, table: pl.DataFrame, absent: float = np.nan) -> np.ndarray:
+    """The system's signals (N, s) from a flight's table: a logged column by its name, a
+    name ending in 0 as the take-off value of the signal without it (``v0``: the first
+    ``v``), ``absent`` where the log has neither (a logged gap stays NaN)."""
+    sig = np.full((table.height, len(system.signal_names)), absent)
+    for j, name in enumerate(system.signal_names):
+        if name in table.columns:
+            sig[:, j] = table[name].cast(pl.Float64).fill_null(np.nan).to_numpy()
+        elif name.endswith("0") and name[:-1] in table.columns:
+            first = table[name[:-1]].drop_nulls().drop_nans()
+            sig[:, j] = float(first[0]) if len(first) else np.nan
+    return sig
+
+
 @dataclass(frozen=True)
 class FlightData:
     """The valid and invalid samples of one ingested flight, per segment, for features.
@@ -62,13 +76,7 @@ class FlightData:
             if system.signal_names
             else residuals
         )
-        sig = np.zeros((table.height, len(system.signal_names)))
-        for j, name in enumerate(system.signal_names):
-            if name in table.columns:
-                sig[:, j] = table[name].fill_null(np.nan).to_numpy()
-            elif name.endswith("0") and name[:-1] in table.columns:  # v0: the take-off value
-                first = table[name[:-1]].drop_nulls().drop_nans()
-                sig[:, j] = float(first[0]) if len(first) else np.nan
+        sig = signal_matrix(system, table, absent=0.0)
         D = np.column_stack(
             [
                 table[f"d_{c}"].fill_null(np.nan).to_numpy()

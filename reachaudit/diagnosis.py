@@ -57,6 +57,23 @@ class GapResult:
         return self.diagnosis.alarm
 
 
+#: A trajectory error this much larger with the effects than without is "worse".
+WORSE = 1.05
+
+
+def worse_trajectories(trajectory: dict[str, Any]) -> list[str]:
+    """Where the trajectory check's RMS error with the selected effects exceeds the
+    nominal model's by more than 5%, as ``"<where> RMS a -> b"``."""
+    rows = [(f"open loop {h}", r) for h, r in trajectory.get("open_loop", {}).items()]
+    rows.append(("closed loop", trajectory.get("closed_loop", {})))
+    out = []
+    for where, r in rows:
+        before, after = r.get("rms_nominal"), r.get("rms_with_effects")
+        if before is not None and after is not None and after > WORSE * before:
+            out.append(f"{where} RMS {before:.3g} -> {after:.3g}")
+    return out
+
+
 def run_gap(
     system: System,
     ingested: IngestResult,
@@ -81,6 +98,14 @@ def run_gap(
     if system.simulator:
         doc["trajectory"] = divergence(system, recorded, diagnosis.effect_params(),
                                        executor=workers, reporter=reporter)  # fmt: skip
+        worse = worse_trajectories(doc["trajectory"])
+        if worse and diagnosis.effect_params():
+            doc["trajectory"]["worse_with_effects"] = worse
+            doc["verdict"] += (
+                "; the selected effects make the trajectories worse ("
+                + ", ".join(worse)
+                + "): they fit the residual, not the motion"
+            )
     if settings.safety:
         doc["safety"] = safety_check(system, flights, diagnosis.selectors, recorded=recorded,
                                      executor=workers, reporter=reporter)  # fmt: skip

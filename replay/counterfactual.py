@@ -36,6 +36,7 @@ import numpy as np
 import polars as pl
 
 from ..core.errors import InputError
+from ..pipeline.effects import signal_matrix
 from ..systems import System
 from ..systems.tables import DisturbanceTable
 from .controllers import CONTROLLERS, Controller
@@ -65,6 +66,8 @@ class RecordedFlight:
     d_res: np.ndarray
     valid: np.ndarray
     log: str = ""
+    #: The system's signals (N, s) at ``t`` as logged, NaN where the log has none.
+    sig: np.ndarray | None = None
 
     @classmethod
     def from_tables(
@@ -95,7 +98,9 @@ class RecordedFlight:
                 d[:, k] = residuals[f"d_{c}"].fill_null(np.nan).to_numpy()
         valid = residuals["valid"].to_numpy().astype(bool) & np.isfinite(d).all(axis=1)
         d[~np.isfinite(d)] = 0.0
-        return cls(flight_id, t, x[rows], u[rows], ref, residuals["t"].to_numpy(), d, valid, log)
+        sig = signal_matrix(system, signals)[rows]
+        return cls(flight_id, t, x[rows], u[rows], ref, residuals["t"].to_numpy(), d, valid, log,
+                   sig)  # fmt: skip
 
     @classmethod
     def load(cls, system: System, folder: Path, log: str = "") -> RecordedFlight:
@@ -123,6 +128,12 @@ class RecordedFlight:
                 step = np.diff(d)
                 out[k] = 1.4826 * np.median(np.abs(step - np.median(step))) / np.sqrt(2.0)
         return out
+
+    def signals_at(self, t: float) -> np.ndarray:
+        """The logged signals (s,) in force at time ``t`` [s] (held; NaN where none)."""
+        assert self.sig is not None
+        i = max(int(np.searchsorted(self.t, t, side="right")) - 1, 0)
+        return self.sig[i]
 
     def residual_at(self, t: np.ndarray) -> np.ndarray:
         """The recorded residual (len(t), k) at times ``t``, linear between valid samples
@@ -311,6 +322,7 @@ def replay_flight(
         extra=extra,
         table=plant.table if plant.name in ("learned", "learned-mean") else None,
         adversary=adversary,
+        signals=None if plant.name == "truth" else flight.signals_at,
     )
     trace = tick_trace(
         system, truth, *(([], None) if loop is None else (loop.decisions, loop.observations))

@@ -43,6 +43,7 @@ def open_loop(
             start=float(flight.t[k]),
             controller=RecordedCommands(flight, None),
             initial=x0,
+            signals=flight.signals_at,
         )
         end = float(flight.t[k]) + horizon
         errors.append(float(truth.x[-1, i] - np.interp(end, flight.t, flight.x[:, i])))

@@ -122,6 +122,29 @@ def _constant(system: System, value: Any) -> float:
     return evaluate(value, system.constants, f"{system.source}: simulator")
 
 
+def _check_signals(
+    system: System, active: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndarray,
+    sig: np.ndarray,
+) -> None:  # fmt: skip
+    """An active effect that reads a signal with no value (the log lacks it and the
+    simulator does not make it) is an error naming both, not a NaN plant."""
+    missing = [j for j in range(len(sig)) if not np.isfinite(sig[j])]
+    if not missing:
+        return
+    filled = np.where(np.isfinite(sig), sig, 1.0)
+    for e in (e for i, e in enumerate(system.effects.values()) if active[i]):
+        base = e.value(x, u, u, filled, P[e.index])
+        for j in missing:
+            probe = filled.copy()
+            probe[j] = np.nan
+            if np.isfinite(base) and not np.isfinite(e.value(x, u, u, probe, P[e.index])):
+                raise InputError(
+                    f"effect {e.name!r} reads the signal {system.signal_names[j]!r}, which "
+                    "the log does not carry and the simulator does not make (it makes the "
+                    "battery's v and v0): log it, or leave the effect out"
+                )
+
+
 def simulate_flight(
     system: System,
     effects: Mapping[str, Mapping[str, float] | float] | None = None,
@@ -135,6 +158,7 @@ def simulate_flight(
     table: DisturbanceTable | None = None,
     start: float = 0.0,
     adversary: Adversary | None = None,
+    signals: Callable[[float], np.ndarray] | None = None,
 ) -> Truth:
     """Fly the true plant of ``system`` with its task controller.
 
@@ -144,7 +168,10 @@ def simulate_flight(
     may carry more disturbance than its effects: ``extra`` along time, ``table``'s mean
     ``mu(x)`` along the state, ``adversary``'s choice along the true state.
     ``supervise`` sits between controller and plant. The flight starts at time ``start``
-    [s] (a replay starts where its log does).
+    [s] (a replay starts where its log does). ``signals(t)`` gives the system's signals
+    (s,) as a log recorded them (NaN where it has none); they take the place of the
+    simulated battery's, and an effect that reads a signal neither gives is an
+    :class:`InputError` naming both.
     """
     cfg = system.simulator
     if not cfg:
@@ -229,9 +256,14 @@ def simulate_flight(
         cmd_u[k] = u
         for name, value in controller.reference(t).items():
             refs.setdefault(name, []).append(value)
-        if battery is not None:
-            values = {"v": v0 - decay * t / 60.0, "v0": v0}
-            sig[k] = [values[n] for n in system.signal_names]
+        if battery is not None or signals is not None:
+            values = {"v": v0 - decay * t / 60.0, "v0": v0} if battery is not None else {}
+            logged = signals(t) if signals is not None else np.full(len(system.signal_names),
+                                                                    np.nan)  # fmt: skip
+            sig[k] = [logged[j] if np.isfinite(logged[j]) else values.get(n, np.nan)
+                      for j, n in enumerate(system.signal_names)]  # fmt: skip
+            if k == 0:
+                _check_signals(system, active, P, x, u, sig[0])
         # The command in force at t_i - tau, for each fine step and each delayed effect
         # (without a delay, this tick's).
         t_steps = t + offsets
