@@ -43,6 +43,9 @@ from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates
 from .ingest import IngestResult
 
+#: A fitted effect parameter within this fraction of its range from a bound is at it.
+AT_BOUND = 1e-3
+
 
 @dataclass(frozen=True)
 class SelectionSettings:
@@ -419,6 +422,11 @@ class EffectSelector:
                 if fixed
                 else {n: round(float(v), 5) for n, v in zip(cand.param_names, p, strict=True)}
             )
+            span = hi - lo
+            report[cand.name]["at_bound"] = [] if fixed else [
+                n for n, v, a, b, w in zip(cand.param_names, p, lo, hi, span, strict=True)
+                if np.isfinite(w) and min(v - a, b - v) <= AT_BOUND * w
+            ]  # fmt: skip
             alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
             report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
         self.selected_ = [k for k in selected if k not in nuisance]
@@ -448,6 +456,11 @@ class EffectSelector:
             "params": {k.name: report[k.name]["params"] for k in self.selected_},
             "effects": report,
             "timing_shift_s": self.timing_shift_,
+            "at_bound": {
+                k.name: report[k.name]["at_bound"]
+                for k in self.selected_
+                if report[k.name].get("at_bound")
+            },
             "heldout_rms_nominal": round(float(np.sqrt(nominal)), 5),
             "heldout_rms_timing_corrected": round(float(np.sqrt(base)), 5),
             "heldout_rms_final": round(float(np.sqrt(current)), 5),
@@ -603,6 +616,17 @@ def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
                     " / ".join(g) for g in rep["indistinguishable"]
                 )
             text += ")"
+            bound = [
+                f"{name}.{q} = {rep['params'][name][q]:g}"
+                for name, qs in rep.get("at_bound", {}).items() for q in qs
+            ]  # fmt: skip
+            if bound:
+                one = len(bound) == 1
+                text += (f" with {', '.join(bound)} at the end of "
+                         + ("its physical range (the data pull it further: its size is a "
+                            "bound, not an estimate)" if one else
+                            "their physical ranges (the data pull them further: their sizes "
+                            "are bounds, not estimates)"))  # fmt: skip
             if rep["unexplained_significant"]:
                 text += "; and " + _gap_text(rep["where_after"], rep["noise_level"])
         elif rep["significant_gap"]:
