@@ -20,12 +20,14 @@ The samples are correlated (every sample is a smoothed estimate, and the disturb
 left over is coloured), so the Gauss-Newton covariance ``s^2 (J^T J)^-1`` is widened by
 the residuals' integrated autocorrelation time ``t_int = 1 + 2 sum_k rho_k`` (summed over
 the initial positive sequence): ``N / t_int`` is the effective number of independent
-samples. Intervals are ``theta +/- 1.96 sigma``; derived constants get theirs by the
-delta method. A parameter that ends at its bound, or whose 95% half-width is more than a
-tenth of its range (the flights do not excite it), is kept at its nominal value and the
-others are fitted again without it, until every free parameter is determined: the system
-file written never carries a value the data did not support. Two parameters correlated
-above 0.95 in the first fit (the data cannot tell them apart) are warned about.
+samples, never more than the slowest logged state's own samples (a position logged at
+10 Hz and resampled at 100 Hz holds a tenth of what its rows suggest). Intervals are
+``theta +/- 1.96 sigma``; derived constants get theirs by the delta method. A parameter
+that ends at its bound, or whose 95% half-width is more than a tenth of its range (the
+flights do not excite it), is kept at its nominal value and the others are fitted again
+without it, until every free parameter is determined: the system file written never
+carries a value the data did not support. Two parameters correlated above 0.95 in the
+first fit (the data cannot tell them apart) are warned about.
 """
 
 from __future__ import annotations
@@ -199,10 +201,16 @@ def _integrated_time(r: np.ndarray) -> float:
 
 
 def fit_parameters(
-    system: System, profile: Profile, tables: list[tuple[str, pl.DataFrame]]
+    system: System,
+    profile: Profile,
+    tables: list[tuple[str, pl.DataFrame]],
+    logged_samples: int | None = None,
 ) -> Identification:
     """Fit ``system``'s identifiable constants to ingested flights' residual tables
-    (``(flight id, residuals)``, as ingest writes them with ``profile``)."""
+    (``(flight id, residuals)``, as ingest writes them with ``profile``).
+    ``logged_samples``: how many samples the slowest logged state had in all; the
+    effective sample count never exceeds it (a 10 Hz position resampled at 100 Hz holds
+    a tenth of the information its samples suggest)."""
     bounds = identifiable(system)
     model = _Model(system)
     data = _Data.from_tables(system, tables)
@@ -262,6 +270,9 @@ def fit_parameters(
         per_piece = [e / scale for e in errors(theta)]
         t_int = float(np.mean([_integrated_time(e[:, k]) for e in per_piece if len(e) > 8
                                for k in range(e.shape[1])] or [1.0]))  # fmt: skip
+        rows = sum(len(e) for e in per_piece)
+        if logged_samples:
+            t_int = max(t_int, rows / logged_samples)
         s2 = float(sol.fun @ sol.fun) / max(len(sol.fun) - len(free), 1)
         try:
             cov = np.linalg.inv(sol.jac.T @ sol.jac) * s2 * t_int

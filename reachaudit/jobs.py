@@ -149,7 +149,11 @@ def run_identify(
     if not tables:
         raise UsageError("no flight with residuals to identify from: "
                          + ingested.why_no_residuals(system))  # fmt: skip
-    fit = fit_parameters(system, profile, tables)
+    logged = sum(
+        min(v["kept"] for n, v in f.report["variables"].items() if n in system.state_names)
+        for f in ingested.flights if f.residuals is not None
+    )  # fmt: skip
+    fit = fit_parameters(system, profile, tables, logged)
     inputs = [{"log": str(f.log), "sha256": f.report["sha256"]} for f in ingested.flights
               if f.residuals is not None]  # fmt: skip
     doc = {

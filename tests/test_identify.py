@@ -17,6 +17,7 @@ from reachaudit.replay.campaign import simulate_campaign
 from reachaudit.replay.simulator import with_simulator_settings
 from reachaudit.systems import load_system
 
+REPO = Path(__file__).resolve().parents[1]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 ULG = REAL / "px4_pyulog_sample_log_small.ulg"
 
@@ -129,3 +130,23 @@ def test_identify_on_the_real_px4_hop_reports_intervals_and_keeps_what_it_cannot
     assert load_system(str(tmp_path / "quadrotor_thrust.toml")).constants["thr_hover"] == 0.5
     (flight,) = json.loads((tmp_path / "ingest" / "ingest.json").read_text())["flights"]
     assert {e["reason"] for e in flight["excluded"]} == {"landed", "disarmed"}
+
+
+def test_a_10_hz_position_widens_the_intervals_and_still_holds_the_truth(tmp_path) -> None:
+    """Positions logged at 10 Hz and resampled at 100 Hz carry a tenth of the samples: the
+    effective count stays at or under the logged positions, and the hover thrust's wider
+    interval still holds the truth (the effective count unbounded would claim about 3x
+    more samples than were logged)."""
+    text = (REPO / "data" / "systems" / "quadrotor_thrust.toml").read_text()
+    slow = tmp_path / "slow.toml"
+    slow.write_text(text.replace("pose = 100.0", "pose = 10.0"))
+    logs = tmp_path / "logs"
+    simulate_campaign(load_system(str(slow)), logs, 1, 30.0, {"thrust_gain": 0.08}, "mcap", 11)
+    nominal = load_system("quadrotor_thrust")
+    result = run_identify(sorted(logs.glob("*.mcap")), nominal, load_profile("quadrotor_thrust"),
+                          tmp_path / "id")  # fmt: skip
+    (flight,) = result.ingested.flights
+    assert result.fit.quality["effective_samples"] <= flight.report["variables"]["z"]["kept"]
+    hover = result.fit.parameters["thr_hover"]
+    assert hover["identified"]
+    assert hover["ci95"][0] <= 0.5 / 1.08 <= hover["ci95"][1]
