@@ -261,8 +261,8 @@ def _exclude(
     if not holes:
         return segs
     kept = align.cut(segs, [(a, b) for a, b, _ in holes], min_segment_s)
+    why = ", ".join(sorted({r for *_, r in holes}))
     if not kept:
-        why = ", ".join(sorted({r for *_, r in holes}))
         raise LogError(
             path,
             f"no stretch of at least {min_segment_s} s in flight: the profile's exclude "
@@ -270,9 +270,8 @@ def _exclude(
         )
     seconds = sum(b - a for a, b in segs) - sum(b - a for a, b in kept)
     cast(list, report["warnings"]).append(
-        f"{seconds:.1f} s taken out of the audited flight "
-        f"({', '.join(sorted({r for *_, r in holes}))}; the profile's exclude rules): "
-        f"{sum(b - a for a, b in kept):.1f} s of flight remain"
+        f"{seconds:.1f} s taken out of the audited flight ({why}; the profile's exclude "
+        f"rules): {sum(b - a for a, b in kept):.1f} s of flight remain"
     )
     return kept
 
@@ -280,8 +279,7 @@ def _exclude(
 def _envelope(system: System, signals: pl.DataFrame) -> dict[str, object]:
     """Where the flight went against the system: per state the fraction of samples
     outside the grid and its range; the fraction at contact (floor, ceiling, end stop)."""
-    names = [n for n in system.state_names if n in signals.columns]
-    if len(names) < system.nx:
+    if any(n not in signals.columns for n in system.state_names):
         return {}
     X = signals.select(system.state_names).to_numpy().astype(np.float64)
     X = X[np.isfinite(X).all(axis=1)]
@@ -579,9 +577,6 @@ def flight_tables(
             "seconds": system.constants[v.time_constant]}
         for n, v in lagged.items()
     }  # fmt: skip
-    if sig_frames:
-        report["envelope"] = _envelope(system, pl.concat(sig_frames, how="diagonal_relaxed"))
-        warnings += _envelope_warnings(system, report["envelope"])
     report["rows"] = int(sum(f.height for f in sig_frames))
     report["residuals_missing"] = missing
     if missing:
@@ -589,5 +584,7 @@ def flight_tables(
     if not sig_frames:
         raise LogError(path, "every stretch of the flight is too short to differentiate")
     signals = pl.concat(sig_frames, how="diagonal_relaxed")
+    report["envelope"] = _envelope(system, signals)
+    warnings += _envelope_warnings(system, report["envelope"])
     residuals = pl.concat(res_frames) if res_frames else None
     return FlightTables(signals, residuals, report)
