@@ -42,7 +42,9 @@ class FlightData:
     residuals ``D`` (N, k), ``valid`` (N,), ``segment`` (N,) ids and the smoothing
     ``sigma`` (in samples) of each segment, sample period ``dt``, and ``B`` (N, k) the
     residuals' differentiation bias (:func:`~reachaudit.pipeline.residuals.
-    differentiation_bias`; zero where the log measures every state).
+    differentiation_bias`; zero where the log measures every state); ``command_clock``
+    whose clock stamps the commands: ``header`` (the sender's stamps) or ``log`` (the
+    recorder's receive times, for any command without a header).
     """
 
     flight_id: str
@@ -56,6 +58,7 @@ class FlightData:
     sigma: dict[int, float]
     dt: float
     B: np.ndarray | None = None
+    command_clock: str = "log"
 
     @classmethod
     def from_tables(
@@ -99,6 +102,8 @@ class FlightData:
             for s in report.get("segments", [])
             if "filter_sigma_s" in s
         }
+        clocks = {report.get("variables", {}).get(u, {}).get("time_source", "log")
+                  for u in system.control_names}  # fmt: skip
         valid = table["valid"].to_numpy().astype(bool) & np.isfinite(D).all(axis=1)
         valid &= np.isfinite(sig).all(axis=1) if sig.size else valid
         return cls(
@@ -115,6 +120,7 @@ class FlightData:
             sigma,
             1.0 / rate,
             np.nan_to_num(B),
+            "header" if clocks == {"header"} else "log",
         )
 
     def smooth(self, value: np.ndarray) -> np.ndarray:

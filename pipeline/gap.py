@@ -2,16 +2,10 @@
 
 Per disturbance channel, on the valid residual samples of every ingested flight:
 
-* **where**: the residual binned over the GP's input states, each bin's mean with a
-  standard error, the larger of the one from the *effective* sample count (samples over
-  the residual's correlation lag) and the bin's own (its samples' correlation within the
-  bin), significant where ``|mean| > t SE + |b|`` (t: Student's, on the degrees of freedom
-  of the less certain error estimate, 5% two-sided over all bins, Bonferroni; ``b`` the
-  bin's mean differentiation bias, the pipeline's own error where a state is
-  differentiated, :func:`~.residuals.differentiation_bias`), above 10% of the residual's
-  RMS (plus ``|b|``), and of the same sign in every flight that visits the bin (a
-  systematic gap replicates; a chance one does not), judged once the log's command
-  timing is corrected (always, selected or not); and the stretches of time where the
+* **where**: every bin along the states, commands, signals, effect shapes and time, and
+  every frequency of the residual, tested against its error and the pipeline's own
+  differentiation error (:mod:`.significance`), judged once the log's command timing is
+  corrected (always, selected or not); and the stretches of time where the
   online-validation margin would fall below ``lambda_L`` under the prior D0;
 * **which**: forward selection over the effect library (:mod:`.effects`), each
   candidate's parameters fitted by bounded least squares on the training flights and
@@ -27,21 +21,21 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import polars as pl
 import scipy.optimize
-import scipy.stats
 
 from ..core.errors import InputError
 from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.progress import Reporter
 from ..systems import System
-from .batches import correlation_lag
 from .effects import Candidate, FlightData, TimingShift, candidates
 from .ingest import IngestResult
+from .significance import Findings, judge, sinusoids
 
 #: A fitted effect parameter within this fraction of its range from a bound is at it.
 AT_BOUND = 1e-3
@@ -59,6 +53,12 @@ class SelectionSettings:
     min_share: float = 0.02
     #: held-out MSE within this fraction of a selected model's: indistinguishable
     tie: float = 0.02
+    #: an actuator delay whose held-out MSE is within this fraction of the command's
+    #: logging offset's is a second reading of the same log
+    ambiguous: float = 0.05
+    #: effects that take less than this share of the gap above the floor, a significant
+    #: gap remaining, are partial fits, not its cause
+    partial: float = 0.5
     #: a leftover bin mean counts as unexplained above this fraction of the nominal RMS
     remaining: float = 0.2
     #: bins need this many effective samples to be judged
@@ -190,127 +190,6 @@ def noise_level(flights: list[FlightData], channel: int) -> float:
     return float(1.4826 * np.median(np.abs(steps - np.median(steps))) / np.sqrt(2.0))
 
 
-def _lag(flight: FlightData, values: np.ndarray) -> int:
-    table = pl.DataFrame({"t": flight.t, "segment": flight.segment, "r": values})
-    return correlation_lag(table.filter(pl.Series(flight.valid)), ["r"], 1.0 / flight.dt)
-
-
-def _local_error(r: np.ndarray, place: np.ndarray, window: int) -> float:
-    """Standard error of the mean of one bin's residuals ``r`` from their own correlation:
-    the Bartlett-weighted sum of products of pairs ``k <= window`` samples apart that are
-    both in the bin (``place``: each sample's position in time). Turbulence that grows
-    near the floor is correlated for longer than the channel's measurement noise, so the
-    channel's one correlation lag under-states the error of bins there."""
-    order = np.argsort(place, kind="stable")
-    e = r[order] - r.mean()
-    p = place[order]
-    n = len(e)
-    v = float(e @ e)
-    for k in range(1, window + 1):
-        j = np.searchsorted(p, p + k)
-        ok = j < n
-        ok[ok] = p[j[ok]] == p[ok] + k
-        v += 2.0 * (1.0 - k / (window + 1)) * float(e[ok] @ e[j[ok]])
-    return float(np.sqrt(max(v, 0.0))) / n
-
-
-def where(
-    system: System,
-    flights: list[FlightData],
-    channel: int,
-    residual: list[np.ndarray],
-    settings: SelectionSettings,
-    floor: float | None = None,
-) -> list[dict[str, Any]]:
-    """Significant bins of the residual over the GP's input states (see the module doc):
-    about ``settings.cells`` joint bins (8 x 8 over two states, 3 x 3 x 3 x 3 over four)
-    and ``settings.marginal`` bins along each state alone (a gap that varies quickly along
-    one state averages out in coarse joint bins), by quantiles, Bonferroni over all of
-    them; ``floor``: the smallest bin mean that counts (default 10% of the RMS)."""
-    dims = [system.state_index(n) for n in system.gp_inputs]
-    X = np.concatenate([f.X[f.valid][:, dims] for f in flights])
-    r = np.concatenate([res[f.valid] for f, res in zip(flights, residual, strict=True)])
-    # the numerics' own share: what differentiating a state puts into the residual there
-    b = np.concatenate([
-        f.B[f.valid, channel] if f.B is not None else np.zeros(int(f.valid.sum()))
-        for f in flights
-    ])  # fmt: skip
-    who = np.concatenate([np.full(int(f.valid.sum()), i) for i, f in enumerate(flights)])
-    if r.size == 0:
-        return []
-    lag = max(_lag(f, res) for f, res in zip(flights, residual, strict=True))
-    window = settings.local_lags * lag
-    span = max(len(f.t) for f in flights) + window + 1
-    place = np.concatenate(  # in time: neighbours in one flight and segment are 1 apart
-        [
-            (i * (int(f.segment.max(initial=0)) + 2) + f.segment[f.valid]) * span
-            + np.flatnonzero(f.valid)
-            for i, f in enumerate(flights)
-        ]
-    )
-    floor = max(0.1 * float(np.sqrt(np.mean(r**2))) if floor is None else floor, 1e-9)
-    groups = [(list(range(len(dims))), max(2, round(settings.cells ** (1.0 / len(dims)))))]
-    if len(dims) > 1:
-        groups += [([j], settings.marginal) for j in range(len(dims))]
-    regions = []
-    for which, bins in groups:
-        edges = [np.quantile(X[:, j], np.linspace(0, 1, bins + 1)) for j in which]
-        idx = np.stack(
-            [
-                np.clip(np.searchsorted(e, X[:, j], side="right") - 1, 0, bins - 1)
-                for j, e in zip(which, edges, strict=True)
-            ],
-            axis=1,
-        )
-        for key in np.unique(idx, axis=0):
-            box = {
-                system.gp_inputs[j]: [round(float(e[k]), 4), round(float(e[k + 1]), 4)]
-                for j, e, k in zip(which, edges, key, strict=True)
-            }
-            regions.append((box, np.all(idx == key, axis=1)))
-    # two-sided 5% over all bins at once (Bonferroni), Student's t: a bin's standard
-    # error is itself estimated, and with a normal quantile a bin of a few dozen
-    # effective samples would raise 5-10 times the alarms it should. Its degrees of
-    # freedom are those of the less certain of the two error estimates: n_eff - 1 for
-    # the one from effective samples, 3 n / window for the Bartlett-weighted one (the
-    # equivalent degrees of freedom of a Bartlett lag window, Priestley 1981, 6.2.4)
-    alpha = 0.5 * settings.alpha / max(len(regions), 1)
-    out = []
-    for box, m in regions:
-        if m.sum() / lag < settings.min_effective:
-            continue
-        mean, sd = float(r[m].mean()), float(r[m].std())
-        se = max(sd / np.sqrt(m.sum() / lag), _local_error(r[m], place[m], window))
-        n_eff = min(float(m.sum()) / lag, (sd / se) ** 2)
-        df = max(min(n_eff - 1, 3.0 * float(m.sum()) / window), 1.0)
-        z = float(scipy.stats.t.isf(alpha, df))
-        enough = settings.min_effective / 2 * lag
-        numerics = abs(float(b[m].mean()))
-        beyond = abs(mean) > z * se + numerics and abs(mean) > floor + numerics
-        if beyond and _replicates(r[m], who[m], mean, enough):
-            out.append(
-                {
-                    "channel": system.channel_names[channel],
-                    "region": box,
-                    "mean": round(mean, 5),
-                    "standard_error": round(float(se), 5),
-                    "samples": int(m.sum()),
-                    "effective_samples": round(float(n_eff), 1),
-                    "differentiation_bias": round(numerics, 5),
-                }
-            )
-    out.sort(key=lambda b: -abs(b["mean"]))
-    return out
-
-
-def _replicates(r: np.ndarray, who: np.ndarray, mean: float, enough: float) -> bool:
-    """A systematic gap shows in every flight that visits the bin enough (``enough``
-    samples): each such flight's mean there has the sign of the pooled mean (with one
-    flight: True)."""
-    signs = [np.sign(r[who == i].mean()) for i in np.unique(who) if (who == i).sum() >= enough]
-    return len(signs) < 2 or all(sg == np.sign(mean) for sg in signs)
-
-
 def time_segments(
     system: System, flights: list[FlightData], channel: int, min_s: float = 0.2
 ) -> list[dict[str, Any]]:
@@ -386,6 +265,64 @@ class EffectSelector:
             if err < (1 - s.min_gain) * base and np.all(folds < base_folds):
                 nuisance = [timing]
                 base, base_folds = err, folds
+        # A command that reaches the plant late reads, from a log, exactly like one logged
+        # late, where the delay is inside the timing's range: both readings are kept.
+        self.timing_readings_ = None
+        if nuisance:
+            delays = []
+            for cand in pool:
+                alone = report[cand.name]["heldout_rms_alone"]
+                if cand.effect.delay_param is None or alone is None:
+                    continue
+                if abs(alone**2 - base) <= s.ambiguous * base:
+                    (p,) = fit([cand], flights, c, [f.valid for f in flights])
+                    tau = float(p[cand.param_names.index(cand.effect.delay_param)])
+                    delays.append({"effect": cand.name, "delay_s": round(tau, 5),
+                                   "heldout_rms": alone})  # fmt: skip
+            if delays:
+                (p,) = fit(nuisance, flights, c, [f.valid for f in flights])
+                clock = {f.command_clock for f in flights}
+                self.timing_readings_ = {
+                    "command_clock": "header" if clock == {"header"} else "log",
+                    "logging_offset_s": round(float(p[0]), 5),
+                    "heldout_rms": round(float(np.sqrt(base)), 5),
+                    "delays": delays,
+                }
+        # Then a disturbance periodic in time (a gust): no effect of a robot's model is a
+        # function of time, but one that correlates with the flight's response to it would
+        # be fitted to it. Where the residual holds a significant periodic component that
+        # explains more than any one effect does, the effects are selected on what it
+        # leaves; it is judged with the rest of the gap (it stays in the residual judged).
+        judged = [timing] if timed else []
+        shift = fit(judged, flights, c, [f.valid for f in flights])
+        timed_residual = [f.D[:, c] - prediction(judged, shift, f) for f in flights]
+        before = self._judge(flights, timed_residual)
+        work, self.periodic_ = flights, None
+        periodic = [x for x in before.significant if x["axis"] == "frequency"]
+        if periodic:
+            top = max(periodic, key=lambda x: x["size"])
+            waves = sinusoids(flights, timed_residual, top["frequency_hz"])
+            stripped = [dataclasses.replace(f, D=f.D.copy()) for f in flights]
+            for f, w in zip(stripped, waves, strict=True):
+                f.D[:, c] -= w
+            err = float(
+                np.mean(
+                    np.concatenate(
+                        [(f.D[:, c] - prediction(judged, shift, f))[f.valid] ** 2 for f in stripped]
+                    )
+                )
+            )
+            alone = [report[k.name]["heldout_rms_alone"] for k in pool if excited[k.name]]
+            best = min([float(a) ** 2 for a in alone if a is not None], default=np.inf)
+            if err < best:
+                work = stripped
+                self.periodic_ = {
+                    "frequency_hz": top["frequency_hz"],
+                    "rms": round(float(np.sqrt(np.mean(np.concatenate(
+                        [w[f.valid] ** 2 for f, w in zip(flights, waves, strict=True)])))), 5),
+                    "rms_without_it": round(float(np.sqrt(err)), 5),
+                }  # fmt: skip
+                base, base_folds, _ = heldout(nuisance, work, c)
         selected: list[Any] = list(nuisance)
         current, current_folds = base, base_folds
         while True:
@@ -393,7 +330,7 @@ class EffectSelector:
             for cand in pool:
                 if cand in selected or not excited[cand.name]:
                     continue
-                err, folds, _ = heldout([*selected, cand], flights, c)
+                err, folds, _ = heldout([*selected, cand], work, c)
                 trials.append((err, folds, cand))
             if not trials:
                 break
@@ -405,8 +342,18 @@ class EffectSelector:
             selected.append(cand)
             report[cand.name]["tied_with"] = ties
             current, current_folds = err, folds
+        # A delay beyond the timing's range takes the effect's place: the timing fitted
+        # first at its bound is then dropped if the model does as well without it
+        if nuisance and any(k.effect.delay_param for k in selected if k not in nuisance):
+            bare = [k for k in selected if k not in nuisance]
+            err, folds, _ = heldout(bare, work, c)
+            if err <= (1 + s.tie) * current:
+                selected, nuisance, current, current_folds = bare, [], err, folds
+                self.timing_readings_ = None
+        if work is not flights:  # the final figures on the residual as logged
+            current, current_folds, _ = heldout(selected, flights, c)
         all_rows = [f.valid for f in flights]
-        params = fit(selected, flights, c, all_rows)
+        params = fit(selected, work, c, all_rows)
         self.timing_shift_ = None
         for cand, p in zip(selected, params, strict=True):
             if cand in nuisance:
@@ -427,7 +374,7 @@ class EffectSelector:
                 n for n, v, a, b, w in zip(cand.param_names, p, lo, hi, span, strict=True)
                 if np.isfinite(w) and min(v - a, b - v) <= AT_BOUND * w
             ]  # fmt: skip
-            alone, _, _ = heldout([k for k in selected if k is not cand], flights, c)
+            alone, _, _ = heldout([k for k in selected if k is not cand], work, c)
             report[cand.name]["heldout_rms_without_it"] = round(float(np.sqrt(alone)), 5)
         self.selected_ = [k for k in selected if k not in nuisance]
         self.params_ = [p for k, p in zip(selected, params, strict=True) if k not in nuisance]
@@ -436,16 +383,30 @@ class EffectSelector:
         # is received, a millisecond or two late, and where the turbulence dominates the
         # error a timing error too small to select still leaves significant bins (where
         # the command changes fast). A timing offset is the recorder's, not the robot's.
-        judged = [timing] if timed else []
-
-        def left(model: list[Any]) -> list[np.ndarray]:
-            p = params if model == selected else fit(model, flights, c, all_rows)
-            return [f.D[:, c] - prediction(model, p, f) for f in flights]
-
+        model = [*judged, *self.selected_]
+        p = params if model == selected else fit(model, work, c, all_rows)
         # what is left counts if it is systematic and a fifth of the gap there was at first
-        floor = s.remaining * float(np.sqrt(nominal))
-        remaining = where(self.system, flights, c, left([*judged, *self.selected_]), s, floor)
-        nominal_where = where(self.system, flights, c, left(judged), s)
+        smallest = s.remaining * float(np.sqrt(nominal))
+        after = self._judge(flights, [f.D[:, c] - prediction(model, p, f) for f in flights],
+                            smallest)  # fmt: skip
+        # Effects that take under half of the gap (what lies above the floor) while a
+        # significant gap remains are not named as its cause: a gap of a shape no library
+        # effect has still projects a share onto some of them
+        self.partial_ = None
+        gap = nominal - after.floor**2
+        if self.selected_ and after.significant and gap > 0:
+            share = (nominal - current) / gap
+            if share < s.partial:
+                self.partial_ = {
+                    "effects": [k.name for k in self.selected_],
+                    "share_of_gap": round(float(share), 3),
+                    "heldout_rms_with_them": round(float(np.sqrt(current)), 5),
+                    "params": {k.name: report[k.name]["params"] for k in self.selected_},
+                    "at_bound": {k.name: report[k.name]["at_bound"] for k in self.selected_
+                                 if report[k.name].get("at_bound")},
+                }  # fmt: skip
+                self.selected_, self.params_ = [], []
+                current = base
         groups = []
         for cand in self.selected_:
             group = [cand.name, *report[cand.name].get("tied_with", [])]
@@ -456,6 +417,9 @@ class EffectSelector:
             "params": {k.name: report[k.name]["params"] for k in self.selected_},
             "effects": report,
             "timing_shift_s": self.timing_shift_,
+            "periodic": self.periodic_,
+            "timing_or_delay": self.timing_readings_,
+            "partial": self.partial_,
             "at_bound": {
                 k.name: report[k.name]["at_bound"]
                 for k in self.selected_
@@ -466,14 +430,34 @@ class EffectSelector:
             "heldout_rms_final": round(float(np.sqrt(current)), 5),
             "explained_fraction": round(1.0 - current / nominal, 4) if nominal > 0 else 0.0,
             "noise_level": round(noise, 5),
-            "significant_gap": bool(nominal_where),
-            "unexplained_significant": bool(remaining),
+            "floor": round(after.floor, 5),
+            "tests": before.tests,
+            # an effect selected on flights it was not fitted to is itself the evidence
+            "significant_gap": bool(before.significant or self.selected_ or self.partial_),
+            "unexplained_significant": bool(after.significant),
             "indistinguishable": groups,
-            "where": nominal_where,
-            "where_after": remaining,
+            "where": before.significant,
+            "where_after": after.significant,
+            "closest": before.closest,
+            "closest_after": after.closest,
+            "state_share": before.state_share,
+            "state_share_after": after.state_share,
             "time_segments": time_segments(self.system, flights, c),
         }
+        self.report_["reason"] = reason(self.channel, self.report_)
         return self
+
+    def _judge(
+        self, flights: list[FlightData], residual: list[np.ndarray], smallest: float | None = None
+    ) -> Findings:
+        """The significance tests of :mod:`.significance` on ``residual`` with these
+        settings, the channel's library giving the effect-shape axes."""
+        s = self.settings
+        return judge(
+            self.system, flights, self.system.channel_index(self.channel), residual,
+            cells=s.cells, marginal=s.marginal, min_effective=s.min_effective,
+            local_lags=s.local_lags, alpha=s.alpha, smallest=smallest, library=self.library,
+        )  # fmt: skip
 
     def fitted(self) -> list[tuple[Candidate, np.ndarray]]:
         """The selected effects with their fitted parameter vectors."""
@@ -608,6 +592,8 @@ def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
     for ch, rep in channels.items():
         timing = rep.get("timing_shift_s")
         note = f" (the command is logged {1000 * timing:+.1f} ms off)" if timing else ""
+        if rep.get("timing_or_delay"):
+            note = " " + _two_readings(rep["timing_or_delay"])
         if rep["selected"]:
             text = f"{ch}: explained by {' + '.join(rep['selected'])} "
             text += f"({100 * rep['explained_fraction']:.0f}% of the held-out residual variance"
@@ -628,20 +614,105 @@ def _verdict(channels: dict[str, dict[str, Any]], selected: list[str]) -> str:
                             "their physical ranges (the data pull them further: their sizes "
                             "are bounds, not estimates)"))  # fmt: skip
             if rep["unexplained_significant"]:
-                text += "; and " + _gap_text(rep["where_after"], rep["noise_level"])
+                after = _gap_text(rep["where_after"], rep["floor"], rep["state_share_after"])
+                text += "; and " + after
         elif rep["significant_gap"]:
-            text = f"{ch}: " + _gap_text(rep["where"], rep["noise_level"])
+            found = rep["where"] or rep["where_after"]
+            text = f"{ch}: " + _gap_text(found, rep["floor"], rep["state_share"])
             text += ", which no effect of the library explains"
+            if rep.get("partial"):
+                part = rep["partial"]
+                text += (f" ({' + '.join(part['effects'])} would take "
+                         f"{100 * part['share_of_gap']:.0f}% of it: not its shape)")  # fmt: skip
+        elif rep.get("timing_or_delay"):
+            share = 1 - (rep["heldout_rms_timing_corrected"] / rep["heldout_rms_nominal"]) ** 2
+            text = (f"{ch}: explained by the command's timing or by an actuator delay, which "
+                    f"this log cannot tell apart ({100 * share:.0f}% of the held-out residual "
+                    f"variance)")  # fmt: skip
         else:
             text = f"{ch}: no significant gap"
         parts.append(text + note)
     return "; ".join(parts) + "."
 
 
-def _gap_text(bins: list[dict[str, Any]], noise: float) -> str:
-    """``an unexplained gap of ... (k x the noise floor) at ...`` for the largest bin."""
-    top = max(bins, key=lambda b: abs(b["mean"]))
-    ratio = f" ({abs(top['mean']) / noise:.1f} x the noise floor)" if noise > 0 else ""
-    region = ", ".join(f"{k} in [{a:g}, {b:g}]" for k, (a, b) in top["region"].items())
+def _two_readings(readings: dict[str, Any]) -> str:
+    """A re-timed command that an actuator delay explains as well, in words."""
+    delays = " or ".join(
+        f"{d['effect']} of {1000 * d['delay_s']:.1f} ms (held-out RMS {d['heldout_rms']:.3g})"
+        for d in readings["delays"]
+    )
+    evidence = (
+        "the command carries its sender's stamps, so no recorder offset is in it: it is "
+        "the delay, or the sender's clock off the states'"
+        if readings["command_clock"] == "header"
+        else "the command has no send stamps, its times are the recorder's: its send "
+        "stamps logged beside its receive times would tell the two apart"
+    )
+    return (f"(this log reads two ways: the command logged "
+            f"{1000 * readings['logging_offset_s']:+.1f} ms off (held-out RMS "
+            f"{readings['heldout_rms']:.3g}), or {delays}; {evidence})")  # fmt: skip
+
+
+def _gap_text(bins: list[dict[str, Any]], floor: float, state_share: float) -> str:
+    """``an unexplained gap of ... (k x the floor) at ...`` for the finding that
+    describes it best (:func:`_top`)."""
+    top = _top(bins, state_share)
+    ratio = f" ({top['size'] / floor:.1f} x the floor of {floor:.3g})" if floor > 0 else ""
+    periodic = top["axis"] == "frequency"
+    size = f"RMS {top['size']:.3g}" if periodic else f"{top['mean']:+.3g}"
     more = f" and {len(bins) - 1} more region(s)" if len(bins) > 1 else ""
-    return f"an unexplained gap of {top['mean']:+.3g}{ratio} at {region}{more}"
+    place = top["text"] if periodic else "at " + top["text"]
+    return f"an unexplained gap of {size}{ratio} {place}{more}"
+
+
+def _top(findings: list[dict[str, Any]], state_share: float) -> dict[str, Any]:
+    """The finding that describes a gap best: a periodic one where it holds more of the
+    residual than its means along the state do (a time-periodic gap also leaves bins
+    along time and the states; a gap along a state flown back and forth is periodic in
+    time too), else the largest."""
+    periodic = [b for b in findings if b["axis"] == "frequency" and b["share"] > state_share]
+    return max(periodic or findings, key=lambda b: b["size"])
+
+
+def _finding(item: dict[str, Any], floor: float) -> str:
+    """One finding with its figures: where, its size against the floor and threshold."""
+    size = f"{item['size']:.3g} RMS" if item["axis"] == "frequency" else f"{item['mean']:+.3g}"
+    times = f", {item['size'] / floor:.1f} x the floor ({floor:.3g})" if floor > 0 else ""
+    return f"{item['text']}: {size}{times}"
+
+
+def reason(channel: str, rep: dict[str, Any]) -> str:
+    """Why the channel is or is not a gap, in one sentence with its figures."""
+    floor, tests = rep["floor"], rep["tests"]
+    chance = f"chance at 5% over its {tests} tests"
+    if rep["significant_gap"] and not rep["selected"]:
+        top = _top(rep["where"] or rep["where_after"], rep["state_share"])
+        why = [f"{channel} holds a gap: {_finding(top, floor)}, beyond its threshold "
+               f"{top['threshold']:.3g} ({chance}"]  # fmt: skip
+        if top.get("differentiation_bias"):
+            why.append(f", the differentiation error there {top['differentiation_bias']:.2g}")
+        why.append(")")
+        if top.get("flights", 0) > 1:
+            why.append(f", with the same sign in each of the {top['flights']} flights")
+        return "".join(why) + "."
+    if rep["selected"] and rep["unexplained_significant"]:
+        top = _top(rep["where_after"], rep["state_share_after"])
+        return (f"{channel}: {' + '.join(rep['selected'])} explain part of the gap; what "
+                f"remains is one: {_finding(top, floor)}, beyond its threshold "
+                f"{top['threshold']:.3g}.")  # fmt: skip
+    near = rep["closest_after"] if rep["selected"] else rep["closest"]
+    if rep["selected"]:
+        head = f"{channel}: {' + '.join(rep['selected'])} leave no significant gap"
+    elif rep.get("timing_or_delay"):
+        head = (
+            f"{channel}: the command re-timed, or delayed at the actuator, takes the "
+            f"held-out RMS from {rep['heldout_rms_nominal']:.3g} to "
+            f"{rep['heldout_rms_timing_corrected']:.3g} and leaves no significant gap"
+        )
+    else:
+        head = f"{channel}: no significant gap"
+    if near is None:
+        return head + " (too few samples to judge)."
+    return (f"{head}: no bin along the states, signals, effect shapes or time and "
+            f"no frequency differs from zero beyond {chance}; the closest, "
+            f"{_finding(near, floor)}, is {near['ratio']:.2f} of its threshold.")  # fmt: skip

@@ -67,7 +67,7 @@ def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(bundled_ga
     # CLI.md: every candidate, best first, with held-out numbers
     first = doc["effects"][0]
     assert first["selected"] and {"heldout_rms_before", "heldout_rms_after"} <= set(first)
-    assert doc["where"] and all("region" in w or "t" in w for w in doc["where"])
+    assert doc["where"] and all({"region", "t", "frequency_hz"} & set(w) for w in doc["where"])
     # the rotor channel's command is logged 2 ms late (transport latency): a timing
     # fault is found, not an actuator lag
     assert "actuator_lag" not in doc["selected"]

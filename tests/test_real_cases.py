@@ -79,12 +79,14 @@ def test_px4_hop_gap_writes_gap_json(px4) -> None:
     out: Path = px4["out"]  # type: ignore[assignment]
     assert px4["codes"]["gap"] in (0, 1)
     doc = _json(out / "gap" / "gap.json")
-    # what it selects runs to the end of the vocabulary's ranges, and the verdict says so
+    # bias and thrust gain take a sixth of the gap, at the ends of their ranges: a partial
+    # fit, not its cause; the gap is unexplained and the verdict says both
     accel = doc["channels"]["accel"]
-    assert accel["at_bound"], accel["params"]
-    for name, names in accel["at_bound"].items():
-        assert name in accel["selected"] and names
-    assert "at the end of" in doc["verdict"] and "not estimates" in doc["verdict"]
+    assert px4["codes"]["gap"] == 1 and accel["selected"] == []
+    partial = accel["partial"]
+    assert set(partial["effects"]) == {"bias", "thrust_gain"}, partial
+    assert partial["share_of_gap"] < 0.5 and partial["at_bound"]
+    assert "would take" in doc["verdict"] and "not its shape" in doc["verdict"]
 
 
 def test_px4_hop_under_the_rotor_speed_model_is_not_audited_and_says_why(tmp_path) -> None:
