@@ -722,6 +722,15 @@ def gap_validate(
     flights: Annotated[int, typer.Option(min=1, help="Flights per run.")] = 3,
     duration: Annotated[float, typer.Option(min=5.0, help="Flight length in s.")] = 30.0,
     case: opt.CaseOpt = None,
+    clean: Annotated[
+        bool,
+        typer.Option(
+            "--clean",
+            help="Every signal in its cleanest form and one container, instead of logs as "
+            "real ones come (mixed containers; for the cart-pole, empty joint velocities "
+            "and swing-up runs on some seeds).",
+        ),
+    ] = False,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -730,9 +739,10 @@ def gap_validate(
     """Judge the gap diagnosis on simulated flights whose truth is known.
 
     Each effect of the library withheld from the model (and none, a pair,
-    one outside the library): per seed, simulated flights ingested and
-    diagnosed; the confusion table, false alarms per channel and parameter
-    errors in DIR/validation.json and DIR/validation.html.
+    one outside the library, a gust periodic in time): per seed, simulated
+    flights ingested and diagnosed; the confusion table, false alarms per
+    channel and parameter errors in DIR/validation.json and
+    DIR/validation.html.
 
     Example: reachaudit gap validate --system cartpole --seeds 20 --out validation/
     """
@@ -741,7 +751,8 @@ def gap_validate(
 
     def body() -> int:
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            settings = ValidationSettings(seeds, flights, duration, tuple(case) if case else None)
+            settings = ValidationSettings(seeds, flights, duration, tuple(case) if case else None,
+                                          as_logged=not clean)  # fmt: skip
             doc = run_gap_validation(load_system(system), out, settings, workers, reporter)
         for name, rate in doc["correct_fraction"].items():
             err.print(f"{name:20s} {100 * rate:5.0f}% right  {doc['confusion'][name]}")

@@ -1,9 +1,17 @@
 """``reachaudit gap validate``: the diagnosis judged on flights whose truth is known.
 
-For each case (every effect of the library alone, none, a pair, and an effect outside
-the library) and each seed: simulate flights with the effect in the plant and withheld
-from the model, ingest them like logs, diagnose, and compare the verdict with the truth.
-Magnitudes are drawn per seed at mid-range (see :func:`_magnitudes`), never tuned.
+For each case (every effect of the library alone, none, a pair, an effect outside the
+library along the state and one periodic in time) and each seed: simulate flights with
+the effect in the plant and withheld from the model, ingest them like logs, diagnose,
+and compare the verdict with the truth. Magnitudes are drawn per seed at mid-range (see
+:func:`_magnitudes`; delays from their whole range), never tuned. The logs come as real
+ones do (:func:`_as_logged`): per seed, a mix of containers, and for the cart-pole
+joint states with empty velocity arrays and a swing-up task without a catch.
+
+A seed is right when no channel without an effect alarms and the selection names the
+truth (an actuator delay inside the command timing's range also when the verdict gives
+both readings); with an effect outside the library, when nothing of the library is
+selected and the channel that carries it alarms.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ from __future__ import annotations
 import tempfile
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +35,7 @@ from .pipeline.gap import SelectionSettings, alarm, diagnose, load_flights
 from .pipeline.ingest import ingest_logs
 from .pipeline.profiles import load_profile
 from .replay.campaign import simulate_campaign
+from .replay.simulator import Extra, with_simulator_settings
 from .systems import System
 from .systems.model import BUILTIN, system_file_text, system_from_text
 
@@ -35,6 +45,14 @@ OUTSIDE = {
     "quadrotor": ("accel", "a*sin(6.0*z)", "a", 0.6),
     "cartpole": ("force", "a*sin(12.0*p)", "a", 2.0),
 }
+#: The gust outside every library: periodic in time on the learned channel, its RMS
+#: [channel's unit] and frequency [Hz] drawn from these ranges, its phase per flight.
+GUST = {
+    "quadrotor": ("accel", (0.1, 0.4), (0.05, 0.5)),
+    "cartpole": ("force", (0.2, 0.8), (0.05, 0.5)),
+}
+#: The containers a mixed campaign cycles through, flight by flight.
+MIXED = ("mcap", "bag", "ros2-db3")
 PAIRS = {
     "quadrotor": ("ground_effect", "linear_drag"),
     "cartpole": ("coulomb_friction", "viscous_friction"),
@@ -61,7 +79,51 @@ def cases(system: System) -> list[tuple[str, list[str]]]:
         out.append(("pair", list(PAIRS[system.name])))
     if system.name in OUTSIDE:
         out.append(("outside_library", ["outside_library"]))
+    if system.name in GUST:
+        out.append(("periodic_gust", []))
     return out
+
+
+def _gust(
+    system: System, rng: np.random.Generator
+) -> tuple[dict[str, float], Callable[[int], Extra]]:
+    """(its RMS and frequency, the plant's ``extra`` for flight ``i``): a sinusoid in
+    time on the gust's channel, a phase of its own in every flight."""
+    channel, rms_range, freq_range = GUST[system.name]
+    rms, freq = float(rng.uniform(*rms_range)), float(rng.uniform(*freq_range))
+    phases = rng.uniform(0.0, 2 * np.pi, 64)
+    c = system.channel_index(channel)
+
+    def extra(i: int) -> Extra:
+        def push(t: np.ndarray) -> np.ndarray:
+            out = np.zeros((len(t), system.nd))
+            out[:, c] = np.sqrt(2.0) * rms * np.sin(2 * np.pi * freq * t + phases[i % 64])
+            return out
+
+        return push
+
+    return {"rms": rms, "frequency_hz": freq}, extra
+
+
+def _as_logged(
+    system: System, rng: np.random.Generator
+) -> tuple[System, str | tuple[str, ...], dict[str, Any]]:
+    """(the plant's simulator settings, the containers, the variant in words) of one
+    seed's logs as real ones come: half the seeds mix containers flight by flight; for a
+    system whose sensors may leave joint velocities empty, half the seeds do, and a
+    third fly a swing-up with no catch (fast swings all along)."""
+    variant: dict[str, Any] = {"containers": "mcap"}
+    fmt: str | tuple[str, ...] = "mcap"
+    if rng.uniform() < 0.5:
+        fmt, variant["containers"] = MIXED, "+".join(MIXED)
+    settings: dict[str, Any] = {}
+    if system.simulator.get("sensors") == "cartpole_default":
+        if rng.uniform() < 0.5:
+            settings["joint_velocity"] = variant["velocities"] = "empty"
+        if rng.uniform() < 1.0 / 3.0:
+            settings["gains"] = {"catch_angle": 0.0}
+            variant["task"] = "swing-up, no catch"
+    return (with_simulator_settings(system, settings) if settings else system), fmt, variant
 
 
 def _null_value(system: System, name: str, rng: np.random.Generator) -> float | None:
@@ -100,6 +162,9 @@ def _magnitudes(
         null = _null_value(system, name, rng)
         values = {}
         for p in eff.params:
+            if p.name == eff.delay_param:  # the whole range: short delays read as timing
+                values[p.name] = float(rng.uniform(p.lo, p.hi))
+                continue
             if null is None:
                 values[p.name] = float(
                     rng.uniform(p.lo + (p.hi - p.lo) / 3, p.hi - (p.hi - p.lo) / 3)
@@ -126,6 +191,7 @@ class CaseTask:
     flights: int
     duration: float
     selection: SelectionSettings
+    as_logged: bool = True
 
 
 def _case_task(task: CaseTask) -> dict[str, Any]:
@@ -135,10 +201,13 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
     flights, duration = task.flights, task.duration
     rng = np.random.default_rng([seed, zlib.crc32(case.encode())])
     effects = _magnitudes(plant, names, rng)
+    gust, extra = _gust(system, rng) if case == "periodic_gust" else (None, None)
+    flown, fmt, variant = _as_logged(plant, rng) if task.as_logged else (plant, "mcap", {})
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        simulate_campaign(plant, folder / "logs", flights, duration, effects, seed=1000 + seed)
+        simulate_campaign(flown, folder / "logs", flights, duration, effects, fmt,
+                          seed=1000 + seed, extra=extra)  # fmt: skip
         logs = sorted(p for p in (folder / "logs").iterdir() if p.name != "truth.json")
         ingested = ingest_logs(logs, system, load_profile(system.name), folder / "ingest",
                                BatchSettings(seed=seed))  # fmt: skip
@@ -146,11 +215,15 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
     truth = set(names) - {"outside_library"}
     selected = set(doc["selected"])
     groups = [set(g) for ch in doc["channels"].values() for g in ch["indistinguishable"]]
-    named = selected == truth or any(
-        truth <= g | selected and selected <= g | truth for g in groups
-    )
+    # a delay the verdict gives as a second reading of the command's timing
+    read = {d["effect"] for ch in doc["channels"].values()
+            for d in (ch.get("timing_or_delay") or {}).get("delays", [])}  # fmt: skip
+    named = (selected == truth or selected | read == truth or any(
+        truth <= g | selected and selected <= g | truth for g in groups))  # fmt: skip
     # an alarm is justified on a channel where the plant has an effect the model lacks
     acting = {plant.effect(n).channel_name for n in names}
+    if case == "periodic_gust":
+        acting.add(GUST[system.name][0])
     alarms = {name: alarm(ch) for name, ch in doc["channels"].items()}
     unexplained = any(alarms[name] for name in acting if name in alarms)
     false_alarms = sorted(name for name, a in alarms.items() if a and name not in acting)
@@ -158,13 +231,16 @@ def _case_task(task: CaseTask) -> dict[str, Any]:
     for name in truth & selected:
         fitted = next(e["params"] for e in doc["effects"] if e["name"] == name)
         errors[name] = {k: round(fitted[k] - v, 5) for k, v in effects[name].items() if k in fitted}
+    outside = case in ("outside_library", "periodic_gust")
     return {
         "case": case,
         "seed": seed,
         "effects": effects,
+        "gust": gust,
+        "logs": variant,
         "selected": sorted(selected),
-        "correct": not false_alarms
-        and (named if case != "outside_library" else unexplained and not _claims_most(doc)),
+        "read_as_timing": sorted(read),
+        "correct": not false_alarms and (unexplained and not selected if outside else named),
         "selection_correct": named,
         "unexplained": unexplained,
         "false_alarms": false_alarms,
@@ -188,6 +264,8 @@ class ValidationSettings:
     duration: float = 30.0
     cases: tuple[str, ...] | None = None
     selection: SelectionSettings = SelectionSettings()
+    #: logs as real ones come (:func:`_as_logged`); False: every signal, one container
+    as_logged: bool = True
 
 
 def validate(
@@ -203,7 +281,7 @@ def validate(
     outside = _outside_system(system) if system.name in OUTSIDE else None
     tasks = [
         CaseTask(system, outside if case == "outside_library" else system, case, names, seed,
-                 s.flights, s.duration, s.selection)
+                 s.flights, s.duration, s.selection, s.as_logged)
         for case, names in cases(system)
         if not s.cases or case in s.cases
         for seed in range(s.seeds)
@@ -229,6 +307,7 @@ def validate(
         "seeds": s.seeds,
         "flights": s.flights,
         "duration": s.duration,
+        "as_logged": s.as_logged,
         "settings": s.selection.as_dict(),
         "confusion": table,
         "correct_fraction": rate,
@@ -256,8 +335,3 @@ def run_gap_validation(
 def _exact_channels(system: System) -> tuple[str, ...]:
     """Channels the model says are exactly known (a prior of zero width)."""
     return tuple(c for c in system.channel_names if c not in system.learned_channels)
-
-
-def _claims_most(doc: dict[str, Any]) -> bool:
-    """Whether some library effect is said to explain most of a channel's residual."""
-    return any(ch["selected"] and ch["explained_fraction"] > 0.5 for ch in doc["channels"].values())

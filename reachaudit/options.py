@@ -232,7 +232,7 @@ SafetyOpt = Annotated[
 ]
 CaseOpt = Annotated[
     list[str] | None,
-    typer.Option(help="Only these cases (an effect, none, pair, outside_library)."),
+    typer.Option(help="Only these cases (an effect, none, pair, outside_library, periodic_gust)."),
 ]
 
 # the application's own options
