@@ -262,7 +262,10 @@ class EffectSelector:
         nominal = base
         if timed:
             err, folds, _ = heldout([timing], flights, c)
-            if err < (1 - s.min_gain) * base and np.all(folds < base_folds):
+            # a delay clearly better than any shift in the timing's range is the robot's
+            delays = [report[k.name]["heldout_rms_alone"] for k in pool if k.effect.delay_param]
+            beaten = any(d is not None and d**2 < (1 - s.min_gain) * err for d in delays)
+            if err < (1 - s.min_gain) * base and np.all(folds < base_folds) and not beaten:
                 nuisance = [timing]
                 base, base_folds = err, folds
         # A command that reaches the plant late reads, from a log, exactly like one logged

@@ -79,7 +79,8 @@ class Axis:
         if self.kind == "time":
             return f"{lo:.3g}-{hi:.3g} s into the flights"
         if self.kind == "effect":
-            return f"the shape of {self.name} in [{lo:.3g}, {hi:.3g}]"
+            place = f"at {lo:.3g}" if lo == hi else f"in [{lo:.3g}, {hi:.3g}]"
+            return f"the shape of {self.name} {place}"
         return f"{self.name} in [{lo:.4g}, {hi:.4g}]"
 
 

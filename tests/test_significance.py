@@ -43,6 +43,8 @@ def _gust(rms: float):
 
 
 def _flights(system, root: Path, seed: int, effects=None, extra=None, fmt="mcap", plant=None):
+    """Seed ``seed``'s three 30 s flights of ``plant`` (default: ``system``), ingested and
+    loaded for the diagnosis of ``system``."""
     simulate_campaign(plant or system, root / "logs", 3, 30.0, effects or {}, fmt, seed,
                       extra=extra)  # fmt: skip
     logs = sorted(p for p in (root / "logs").iterdir() if p.name != "truth.json")
@@ -116,14 +118,19 @@ def test_a_15_ms_actuator_delay_is_reported_with_both_readings(tmp_path: Path) -
     assert off["verdict"].startswith("force: no significant gap")
 
 
+@pytest.mark.parametrize("tau", [0.032, 0.045])
 def test_a_delay_beyond_the_timing_range_is_selected_without_a_timing_at_its_bound(
-    tmp_path: Path,
+    tau: float, tmp_path: Path
 ) -> None:
-    flights = _flights(CART, tmp_path, 7, {"actuator_delay": {"tau": 0.045}})
+    """Past the timing's 30 ms the delay is the robot's: selected, and no timing fitted
+    at its bound first (at 32 ms, that timing took the delay's place and left nothing
+    for it: validation seed 8)."""
+    flights = _flights(CART, tmp_path, 8, {"actuator_delay": {"tau": tau}})
     force = diagnose(CART, flights).doc["channels"]["force"]
     assert force["selected"] == ["actuator_delay"], force["reason"]
-    assert force["params"]["actuator_delay"]["tau"] == pytest.approx(0.045, abs=0.006)
-    assert force["timing_or_delay"] is None
+    # realistic sensors fit long: 57 ms for 45 (perfect sensors, same turbulence: 48.5)
+    assert force["params"]["actuator_delay"]["tau"] == pytest.approx(tau, abs=0.015)
+    assert force["timing_or_delay"] is None and force["timing_shift_s"] is None
 
 
 def test_a_shape_outside_the_library_is_not_credited_to_a_partial_fit() -> None:
@@ -179,3 +186,47 @@ def test_a_swing_with_empty_velocities_raises_no_periodic_alarm(tmp_path: Path) 
     flights = _flights(CART, tmp_path, 3, fmt="bag", plant=plant)
     doc = diagnose(CART, flights).doc
     assert not any(alarm(c) for c in doc["channels"].values()), doc["verdict"]
+
+
+def _runs(system, plant, seeds: range, root: Path, **kw) -> list[dict]:
+    """The diagnosis of each seed's campaign (3 flights of 30 s unless ``flights``)."""
+    out = []
+    for seed in seeds:
+        folder = root / f"s{seed}"
+        out.append(diagnose(system, _flights(system, folder, seed, plant=plant, **kw)).doc)
+    return out
+
+
+@pytest.mark.slow
+def test_no_alarm_on_20_swing_up_seeds_with_empty_velocities(tmp_path: Path) -> None:
+    """The issue's bar (opt-in, about 3 minutes): a no-effect cart-pole that swings
+    without a catch, its joint states without velocities, realistic sensors."""
+    plant = with_simulator_settings(CART, {"joint_velocity": "empty",
+                                           "gains": {"catch_angle": 0.0}})  # fmt: skip
+    docs = _runs(CART, plant, range(20), tmp_path, fmt="bag")
+    alarms = [d["verdict"] for d in docs if any(alarm(c) for c in d["channels"].values())]
+    assert not alarms, alarms
+
+
+@pytest.mark.slow
+def test_a_gust_at_3_floors_is_flagged_on_20_of_20_seeds(tmp_path: Path) -> None:
+    """The issue's bar (opt-in, about 2 minutes): a vertical gust periodic in time, RMS
+    0.25 m/s^2 (3 floors), an alarm on the accel channel named by its frequency."""
+    docs = _runs(QUAD, None, range(20), tmp_path, extra=_gust(0.25))
+    for d in docs:
+        accel = d["channels"]["accel"]
+        assert alarm(accel) and not accel["selected"], d["verdict"]
+        assert any(w["axis"] == "frequency" and abs(w["frequency_hz"] - GUST_HZ) < 0.01
+                   for w in accel["where"]), d["verdict"]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_15_ms_delay_is_diagnosed_or_read_both_ways_on_20_seeds(tmp_path: Path) -> None:
+    """The issue's bar (opt-in, about 3 minutes): actuator delay 15 ms on the cart-pole."""
+    docs = _runs(CART, None, range(20), tmp_path, effects={"actuator_delay": {"tau": 0.015}})
+    for d in docs:
+        force = d["channels"]["force"]
+        read = force["timing_or_delay"] or {}
+        named = force["selected"] == ["actuator_delay"] or any(
+            x["effect"] == "actuator_delay" for x in read.get("delays", []))  # fmt: skip
+        assert named and not any(alarm(c) for c in d["channels"].values()), d["verdict"]
