@@ -716,6 +716,6 @@ def reason(channel: str, rep: dict[str, Any]) -> str:
         head = f"{channel}: no significant gap"
     if near is None:
         return head + " (too few samples to judge)."
-    return (f"{head}: no bin along the states, signals, effect shapes or time and "
+    return (f"{head}: no bin along the states, signals or effect shapes and "
             f"no frequency differs from zero beyond {chance}; the closest, "
             f"{_finding(near, floor)}, is {near['ratio']:.2f} of its threshold.")  # fmt: skip

@@ -6,8 +6,10 @@ A gap is systematic: the residual's mean is not zero somewhere. "Somewhere" is
 * a **bin** along the GP's input states (joint bins, and bins along each alone), along
   every other state, every logged signal the system reads (a battery's voltage), the
   shape of each effect of the channel's library that does not read the command (its
-  value at default parameters: a ground effect's, a battery sag's), and the time into
-  the flight (a drift that every flight repeats). Nothing that reads the command is an
+  value at default parameters: a ground effect's, a battery sag's). Not the time into
+  the flight: flights that share a task's schedule (set-points every 4 s) replicate its
+  transients there (a no-effect cart-pole alarmed at 9.75-11.5 s, 0.8 floors, the same
+  sign in 3 flights). Nothing that reads the command is an
   axis: in closed loop the command reacts to the disturbance, so a zero-mean turbulence
   is not zero-mean given the command (measured: +0.13 N at u in [0.57, 0.83] N on a
   no-effect cart-pole log, 0.7 floors, where a bin's threshold is 0.13 N). A bin is
@@ -67,7 +69,7 @@ PERIODIC_SHARE = 0.5
 @dataclass(frozen=True)
 class Axis:
     """One axis the residual is binned along: ``name``, ``kind`` (``state``, ``signal``,
-    ``effect``, ``time``) and its value at every valid sample (pooled over
+    ``effect``) and its value at every valid sample (pooled over
     the flights, in flight order)."""
 
     name: str
@@ -75,9 +77,7 @@ class Axis:
     values: np.ndarray
 
     def label(self, lo: float, hi: float) -> str:
-        """The bin in words: ``z in [0.1, 0.4]``, ``5-10 s into the flights``."""
-        if self.kind == "time":
-            return f"{lo:.3g}-{hi:.3g} s into the flights"
+        """The bin in words: ``z in [0.1, 0.4]``."""
         if self.kind == "effect":
             place = f"at {lo:.3g}" if lo == hi else f"in [{lo:.3g}, {hi:.3g}]"
             return f"the shape of {self.name} {place}"
@@ -104,9 +104,9 @@ class Findings:
 def axes(
     system: System, flights: list[FlightData], library: list[Candidate] | None = None
 ) -> tuple[list[Axis], list[Axis]]:
-    """(the GP's input axes, every other axis): other states, signals that vary, the
-    shapes (default parameters) of the library's effects that do not read the command,
-    and time into the flight; an axis that is constant or repeats one before it
+    """(the GP's input axes, every other axis): other states, signals that vary, and the
+    shapes (default parameters) of the library's effects that do not read the command;
+    an axis that is constant or repeats one before it
     (|correlation| > 0.99: a shape smoothed like the residual against its state) is
     left out."""
     valid = [f.valid for f in flights]
@@ -122,7 +122,6 @@ def axes(
              for i, n in enumerate(system.signal_names)]  # fmt: skip
     more += [Axis(c.name, "effect", pooled(lambda f, c=c: c.feature(f, c.defaults())))
              for c in library or [] if not _reads_command(c, flights[0])]  # fmt: skip
-    more.append(Axis("t", "time", pooled(lambda f: f.t - f.t[0])))
     kept: list[Axis] = list(gp)
     out = []
     for a in more:

@@ -153,7 +153,7 @@ def test_nothing_that_reads_the_command_is_an_axis(tmp_path: Path) -> None:
     _, more = significance.axes(CART, flights, candidates(CART))
     names = {a.name for a in more}
     assert "u" not in names and not {"force_gain", "actuator_delay"} & names
-    assert "coulomb_friction" in names and "t" in names
+    assert "coulomb_friction" in names and "t" not in names
     u = np.concatenate([f.U[f.valid, 0] for f in flights])
     r = np.concatenate([f.D[f.valid, 0] for f in flights])
     assert r[u > np.quantile(u, 7 / 8)].mean() > 0.05
