@@ -270,27 +270,9 @@ class EffectSelector:
                 base, base_folds = err, folds
         # A command that reaches the plant late reads, from a log, exactly like one logged
         # late, where the delay is inside the timing's range: both readings are kept.
-        self.timing_readings_ = None
-        if nuisance:
-            delays = []
-            for cand in pool:
-                alone = report[cand.name]["heldout_rms_alone"]
-                if cand.effect.delay_param is None or alone is None:
-                    continue
-                if abs(alone**2 - base) <= s.ambiguous * base:
-                    (p,) = fit([cand], flights, c, [f.valid for f in flights])
-                    tau = float(p[cand.param_names.index(cand.effect.delay_param)])
-                    delays.append({"effect": cand.name, "delay_s": round(tau, 5),
-                                   "heldout_rms": alone})  # fmt: skip
-            if delays:
-                (p,) = fit(nuisance, flights, c, [f.valid for f in flights])
-                clock = {f.command_clock for f in flights}
-                self.timing_readings_ = {
-                    "command_clock": "header" if clock == {"header"} else "log",
-                    "logging_offset_s": round(float(p[0]), 5),
-                    "heldout_rms": round(float(np.sqrt(base)), 5),
-                    "delays": delays,
-                }
+        self.timing_readings_ = (
+            self._readings(flights, nuisance, base, report) if nuisance else None
+        )
         # Then a disturbance periodic in time (a gust): no effect of a robot's model is a
         # function of time, but one that correlates with the flight's response to it would
         # be fitted to it. Where the residual holds a significant periodic component that
@@ -300,32 +282,11 @@ class EffectSelector:
         shift = fit(judged, flights, c, [f.valid for f in flights])
         timed_residual = [f.D[:, c] - prediction(judged, shift, f) for f in flights]
         before = self._judge(flights, timed_residual)
-        work, self.periodic_ = flights, None
-        periodic = [x for x in before.significant if x["axis"] == "frequency"]
-        if periodic:
-            top = max(periodic, key=lambda x: x["size"])
-            waves = sinusoids(flights, timed_residual, top["frequency_hz"])
-            stripped = [dataclasses.replace(f, D=f.D.copy()) for f in flights]
-            for f, w in zip(stripped, waves, strict=True):
-                f.D[:, c] -= w
-            err = float(
-                np.mean(
-                    np.concatenate(
-                        [(f.D[:, c] - prediction(judged, shift, f))[f.valid] ** 2 for f in stripped]
-                    )
-                )
-            )
-            alone = [report[k.name]["heldout_rms_alone"] for k in pool if excited[k.name]]
-            best = min([float(a) ** 2 for a in alone if a is not None], default=np.inf)
-            if err < best:
-                work = stripped
-                self.periodic_ = {
-                    "frequency_hz": top["frequency_hz"],
-                    "rms": round(float(np.sqrt(np.mean(np.concatenate(
-                        [w[f.valid] ** 2 for f, w in zip(flights, waves, strict=True)])))), 5),
-                    "rms_without_it": round(float(np.sqrt(err)), 5),
-                }  # fmt: skip
-                base, base_folds, _ = heldout(nuisance, work, c)
+        work, timing_corrected = flights, base
+        stripped, self.periodic_ = self._periodic(flights, before, timed_residual, report, excited)
+        if stripped is not None:
+            work = stripped
+            base, base_folds, _ = heldout(nuisance, work, c)
         selected: list[Any] = list(nuisance)
         current, current_folds = base, base_folds
         while True:
@@ -409,7 +370,7 @@ class EffectSelector:
                                  if report[k.name].get("at_bound")},
                 }  # fmt: skip
                 self.selected_, self.params_ = [], []
-                current = base
+                current = timing_corrected
         groups = []
         for cand in self.selected_:
             group = [cand.name, *report[cand.name].get("tied_with", [])]
@@ -429,7 +390,7 @@ class EffectSelector:
                 if report[k.name].get("at_bound")
             },
             "heldout_rms_nominal": round(float(np.sqrt(nominal)), 5),
-            "heldout_rms_timing_corrected": round(float(np.sqrt(base)), 5),
+            "heldout_rms_timing_corrected": round(float(np.sqrt(timing_corrected)), 5),
             "heldout_rms_final": round(float(np.sqrt(current)), 5),
             "explained_fraction": round(1.0 - current / nominal, 4) if nominal > 0 else 0.0,
             "noise_level": round(noise, 5),
@@ -449,6 +410,71 @@ class EffectSelector:
         }
         self.report_["reason"] = reason(self.channel, self.report_)
         return self
+
+    def _readings(
+        self,
+        flights: list[FlightData],
+        nuisance: list[Any],
+        base: float,
+        report: dict[str, dict[str, Any]],
+    ) -> dict[str, Any] | None:
+        """The timing's reading and every delay effect that fits within ``ambiguous`` of
+        its held-out MSE ``base`` (None when no delay does), and the command's clock."""
+        s, c = self.settings, self.system.channel_index(self.channel)
+        rows = [f.valid for f in flights]
+        delays = []
+        for cand in self.library:
+            alone = report[cand.name]["heldout_rms_alone"]
+            if cand.effect.delay_param is None or alone is None:
+                continue
+            if abs(alone**2 - base) <= s.ambiguous * base:
+                (p,) = fit([cand], flights, c, rows)
+                tau = float(p[cand.param_names.index(cand.effect.delay_param)])
+                delays.append({"effect": cand.name, "delay_s": round(tau, 5),
+                               "heldout_rms": alone})  # fmt: skip
+        if not delays:
+            return None
+        (p,) = fit(nuisance, flights, c, rows)
+        clock = {f.command_clock for f in flights}
+        return {
+            "command_clock": "header" if clock == {"header"} else "log",
+            "logging_offset_s": round(float(p[0]), 5),
+            "heldout_rms": round(float(np.sqrt(base)), 5),
+            "delays": delays,
+        }
+
+    def _periodic(
+        self,
+        flights: list[FlightData],
+        before: Findings,
+        residual: list[np.ndarray],
+        report: dict[str, dict[str, Any]],
+        excited: dict[str, bool],
+    ) -> tuple[list[FlightData] | None, dict[str, Any] | None]:
+        """(the flights less the largest significant periodic component of ``residual``,
+        its figures), where that component explains more than any one excited effect does
+        alone (in-sample against held-out); (None, None) otherwise."""
+        c = self.system.channel_index(self.channel)
+        periodic = [x for x in before.significant if x["axis"] == "frequency"]
+        if not periodic:
+            return None, None
+        top = max(periodic, key=lambda x: x["size"])
+        waves = sinusoids(flights, residual, top["frequency_hz"])
+        pairs = zip(flights, residual, waves, strict=True)
+        left = np.concatenate([(r - w)[f.valid] for f, r, w in pairs])
+        err = float(np.mean(left**2))
+        alone = [report[k.name]["heldout_rms_alone"] for k in self.library if excited[k.name]]
+        if err >= min([float(a) ** 2 for a in alone if a is not None], default=np.inf):
+            return None, None
+        stripped = [dataclasses.replace(f, D=f.D.copy()) for f in flights]
+        for f, w in zip(stripped, waves, strict=True):
+            f.D[:, c] -= w
+        waved = np.concatenate([w[f.valid] for f, w in zip(flights, waves, strict=True)])
+        return stripped, {
+            "frequency_hz": top["frequency_hz"],
+            "rms": round(float(np.sqrt(np.mean(waved**2))), 5),
+            "rms_without_it": round(float(np.sqrt(err)), 5),
+        }
 
     def _judge(
         self, flights: list[FlightData], residual: list[np.ndarray], smallest: float | None = None
