@@ -79,7 +79,8 @@ class Axis:
     def label(self, lo: float, hi: float) -> str:
         """The bin in words: ``z in [0.1, 0.4]``."""
         if self.kind == "effect":
-            place = f"at {lo:.3g}" if lo == hi else f"in [{lo:.3g}, {hi:.3g}]"
+            a, b = f"{lo:.3g}", f"{hi:.3g}"
+            place = f"at {a}" if a == b else f"in [{a}, {b}]"
             return f"the shape of {self.name} {place}"
         return f"{self.name} in [{lo:.4g}, {hi:.4g}]"
 

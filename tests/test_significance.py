@@ -118,7 +118,7 @@ def test_a_15_ms_actuator_delay_is_reported_with_both_readings(tmp_path: Path) -
     assert off["verdict"].startswith("force: no significant gap")
 
 
-@pytest.mark.parametrize("tau", [0.032, 0.045])
+@pytest.mark.parametrize("tau", [0.032, pytest.param(0.045, marks=pytest.mark.slow)])
 def test_a_delay_beyond_the_timing_range_is_selected_without_a_timing_at_its_bound(
     tau: float, tmp_path: Path
 ) -> None:
@@ -133,10 +133,12 @@ def test_a_delay_beyond_the_timing_range_is_selected_without_a_timing_at_its_bou
     assert force["timing_or_delay"] is None and force["timing_shift_s"] is None
 
 
+@pytest.mark.slow
 def test_a_shape_outside_the_library_is_not_credited_to_a_partial_fit() -> None:
     """Quadrotor, force a sin(6 z) (validation seed 1): ground effect + thrust gain take
     a fifth of the gap. They are listed as a partial fit and the channel alarms; with
-    the rule off they are named as the cause."""
+    the rule off they are named as the cause (opt-in, about 30 s; the real PX4 hop's
+    partial fit is in the default run, tests/test_real_cases.py)."""
     task = CaseTask(QUAD, _outside_system(QUAD), "outside_library", ["outside_library"], 1,
                     3, 30.0, SelectionSettings(), as_logged=False)  # fmt: skip
     row = _case_task(task)
