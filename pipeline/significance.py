@@ -269,6 +269,11 @@ def _tail(ratio: float, m: int) -> float:
     return float(np.exp(log))
 
 
+def _basis(t: np.ndarray, freq: float) -> np.ndarray:
+    """The cosine and sine at ``freq`` [Hz] over times ``t`` [s] (N, 2)."""
+    return np.column_stack([np.cos(2 * np.pi * freq * t), np.sin(2 * np.pi * freq * t)])
+
+
 def _sinusoid(f: FlightData, y: np.ndarray, f0: float) -> tuple[float, float]:
     """(frequency [Hz], amplitude) of the least-squares sinusoid of ``y``'s valid samples
     near ``f0`` (within one frequency bin of the flight)."""
@@ -276,7 +281,7 @@ def _sinusoid(f: FlightData, y: np.ndarray, f0: float) -> tuple[float, float]:
     step = 1.0 / (len(f.t) * f.dt)
 
     def fit(freq: float) -> tuple[float, float]:
-        basis = np.column_stack([np.cos(2 * np.pi * freq * t), np.sin(2 * np.pi * freq * t)])
+        basis = _basis(t, freq)
         coef, *_ = np.linalg.lstsq(basis, yv, rcond=None)
         return float(np.sum((yv - basis @ coef) ** 2)), float(np.hypot(*coef))
 
@@ -294,8 +299,7 @@ def sinusoids(
     out = []
     for f, r in zip(flights, residual, strict=True):
         freq, _ = _sinusoid(f, r, frequency)
-        t = f.t - f.t[0]
-        basis = np.column_stack([np.cos(2 * np.pi * freq * t), np.sin(2 * np.pi * freq * t)])
+        basis = _basis(f.t - f.t[0], freq)
         y = r[f.valid] - r[f.valid].mean()
         coef, *_ = np.linalg.lstsq(basis[f.valid], y, rcond=None)
         out.append(basis @ coef)
