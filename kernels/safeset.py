@@ -6,6 +6,11 @@ The file is an ``.npz`` without pickles: ``V`` (grid shape), ``grid_min``, ``gri
 (:mod:`reachaudit.kernels.sampled`) also ``V_sampled`` (grid shape), its settings and
 iteration in ``meta["sampled"]``. It is written to a temporary name and renamed when
 complete.
+
+Every file carries its own validity: V's convergence and volume, W's (``meta["sampled"]``:
+``converged``, ``volume_fraction``, ``period``, its history), the grid and the digest of
+the system it was computed for. :meth:`SafeSet.problem` reads them, and every command
+that switches on a safe set refuses one it names a problem for.
 """
 
 from __future__ import annotations
@@ -24,7 +29,13 @@ from ..systems import System
 from ..systems.tables import interpolate, interpolate_many
 from .grid import Grid
 from .hamiltonian import optimal_control
-from .sampled import SampledKernel, SampledSettings, sampled_kernel, worst_per_control
+from .sampled import (
+    SampledKernel,
+    SampledSettings,
+    diagnose,
+    sampled_kernel,
+    worst_per_control,
+)
 from .solver import DisturbanceBox, Solution
 from .stencils import gradients
 
@@ -108,6 +119,7 @@ class SafeSet:
             "dt": solution.dt,
             "tau": solution.tau,
             "residual": solution.residual,
+            "volume_fraction": float(np.mean(V >= 0)),
             "seconds": round(solution.seconds, 3),
             "control_names": list(system.control_names),
             "reachaudit": __version__,
@@ -136,6 +148,63 @@ class SafeSet:
     def volume_fraction(self) -> float:
         """Fraction of grid nodes inside the kernel."""
         return float(np.mean(self.V >= 0))
+
+    @property
+    def sampled_volume(self) -> float | None:
+        """Fraction of grid nodes with ``W >= 0``; None without W."""
+        return None if self.W is None else float(np.mean(self.W >= 0))
+
+    def validity(self) -> dict[str, Any]:
+        """What a consumer records of this safe set: V's and W's convergence and volume,
+        the grid, the control period and the system's digest."""
+        info = self.meta.get("sampled") or {}
+        return {
+            "system": self.meta.get("system"),
+            "variant": self.meta.get("variant"),
+            "system_digest": self.meta.get("system_digest"),
+            "disturbance": self.meta.get("disturbance"),
+            "grid": list(self.grid.shape),
+            "V": {"converged": self.converged, "iterations": self.iterations,
+                  "volume_fraction": self.volume_fraction},
+            "W": None if self.W is None else {
+                "converged": bool(info.get("converged")), "periods": info.get("periods"),
+                "period": info.get("period"), "volume_fraction": self.sampled_volume,
+            },
+        }  # fmt: skip
+
+    def problem(self, system: System | None = None, sampled: bool = True) -> str | None:
+        """Why this safe set cannot be switched on for ``system`` (None: any), with the
+        remedy; None if it can. ``sampled``: the supervisors decide per control period and
+        need a converged, non-empty W."""
+        meta = self.meta
+        if system is not None and meta.get("system_digest") != system.digest:
+            name = f"{meta.get('system', '?')}" + (f":{meta['variant']}" if meta.get("variant")
+                                                    else "")  # fmt: skip
+            want = system.name + (f":{system.variant}" if system.variant else "")
+            return (f"it was computed for the system {name} (digest "
+                    f"{str(meta.get('system_digest'))[:12]}), not for {want} (digest "
+                    f"{system.digest[:12]}): compute one with reachaudit kernel --system "
+                    f"{want}")  # fmt: skip
+        if system is not None and tuple(self.grid.names) != tuple(system.state_names):
+            return f"its grid's axes {self.grid.names} are not {system.name}'s states"
+        if not self.volume_fraction > 0:
+            return "its kernel V >= 0 is empty: no state of the grid can be kept in K"
+        if not self.converged:
+            return (f"its kernel V did not converge in {self.iterations} steps (residual "
+                    f"{meta.get('residual', float('nan')):.2g}): recompute it with a "
+                    "looser --tol or the other --accuracy")  # fmt: skip
+        if not sampled:
+            return None
+        info = meta.get("sampled")
+        if self.W is None or info is None:
+            return ("it has no sampled-data kernel W, which the per-period supervisors switch "
+                    "on: recompute it with reachaudit kernel (without --period 0)")  # fmt: skip
+        if "confirm" not in info:
+            return (
+                "its W was written by a reachaudit whose convergence test could stop "
+                "during a pause of W's drain: recompute it with reachaudit kernel"
+            )
+        return diagnose(info)
 
     @property
     def sampled(self) -> SampledSettings | None:

@@ -38,7 +38,18 @@ in the tests (``tests/test_adversarial.py`` drives the supervisors with the wors
 ``d*(x)`` updated eight times a period, bias at 80% of the bound and bang-bang switching).
 
 The iteration stops when ``max |W(tau) - W(tau - window)|`` over the nodes with
-``|W| <= band`` falls below ``tol``, the solver's own test.
+``|W| <= band`` has stayed below ``tol`` (the solver's own test) for ``confirm`` seconds,
+and for at least as long again as it took to get there, with no node leaving ``{W >= 0}``
+meanwhile.
+
+**Why a coarse grid can empty W.** Interpolating W between nodes loses value wherever W
+is concave, and the one-tick game takes that loss every period: W drains from its top
+downwards (numerical diffusion of a semi-Lagrangian step much shorter than a cell's
+crossing time). On the quadrotor at 41x41x31 the top loses 0.4 in 100 s while the zero
+level stays put; at 21^3 the drain reaches the zero level within 40 s and W empties, for
+either solver preset. A single window below ``tol`` can be a pause of the drain (21^3,
+``fast``: quiet at 12 periods, draining again at 30), hence the confirmation. When W does
+not settle, :func:`diagnose` says how far one period moves the state in cells.
 """
 
 from __future__ import annotations
@@ -46,6 +57,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -63,8 +75,8 @@ JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 class SampledSettings:
     """How the sampled-data kernel is computed: the control ``period`` [s]; the RK4
     ``substep`` [s] of the one-period flow; ``erosion`` [cells] of the starting set;
-    ``tol`` [units of V] per ``window`` [s] on the nodes with ``|W| <= band``; at most
-    ``max_periods`` periods of iteration."""
+    ``tol`` [units of V] per ``window`` [s] on the nodes with ``|W| <= band``, held for
+    ``confirm`` [s] (module doc); at most ``max_periods`` periods of iteration."""
 
     period: float
     substep: float = 0.005
@@ -73,6 +85,7 @@ class SampledSettings:
     window: float = 0.1
     band: float = 0.1
     max_periods: int = 3000
+    confirm: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.period > 0:
@@ -278,6 +291,8 @@ class SampledKernel:
     eroded_fraction: float  # of the kernel {V >= 0}'s nodes, left out by the erosion
     lowered_fraction: float  # of the eroded set's nodes, left out by the one-tick game
     defect: float  # the most one period can lower W off the nodes (module doc)
+    history: list[tuple[int, float, float]]  # (periods, volume fraction, top of W)
+    motion: list[float]  # median cells one period moves the kernel's nodes, per axis
 
     @property
     def volume_fraction(self) -> float:
@@ -296,7 +311,38 @@ class SampledKernel:
             "eroded_fraction": self.eroded_fraction,
             "lowered_fraction": self.lowered_fraction,
             "defect": self.defect,
+            "history": [list(h) for h in self.history],
+            "motion_cells": self.motion,
         }
+
+    def problem(self) -> str | None:
+        """Why this W cannot be used (:func:`diagnose`), None if it can."""
+        return diagnose(self.meta())
+
+
+def diagnose(info: dict[str, Any]) -> str | None:
+    """Why a sampled-data kernel recorded as ``info`` (:meth:`SampledKernel.meta`) cannot
+    be switched on, with the remedy; None where it is converged and not empty."""
+    empty = not info.get("volume_fraction", 0.0) > 0
+    if info.get("converged") and not empty:
+        return None
+    history = info.get("history") or []
+    trend = ", ".join(f"{v:.3f} after {p}" for p, v, _ in history[-4:])
+    motion = info.get("motion_cells")
+    moves = (
+        "" if not motion
+        else " One control period moves the state a median "
+        + "/".join(f"{m:.2g}" for m in motion) + " cells along the grid's axes, so "
+        "interpolating W between nodes loses more per period than the motion gains."
+    )  # fmt: skip
+    state = "is empty" if empty else f"did not settle in {info.get('periods')} periods"
+    return (
+        f"the sampled-data kernel W {state} (volume fraction {trend or 'unknown'} periods): "
+        f"W drains from its top down to its zero level on a grid this coarse.{moves} "
+        "Use a finer --grid, above all along the axes one period moves the state least "
+        "(the quadrotor's W settles from 31,31,15), or a kernel without a control period "
+        "(--period 0) for the continuous-time rule."
+    )
 
 
 def _successors(
@@ -356,18 +402,29 @@ def sampled_kernel(
     W0 = np.ascontiguousarray((V - eps).ravel(), dtype=np.float64)
     W = W0
     per_window = max(1, int(np.ceil(settings.window / settings.period - 1e-9)))
+    confirm = int(np.ceil(settings.confirm / settings.period - 1e-9))
     periods, residual, converged = 0, np.inf, False
+    quiet: tuple[int, int] | None = None  # (period, nodes in {W >= 0}) when it went quiet
+    history: list[tuple[int, int, float]] = []  # (period, nodes in {W >= 0}, top of W)
     while periods < settings.max_periods:
         before = W
         for _ in range(per_window):
             game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, offsets)
             W = np.maximum(floor, np.minimum(W, game))
-        periods += per_window
+        inside = int(np.count_nonzero(W >= 0))
+        if not history or periods + per_window >= 2 * history[-1][0]:
+            history.append((periods + per_window, inside, float(W.max())))
         band = (np.abs(before) <= settings.band) | (np.abs(W) <= settings.band)
         residual = float(np.max(before[band] - W[band])) if band.any() else 0.0
-        if residual < settings.tol:
+        if residual >= settings.tol or (quiet is not None and inside != quiet[1]):
+            quiet = None
+        elif quiet is None:
+            quiet = (periods, inside)
+        periods += per_window
+        if quiet is not None and periods - quiet[0] >= max(quiet[0], confirm):
             converged = True
             break
+    history.append((periods, int(np.count_nonzero(W >= 0)), float(W.max())))
     del succ
     kernel = V.ravel() >= 0
     eroded = W0 >= 0
@@ -377,7 +434,29 @@ def sampled_kernel(
         float(np.sum(kernel & ~eroded) / max(kernel.sum(), 1)),
         float(np.sum(eroded & (W < 0)) / max(eroded.sum(), 1)),
         _defect(system, grid, W, lo, hi, settings),
+        [(p, n / grid.size, top) for p, n, top in history],
+        _motion(system, grid, V, lo, hi, settings),
     )  # fmt: skip
+
+
+def _motion(
+    system: System,
+    grid: Grid,
+    V: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    settings: SampledSettings,
+) -> list[float]:
+    """Median over the kernel's nodes of how many cells one period moves the state along
+    each axis, at the controls' mid-point and the disturbance box's centre (n,)."""
+    X = grid.points()[V.ravel() >= 0]
+    if not len(X):
+        return [0.0] * grid.ndim
+    X = np.ascontiguousarray(X[:: max(1, len(X) // 2000)])
+    u = 0.5 * (system.u_min + system.u_max)
+    mid = np.ascontiguousarray((0.5 * (lo + hi)).mean(axis=0, keepdims=True))
+    Y, _ = system.module.flow_batch(X, u, mid, settings.period / settings.steps, settings.steps)
+    return [float(v) for v in np.median(np.abs(Y - X) / grid.dx, axis=0)]
 
 
 def _defect(

@@ -35,6 +35,7 @@ from ruamel.yaml import YAML
 from ruamel.yaml.error import YAMLError
 
 from ..core.errors import InputError, LimitError
+from ..core.outputs import walk_tree
 from . import bag1
 from .fastdecode import extract_group
 from .limits import Budget, ReadLimits
@@ -515,7 +516,9 @@ def _read_rosbag(
 
 def check_log_path(path: Path) -> None:
     """Refuse anything but a regular file, or a folder of regular files and folders (a
-    FIFO or a device would block a reader or never end)."""
+    FIFO or a device would block a reader or never end). Inside a folder nothing is
+    followed: a symbolic link there (to ``/proc``, to a user's file) is refused, by
+    ``lstat``, before anything reads it. The path itself may be a link the user named."""
     try:
         mode = os.stat(path).st_mode
     except FileNotFoundError:
@@ -523,8 +526,12 @@ def check_log_path(path: Path) -> None:
     except OSError as exc:
         raise LogError(path, f"cannot be read: {exc.strerror}") from None
     if stat.S_ISDIR(mode):
-        for sub in path.rglob("*"):
-            if not (sub.is_file() or sub.is_dir()):
+        for sub in walk_tree(path):
+            kind = os.lstat(sub).st_mode
+            if stat.S_ISLNK(kind):
+                raise LogError(sub, "a symbolic link inside a bag folder: not followed (copy "
+                               "the file it points to into the folder)")  # fmt: skip
+            if not (stat.S_ISREG(kind) or stat.S_ISDIR(kind)):
                 raise LogError(sub, "neither a regular file nor a folder: not read")
     elif not stat.S_ISREG(mode):
         raise LogError(path, "neither a regular file nor a bag folder (a FIFO or device?)")

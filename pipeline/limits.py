@@ -25,10 +25,14 @@ MiB = 1 << 20
 
 @dataclass(frozen=True)
 class ReadLimits:
-    """Sizes a log may not exceed, in bytes (decompressed)."""
+    """Sizes a log may not exceed: bytes decompressed, and how far its schemas (ULog
+    formats, ROS message definitions) may nest and how many fields they may flatten to
+    (before a reader builds one object per field)."""
 
     chunk_bytes: int = 256 * MiB  # one chunk or record
     log_bytes: int = 8192 * MiB  # everything read from one log
+    schema_depth: int = 16  # nesting levels of one type
+    schema_fields: int = 50_000  # flattened fields: a ULog's subscriptions, a ROS type
 
 
 @dataclass

@@ -230,14 +230,23 @@ def _exclusions(items: Any, where: str) -> tuple[Exclusion, ...]:
 
 
 def _limits(table: Any, where: str) -> ReadLimits:
-    """``[limits] chunk_mib = ..., log_mib = ...``: what a log may decompress to."""
-    if not isinstance(table, dict) or set(table) - {"chunk_mib", "log_mib"}:
-        raise ProfileError(f"{where}: [limits] takes chunk_mib and log_mib (MiB)")
+    """``[limits] chunk_mib = ..., log_mib = ...`` (what a log may decompress to, MiB),
+    ``schema_depth``, ``schema_fields`` (how far its schemas may nest and flatten)."""
+    counts = {"schema_depth", "schema_fields"}
+    if not isinstance(table, dict) or set(table) - {"chunk_mib", "log_mib", *counts}:
+        raise ProfileError(f"{where}: [limits] takes chunk_mib and log_mib (MiB), "
+                           "schema_depth and schema_fields")  # fmt: skip
     sizes = {}
     for key, value in table.items():
-        if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-            raise ProfileError(f"{where}: limits.{key} = {value!r}: must be a positive number")
-        sizes[key.removesuffix("_mib") + "_bytes"] = int(value * MiB)
+        whole = key in counts
+        kinds = int if whole else int | float
+        if isinstance(value, bool) or not isinstance(value, kinds) or not 0 < value < 2**53:
+            raise ProfileError(f"{where}: limits.{key} = {value!r}: must be a positive "
+                               + ("whole number" if whole else "number"))  # fmt: skip
+        if whole:
+            sizes[key] = int(value)
+        else:
+            sizes[key.removesuffix("_mib") + "_bytes"] = int(value * MiB)
     return ReadLimits(**sizes)
 
 

@@ -21,6 +21,7 @@ import io
 import re
 import struct
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,17 +47,99 @@ def topic_instance(topic: str) -> tuple[str, int]:
     return m["name"], int(m["k"] or 0)
 
 
-def intact_bytes(data: bytes) -> int:
-    """How far the chain of message headers (uint16 size, uint8 type) runs from the file
-    header without a message that overruns the file or has no type: the file's size if
-    it is whole."""
+@dataclass
+class Layout:
+    """What a walk of a ULog's message headers found, before pyulog parses anything:
+    how far the chain of headers runs intact (the file's size if whole), the format
+    definitions ``{name: [(type, array size, field)]}`` of its definitions section, and the
+    message names its subscriptions ('A' messages) add, in order."""
+
+    intact: int
+    formats: dict[str, list[tuple[str, int, str]]]
+    added: list[str]
+
+
+_FORMAT, _ADD, _END_OF_DEFINITIONS = ord("F"), ord("A"), (ord("A"), ord("L"), ord("C"))
+
+
+def _format_field(text: str) -> tuple[str, int, str] | None:
+    """(type, array size, name) of one field of a format, split as pyulog splits it; None
+    where pyulog would refuse it or there is nothing."""
+    parts = text.split(" ")
+    if len(parts) < 2:
+        return None
+    kind, a = parts[0], parts[0].find("[")
+    if a == -1:
+        return kind, 0, parts[1]
+    try:
+        return kind[:a], int(kind[a + 1 : kind.find("]")]), parts[1]
+    except ValueError:
+        return None
+
+
+def walk(data: bytes) -> Layout:
+    """The chain of message headers (uint16 size, uint8 type) from the file header, up to
+    a message that overruns the file or has no type; its formats and subscriptions. A
+    format field that does not parse is left for pyulog to refuse."""
     pos, end = HEADER_BYTES, len(data)
+    formats: dict[str, list[tuple[str, int, str]]] = {}
+    added: list[str] = []
+    definitions = True
     while pos + 3 <= end:
         size, kind = struct.unpack_from("<HB", data, pos)
         if kind == 0 or pos + 3 + size > end:
-            return pos
+            break
+        body = data[pos + 3 : pos + 3 + size]
+        definitions = definitions and kind not in _END_OF_DEFINITIONS
+        if definitions and kind == _FORMAT:
+            name, _, spec = body.decode("utf-8", "replace").partition(":")
+            formats[name] = [f for part in spec.split(";") if (f := _format_field(part))]
+        elif kind == _ADD and size > 3:
+            added.append(body[3:].decode("utf-8", "replace"))
         pos += 3 + size
-    return pos
+    return Layout(pos, formats, added)
+
+
+#: ULog's scalar types (a field of any other type names a nested format).
+SCALARS = frozenset(("int8_t", "uint8_t", "int16_t", "uint16_t", "int32_t", "uint32_t",
+                     "int64_t", "uint64_t", "float", "double", "bool", "char"))  # fmt: skip
+
+
+def check_layout(path: Path, layout: Layout, limits: ReadLimits) -> None:
+    """Refuse, before pyulog flattens them into one Python object per scalar, formats that
+    nest deeper than ``limits.schema_depth``, refer to themselves, or flatten (over every
+    subscription) to more than ``limits.schema_fields`` fields."""
+    flat: dict[str, int] = {}
+
+    def count(name: str, trail: tuple[str, ...]) -> int:
+        if name in flat:
+            return flat[name]
+        if name in trail:
+            raise LogError(path, f"format {trail[0]!r} nests itself ({' -> '.join((*trail, name))})"
+                           ": a damaged or hostile ULog")  # fmt: skip
+        if len(trail) >= limits.schema_depth:
+            raise LimitError(
+                f"{path}: format {trail[0]!r} nests more than "
+                f"{limits.schema_depth} levels deep (a damaged or hostile ULog)"
+            )
+        total = 0
+        for kind, n, _ in layout.formats.get(name, []):
+            one = 1 if kind in SCALARS else count(kind, (*trail, name))
+            total += one * max(n, 1)
+            if total > limits.schema_fields:
+                break
+        flat[name] = total
+        return total
+
+    fields = 0
+    for name in layout.added:
+        fields += count(name, ())
+        if fields > limits.schema_fields:
+            raise LimitError(
+                f"{path}: its subscriptions flatten to more than {limits.schema_fields} fields "
+                f"({name!r} among them), the limit per log: a damaged or hostile ULog (for a "
+                "real one raise the profile's [limits] schema_fields)"
+            )
 
 
 def _field(arrays: Mapping[str, np.ndarray], path: str) -> list[Any] | None:
@@ -86,7 +169,9 @@ def read_ulog(path: Path, requests: Mapping[str, Sequence[str]], limits: ReadLim
         with contextlib.suppress(ValueError):  # not a ULog name (/quad/pose): not in the log
             wanted[t] = topic_instance(t)
     data = path.read_bytes()
-    intact = intact_bytes(data)
+    layout = walk(data)
+    check_layout(path, layout, limits)
+    intact = layout.intact
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its warnings
             ulog = ULog(io.BytesIO(data), None, True)  # every topic: 30 ms a MB

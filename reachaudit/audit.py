@@ -100,6 +100,52 @@ class KernelInfo:
     iterations: int
     seconds: float
     table: Path | None
+    sampled_volume: float | None = None  # of W >= 0, what the supervisors switch on
+    sampled_converged: bool | None = None
+    sampled_periods: int | None = None
+    problem: str | None = None  # why no supervisor may switch on it (SafeSet.problem)
+
+    @classmethod
+    def of(cls, index: int, source: str, path: Path, safe: SafeSet, table: Path | None,
+           problem: str | None = None) -> KernelInfo:  # fmt: skip
+        """The record of ``safe`` (read from ``path``) as Omega_``index``."""
+        info = safe.meta.get("sampled") or {}
+        return cls(index, source, path, safe.volume_fraction, safe.converged, safe.iterations,
+                   float(safe.meta.get("seconds", 0.0)), table, safe.sampled_volume,
+                   None if safe.W is None else bool(info.get("converged")),
+                   info.get("periods"), problem)  # fmt: skip
+
+    @property
+    def usable(self) -> bool:
+        """Nothing keeps a supervisor from switching on it: V converged and not empty,
+        W (where there is one) settled and not empty, the audit's system."""
+        return self.problem is None and self.converged
+
+    def record(self) -> dict[str, Any]:
+        """What summary.json says of this safe set."""
+        W = None if self.sampled_converged is None else {
+            "converged": self.sampled_converged, "periods": self.sampled_periods,
+            "volume_fraction": self.sampled_volume,
+        }  # fmt: skip
+        return {"omega": self.index, "source": self.source, "usable": self.usable,
+                "problem": self.problem,
+                "V": {"converged": self.converged, "iterations": self.iterations,
+                      "volume_fraction": self.volume_fraction}, "W": W}  # fmt: skip
+
+    def describe(self) -> str:
+        """One sentence on V and W for a reader (W is what the supervisors switch on)."""
+        text = (f"Omega_{self.index} ({self.source}): kernel V >= 0 {self.volume_fraction:.1%} "
+                f"of the grid, {'converged' if self.converged else 'NOT converged'} after "
+                f"{self.iterations} steps")  # fmt: skip
+        if self.sampled_converged is None:
+            return text + "; no sampled-data kernel W."
+        state = "settled" if self.sampled_converged else "NOT settled"
+        text = (f"{text}; W >= 0 (the set the per-period supervisors keep) "
+                f"{(self.sampled_volume or 0.0):.1%}, {state} after {self.sampled_periods} "
+                "control periods.")  # fmt: skip
+        if self.problem is None:
+            return text
+        return f"{text} No supervisor may switch on it: {self.problem}."
 
 
 @dataclass
@@ -555,9 +601,8 @@ def _kernels(
         source = "prior D0" if table is None else f"GP batch {k}"
         if starts[k] is not None:
             source += f", started from Omega_{starts[k]}"
-        infos.append(KernelInfo(k, source, target, safe.volume_fraction, safe.converged,
-                                safe.iterations, float(safe.meta.get("seconds", 0.0)),
-                                table))  # fmt: skip
+        problem = safe.problem(system, sampled=settings.rule == "sampled")
+        infos.append(KernelInfo.of(k, source, target, safe, table, problem))
     return infos
 
 
@@ -627,7 +672,7 @@ def load_flight(
         if kind == "recorded":
             verdicts[kind], reasons[kind] = recorded_verdict(m, tolerance)
         else:
-            verdicts[kind], reasons[kind] = verdict(m, info.converged, tolerance)
+            verdicts[kind], reasons[kind] = verdict(m, info.usable, tolerance)
     return FlightAudit(flight_id, name, log, info.index, metrics, verdicts, reasons, traces,
                        tolerance)  # fmt: skip
 
@@ -649,18 +694,24 @@ def _replays(
     plant_key = None if plant.table is None else sha256_file(Path(plant.table.path))
     tasks, infos = [], []
     replayable = [f for f in ingested.flights if f.residuals is not None]
+    refused = []
     for i, f in enumerate(replayable):
         info = kernels[min(i, len(kernels) - 1)]
+        if info.problem is not None:
+            refused.append({"flight": f.flight_id, "error": f"not replayed under Omega_"
+                            f"{info.index} ({info.source}): {info.problem}"})  # fmt: skip
+            continue
         key = digest("replay", system.digest, sha256_file(f.folder / "signals.parquet"),
                      sha256_file(info.path), plant.name, plant_key, settings.desired,
                      settings.seed, settings.rule, settings.threshold)  # fmt: skip
         tasks.append(ReplayTask(system, cache.root, key, f.folder, str(f.log), info, plant,
                                 settings))  # fmt: skip
         infos.append(info)
+    replayable = [f for f in replayable if f.flight_id not in {r["flight"] for r in refused}]
     labels = [f"{f.flight_id} under Omega_{info.index}" for f, info in
               zip(replayable, infos, strict=True)]  # fmt: skip
     done = _run(executor, _replay_task, tasks, "replay", cache, reporter, labels)
-    audits, failures = [], []
+    audits, failures = [], refused
     for f, info, d in zip(replayable, infos, done, strict=True):
         if not d.ok:
             failures.append({"flight": f.flight_id, "error": str(d.error)})

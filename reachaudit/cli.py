@@ -125,14 +125,17 @@ def main(
         ctx.default_map = opt.load_config(config)
 
 
-def _run(fn: Any, out: Path | None = None, command: str = "") -> int:
+def _run(
+    fn: Any, out: Path | None = None, command: str = "", inputs: list[Path] | None = None
+) -> int:
     """Run a command body and return its exit code; with ``out``, as the one run of
-    ``command`` that owns that output folder (:func:`reachaudit.core.runs.run_folder`)."""
+    ``command`` on ``inputs`` that owns that output folder
+    (:func:`reachaudit.core.runs.run_folder`)."""
     if out is None:
         return int(fn() or 0)
     from .core.runs import run_folder
 
-    with run_folder(out, command) as outcome:
+    with run_folder(out, command, inputs or []) as outcome:
         outcome["exit_code"] = int(fn() or 0)
     return outcome["exit_code"]
 
@@ -253,7 +256,7 @@ def ingest(
             typer.echo(json.dumps(summary, indent=2))
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body, out, "ingest"))
+    raise typer.Exit(_run(body, out, "ingest", logs))
 
 
 @app.command()
@@ -304,7 +307,7 @@ def identify(
                                    **fit.as_dict()}, indent=2))  # fmt: skip
         return 2 if result.ingested.failures else 0
 
-    raise typer.Exit(_run(body, out, "identify"))
+    raise typer.Exit(_run(body, out, "identify", logs))
 
 
 @app.command()
@@ -357,7 +360,7 @@ def learn(
             typer.echo(json.dumps({"learn": str(out / "learn.json"), "failures": result.failures}))
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body, out, "learn"))
+    raise typer.Exit(_run(body, out, "learn", logs))
 
 
 @app.command()
@@ -373,10 +376,18 @@ def kernel(
         opt.Precision, typer.Option(help="Floating-point precision.")
     ] = opt.Precision.float64,
     period: opt.PeriodOpt = None,
+    keep_unusable: Annotated[
+        bool,
+        typer.Option(
+            help="Write a safe set whose V or W is empty or unconverged (for a "
+            "look: replay and audit refuse it) instead of exiting 2."
+        ),
+    ] = False,
     as_json: opt.SummaryOpt = False,
 ) -> None:
     """Compute a discriminating kernel (HJI safe set) and write the safe-set file, with the
-    sampled-data kernel for the system's control period.
+    sampled-data kernel for the system's control period. Exits 2, writing nothing, when V
+    or W comes out empty or unconverged (the message says why and what to change).
 
     Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
     """
@@ -384,7 +395,9 @@ def kernel(
     from .jobs import KernelSettings, run_kernel
 
     def body() -> None:
-        settings = KernelSettings(grid, accuracy, tol, dtype, period, disturbance, prior_scale)
+        settings = KernelSettings(
+            grid, accuracy, tol, dtype, period, disturbance, prior_scale, keep_unusable
+        )
         with solver_bar(f"kernel {system}", tol, err) as progress:
             done = run_kernel(system, out, settings, progress, err.status)
         sol, safe = done.solution, done.safe
@@ -405,6 +418,8 @@ def kernel(
                 f"{info['eroded_fraction']:.1%} of the kernel, the one-period game "
                 f"{info['lowered_fraction']:.2%} more) in {info['seconds']:.1f} s"
             )
+        if done.problem is not None:
+            err.print(f"[yellow]warning:[/] kept although {escape(done.problem)}")
         if as_json:
             typer.echo(json.dumps(done.summary(out), indent=2))
 
@@ -463,7 +478,7 @@ def replay(
             return 1
         return 2 if result.failures or doc["failures"] else 0
 
-    raise typer.Exit(_run(body, out, "replay"))
+    raise typer.Exit(_run(body, out, "replay", logs))
 
 
 def _print_replay(doc: dict[str, Any]) -> None:
@@ -596,7 +611,7 @@ def audit(
             return 1
         return 2 if result.failures or result.unaudited else 0
 
-    raise typer.Exit(_run(body, out, "audit"))
+    raise typer.Exit(_run(body, out, "audit", logs))
 
 
 @app.command()
@@ -674,7 +689,7 @@ def gap(
             return 1
         return 2 if result.failures else 0
 
-    raise typer.Exit(_run(body, out, "gap"))
+    raise typer.Exit(_run(body, out, "gap", logs))
 
 
 @app.command()

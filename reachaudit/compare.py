@@ -38,9 +38,7 @@ class AuditFolder:
         k = int(meta["omega"])
         path = self.path / "kernels" / f"omega_{k}.npz"
         safe = SafeSet.load(path)
-        kernel = KernelInfo(
-            k, "", path, safe.volume_fraction, safe.converged, safe.iterations, 0.0, None
-        )
+        kernel = KernelInfo.of(k, "", path, safe, None)
         audited = load_flight(
             self.system,
             fid,

@@ -87,6 +87,9 @@ def run_replay(
         with status(text) if status is not None else nullcontext():
             lo, hi = bound.at_many(safe.grid.points())
             safe = safe.with_sampled(system, lo, hi, wanted)
+    problem = safe.problem(system, sampled=settings.supervision.rule == "sampled")
+    if problem is not None:
+        raise UsageError(f"--safe-set {inputs.safe_set}: {problem}")
     logs_of = {f.flight_id: f.log for f in ingested.flights}
 
     def plant_for(flight: RecordedFlight) -> Plant:

@@ -140,6 +140,11 @@ def _side_task(task: SideTask) -> dict[str, Any]:
     out[f"kernel_converged_{side}"] = sol.converged
     if recorded:
         safe = SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
+        out[f"sampled_volume_{side}"] = safe.sampled_volume
+        problem = safe.problem(system)
+        out[f"kernel_problem_{side}"] = problem
+        if problem is not None:  # no contraction count from a W nobody could switch on
+            return out
         bound = _GPBound(system, c, gp, m, chosen)
         count = 0
         for flight in recorded:
@@ -191,9 +196,10 @@ def safety_check(
                                strict=True):  # fmt: skip
         merged.setdefault(channel, {}).update(values)
     out: dict[str, Any] = {}
-    order = ("mean_width_before", "mean_width_after", "kernel_volume_before",
-             "kernel_converged_before", "contractions_before", "kernel_volume_after",
-             "kernel_converged_after", "contractions_after")  # fmt: skip
+    order = tuple(f"{key}_{side}" for side in ("before", "after")
+                  for key in ("kernel_volume", "kernel_converged", "sampled_volume",
+                              "kernel_problem", "contractions"))  # fmt: skip
+    order = ("mean_width_before", "mean_width_after", *order)
     for channel, both in merged.items():
         out[channel] = {key: both[key] for key in order if key in both}
         if not kernel[channel]:

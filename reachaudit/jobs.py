@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .core.errors import UsageError
+from .core.errors import InputError, UsageError
 from .core.executors import Executor
 from .core.progress import Reporter
 from .kernels.grid import Grid
@@ -188,7 +188,8 @@ class KernelSettings:
     """One kernel: the grid (None: the system file's), the solver's preset (``fast`` or
     ``accurate``), tolerance and precision; the control period [s] of the sampled-data
     kernel (None: the system's command rate; 0: none); D from a ``disturbance`` table, or
-    the prior D0 with its width scaled by ``prior_scale``."""
+    the prior D0 with its width scaled by ``prior_scale``; ``keep_unusable``: write a safe
+    set that no supervisor can switch on (:meth:`SafeSet.problem`) instead of refusing."""
 
     grid: tuple[int, ...] | None = None
     accuracy: str = "accurate"
@@ -197,6 +198,7 @@ class KernelSettings:
     period: float | None = None
     disturbance: Path | None = None
     prior_scale: float = 1.0
+    keep_unusable: bool = False
 
 
 @dataclass(frozen=True)
@@ -208,6 +210,7 @@ class KernelResult:
     safe: SafeSet
     box: DisturbanceBox
     sampled: SampledSettings | None
+    problem: str | None = None
 
     def summary(self, out: Path) -> dict[str, Any]:
         """The ``--json`` summary."""
@@ -216,6 +219,7 @@ class KernelResult:
             "safe_set": str(out), "converged": sol.converged, "iterations": sol.iterations,
             "residual": sol.residual, "volume_fraction": self.safe.volume_fraction,
             "seconds": sol.seconds, "disturbance": self.box.source,
+            "usable": self.problem is None, "problem": self.problem,
         }  # fmt: skip
         return doc | ({"sampled": self.safe.meta["sampled"]} if self.sampled else {})
 
@@ -250,8 +254,12 @@ def run_kernel(
     solution = solve(model, grid, box, solver, progress)
     with (status or (lambda _: nullcontext()))("sampled-data kernel"):
         safe = SafeSet.from_solution(model, solution, sampled=sampled)
+    problem = safe.problem(model, sampled=sampled is not None)
+    if problem is not None and not s.keep_unusable:
+        raise InputError(f"{out} not written: {problem} (--keep-unusable writes it anyway, "
+                         "for a look; replay and audit refuse it)")  # fmt: skip
     safe.save(out)
-    return KernelResult(solution, safe, box, sampled)
+    return KernelResult(solution, safe, box, sampled, problem)
 
 
 @dataclass(frozen=True)

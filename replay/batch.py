@@ -114,6 +114,7 @@ def replay_flights(
     doc: dict[str, Any] = {
         "system": system.name,
         "safe_set": safe_set.meta.get("disturbance"),
+        "kernel": safe_set.validity(),
         "bound": bound.source,
         "settings": {"desired": s.desired, "seed": s.seed, "rule": s.rule,
                      "threshold": s.threshold, "lambda_L": system.lambda_L,

@@ -65,7 +65,11 @@ def compute_kernel(
     sol = solve(system, grid, box, SolverSettings.with_accuracy(accuracy))
     if not sol.converged:
         raise ReachauditError(f"kernel {shape} did not converge (residual {sol.residual:.2e})")
-    return SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
+    safe = SafeSet.from_solution(system, sol, sampled=SampledSettings.for_system(system))
+    problem = safe.problem(system)
+    if problem is not None:
+        raise ReachauditError(f"kernel {shape}: {problem}")
+    return safe
 
 
 @dataclass

@@ -298,10 +298,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     doc.heading("Safe sets", then=doc.figure_height(figures["kernels"]))
     doc.figure(figures["kernels"])
     for k in result.kernels:
-        doc.para(
-            f"Omega_{k.index} ({k.source}): volume {k.volume_fraction:.3f} of the grid, "
-            f"{'converged' if k.converged else 'NOT converged'} after {k.iterations} steps."
-        )
+        doc.para(k.describe())
     first = figures["gps"][0] if figures["gps"] else None
     doc.heading("GP disturbance models", then=doc.figure_height(first) if first else 0.0)
     for fig in figures["gps"]:
@@ -383,6 +380,7 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "severity_rule": SEVERITY_RULE,
         "flights": flights,
         "flight_info": info,
+        "kernels": [k.record() for k in getattr(result, "kernels", [])],
         "failures": result.failures,
     }
     write_json(out / "summary.json", summary)

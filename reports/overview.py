@@ -93,9 +93,16 @@ def _volumes(result: Any) -> Any:
         {
             "k": [k.index for k in ks],
             "volume": [k.volume_fraction for k in ks],
+            "w_volume": [
+                k.sampled_volume if k.sampled_volume is not None else float("nan") for k in ks
+            ],
             "source": [k.source for k in ks],
             "converged": ["yes" if k.converged else "NO" for k in ks],
             "steps": [k.iterations for k in ks],
+            "settled": [
+                "none" if k.sampled_converged is None else "yes" if k.sampled_converged else "NO"
+                for k in ks
+            ],
         }
     )
     p = figure(
@@ -106,15 +113,26 @@ def _volumes(result: Any) -> Any:
         y_axis_label="fraction of the grid",
         tools="box_zoom,pan,reset,save",
     )
-    r = p.line("k", "volume", source=source, line_width=1.5)
+    r = p.line("k", "volume", source=source, line_width=1.5, legend_label="V >= 0 (kernel)")
     p.scatter("k", "volume", source=source, size=6)
+    p.line(
+        "k",
+        "w_volume",
+        source=source,
+        line_width=1.5,
+        color="#d62728",
+        legend_label="W >= 0 (per-period supervisors)",
+    )
+    p.scatter("k", "w_volume", source=source, size=6, color="#d62728")
+    p.legend.location = "bottom_right"
     p.add_tools(
         HoverTool(
             renderers=[r],
             tooltips=[
                 ("Omega", "@k (@source)"),
-                ("volume", "@volume{0.000}"),
-                ("converged", "@converged after @steps steps"),
+                ("V >= 0", "@volume{0.000}"),
+                ("V converged", "@converged after @steps steps"),
+                ("W >= 0", "@w_volume{0.000} (settled: @settled)"),
             ],
         )
     )

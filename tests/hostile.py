@@ -118,3 +118,33 @@ def bag1_bomb(path: Path, size: int, lie: bool = False) -> Path:
     )  # fmt: skip
     path.write_bytes(magic + bag_header + chunk + conn + info)
     return path
+
+
+ULOG_MAGIC = b"ULog\x01\x12\x35\x01" + struct.pack("<Q", 0)
+
+
+def _ulog_message(kind: str, body: bytes) -> bytes:
+    return struct.pack("<HB", len(body), ord(kind)) + body
+
+
+def ulog(path: Path, formats: list[str], added: list[str], data: int = 0) -> Path:
+    """A ULog of the ``formats`` ("name:type field;...") and a subscription ('A') per name
+    of ``added``, then ``data`` data messages of 8 zero bytes for the first one."""
+    parts = [ULOG_MAGIC]
+    parts += [_ulog_message("F", f.encode()) for f in formats]
+    parts += [_ulog_message("A", struct.pack("<BH", 0, i) + name.encode())
+              for i, name in enumerate(added)]  # fmt: skip
+    parts += [_ulog_message("D", struct.pack("<H", 0) + struct.pack("<Q", k)) for k in range(data)]
+    path.write_bytes(b"".join(parts))
+    return path
+
+
+def ulog_nested(path: Path, outer: int, inner: int) -> Path:
+    """The format bomb: ``outer`` structs of ``inner`` floats, about 170 bytes."""
+    return ulog(path, [f"inner:float[{inner}] x;",
+                       f"outer:uint64_t timestamp;inner[{outer}] a;"], ["outer"], 1)  # fmt: skip
+
+
+def ulog_cyclic(path: Path) -> Path:
+    """A format that holds itself, through another."""
+    return ulog(path, ["a:uint64_t timestamp;b x;", "b:uint64_t timestamp;a y;"], ["a"], 1)

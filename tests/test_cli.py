@@ -145,7 +145,7 @@ def test_paper_fig1_then_replay_a_recorded_run_under_the_learned_policy(tmp_path
     desired controller, under both supervisors."""
     out = tmp_path / "fig1"
     args = ["paper", "fig1", "--out", str(out), "--seeds", "1", "--duration", "10",
-            "--grid", "11,11,11,11"]  # fmt: skip
+            "--grid", "17,17,16,17"]  # fmt: skip
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "fig1.json").read_text())

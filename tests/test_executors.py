@@ -178,7 +178,7 @@ def test_dask_local_cluster_runs_and_retries_a_killed_worker(tmp_path: Path) -> 
 
 # ---- a small campaign through the CLI ---------------------------------------------------
 
-GRID = "21,21,15"
+GRID = "31,31,15"
 
 
 @pytest.fixture(scope="module")

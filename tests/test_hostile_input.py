@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hostile import bag1_bomb, mcap_bomb
+from hostile import bag1_bomb, mcap_bomb, ulog_cyclic, ulog_nested
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
 from reachaudit.core.cache import INDEX, Cache
-from reachaudit.core.errors import LimitError
+from reachaudit.core.errors import LimitError, OutputError
 from reachaudit.pipeline.containers import read_log
 from reachaudit.pipeline.limits import MiB, ReadLimits
 from reachaudit.pipeline.profiles import ProfileError, load_profile
@@ -155,6 +155,42 @@ def test_a_bomb_after_the_summary_is_cut_is_refused_too(tmp_path: Path) -> None:
     bomb = mcap_bomb(tmp_path / "bomb.mcap", 64 * MiB, lie=True, cut=True)
     with pytest.raises(LimitError, match="decompresses to more than"):
         read_log(bomb, {"/quad/pose": ["pose.position.z"]}, ReadLimits(chunk_bytes=8 * MiB))
+
+
+@pytest.mark.parametrize("outer, inner", [(65535, 65535), (1000, 1000), (50, 1001)])
+def test_a_ulog_format_bomb_is_refused_before_pyulog_flattens_it(
+    tmp_path: Path, outer: int, inner: int
+) -> None:
+    """Formats of ``outer`` structs of ``inner`` floats in about 170 bytes: pyulog would
+    build one Python object per scalar (1 GB in 120 s at 65535^2, 740 MiB in 41 s at
+    1000^2); counted from the definitions first and refused in bounded memory and time."""
+    bomb = ulog_nested(tmp_path / "bomb.ulg", outer, inner)
+    assert bomb.stat().st_size < 200
+    code = (
+        f"try:\n    read_log({str(bomb)!r}, {{'outer': ['timestamp']}})\n"
+        "except Exception as exc:\n    print(type(exc).__name__, exc)\n"
+    )
+    peak, out = _peak_rss_mib_of(code)
+    assert "LimitError" in out and "flatten to more than" in out and str(bomb) in out, out
+    assert peak < 64, out
+
+
+def test_a_self_nesting_ulog_format_is_bad_input_not_a_recursion(tmp_path: Path) -> None:
+    bomb = ulog_cyclic(tmp_path / "cycle.ulg")
+    res = runner.invoke(app, ["ingest", str(bomb), "--system", "quadrotor", "--profile",
+                              "px4-quadrotor", "--out", str(tmp_path / "o")])  # fmt: skip
+    assert res.exit_code == 2 and "nests itself (a -> b -> a)" in _said(res), res.output
+
+
+def test_a_real_ulog_is_far_below_the_format_limits() -> None:
+    """The bundled PX4 hop: every subscription flattened, against the limit."""
+    from reachaudit.pipeline.ulog import check_layout, walk
+
+    log = Path(__file__).parent / "fuzz_corpus" / "px4_hop.ulg"
+    layout = walk(log.read_bytes())
+    check_layout(log, layout, ReadLimits())
+    with pytest.raises(LimitError, match="flatten"):
+        check_layout(log, layout, ReadLimits(schema_fields=100))
 
 
 @pytest.mark.parametrize("lie", [False, True])
@@ -372,6 +408,22 @@ def test_a_damaged_cache_entry_is_reported_and_rebuilt(tmp_path: Path, damage: s
     with np.load(folder / "v.npz") as f, np.load(io_bytes(clean["v.npz"])) as g:
         assert np.array_equal(f["V"], g["V"])
     assert Cache(tmp_path).find("s", "k") == folder  # whole again
+
+
+def test_a_damaged_entry_in_a_read_only_cache_is_never_a_result(tmp_path: Path, monkeypatch):
+    """The cache cannot move the damaged entry aside nor build a new one (read-only; the
+    tests run as root, where chmod stops nothing, so the file system's refusals are
+    stood in for): an error naming the entry, never its content."""
+    first = Cache(tmp_path).get_or_build("s", "k", _build)
+    (first / "a.json").write_text('{"verdict": "PASS", "violations": 987654}')
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Read-only file system")
+
+    monkeypatch.setattr(Path, "rename", refuse)
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    with pytest.raises(OutputError, match=r"damaged .* no result is taken from it"):
+        Cache(tmp_path).get_or_build("s", "k", _build)
 
 
 def io_bytes(data: bytes):

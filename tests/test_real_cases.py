@@ -22,7 +22,7 @@ HYDRA = REAL / "jsk_hydra_2015-01-12-17-06-03.bag"
 CUB = REAL / "cognipilot_cubs2_cub_stabilize_2025_11_13.mcap"
 JAY = REAL / "ethz_jay_sysid_2017-04-10-10-09-32.bag"
 #: Coarse grids: quadrotor_thrust (z, vz, thr) and the cart-pole.
-THRUST_GRID, CART_GRID = "23,21,12", "15,15,16,15"
+THRUST_GRID, CART_GRID = "23,21,12", "17,17,16,17"
 
 pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason=f"no real logs at {REAL}")
 runner = CliRunner()

@@ -127,7 +127,7 @@ def test_every_superlevel_set_of_W_is_invariant_for_a_held_control(di_kernels) -
 
 def test_safe_set_file_keeps_the_sampled_kernel(tmp_path: Path) -> None:
     q = load_system("quadrotor")
-    sol = solve(q, Grid.for_system(q, (21, 21, 15)), settings=SolverSettings.with_accuracy("fast"))
+    sol = solve(q, Grid.for_system(q, (31, 31, 15)), settings=SolverSettings.with_accuracy("fast"))
     safe = SafeSet.from_solution(q, sol, sampled=SampledSettings.for_system(q))
     again = SafeSet.from_solution(q, sol, sampled=SampledSettings.for_system(q))
     np.testing.assert_array_equal(safe.W, again.W)  # seeded, the same inputs give the same W

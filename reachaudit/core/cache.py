@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
+from .errors import OutputError
 from .outputs import fsync_dir, fsync_tree, sha256_file, write_with
 
 log = logging.getLogger("reachaudit")
@@ -190,11 +191,17 @@ class Cache:
             fsync_tree(tmp)
             tmp.rename(final)
             fsync_dir(final.parent)
-        except OSError:
+        except OSError as exc:
             _remove(tmp)
             if not final.is_dir():
                 raise
-            # another worker finished it first
+            problem = check(final)  # another worker's finished build, or the damaged one
+            if problem is not None:
+                raise OutputError(
+                    f"cache entry {final} is damaged ({problem}) and could not be built again "
+                    f"({exc.strerror or exc}): make the cache writable or remove the entry; "
+                    "no result is taken from it"
+                ) from None
         except BaseException:
             _remove(tmp)
             raise

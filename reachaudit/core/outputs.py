@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import stat
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -21,6 +22,8 @@ from typing import Any
 
 import numpy as np
 import polars as pl
+
+from .errors import InputError
 
 #: Characters allowed in a file or folder name made from a user's string.
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
@@ -52,12 +55,29 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def walk_tree(folder: Path) -> list[Path]:
+    """Every entry below ``folder`` (files, folders, links and the rest), without
+    following a symbolic link anywhere."""
+    out = []
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        out += [Path(root) / name for name in (*dirs, *files)]
+    return out
+
+
 def sha256_tree(folder: Path) -> str:
     """SHA-256 of a folder: of the lines ``<sha256>  <relative path>`` of its files in
     path order, which is what ``cd F && find . -type f -printf '%P\\n' | LC_ALL=C sort |
-    xargs -d '\\n' sha256sum | sha256sum`` prints."""
+    xargs -d '\\n' sha256sum | sha256sum`` prints. Refuses a folder holding a link or
+    anything but files and folders (nothing outside it is read)."""
     folder = Path(folder)
-    names = sorted(_relative(p, folder) for p in folder.rglob("*") if p.is_file())
+    names = []
+    for p in walk_tree(folder):
+        mode = os.lstat(p).st_mode
+        if stat.S_ISREG(mode):
+            names.append(_relative(p, folder))
+        elif not stat.S_ISDIR(mode):
+            raise InputError(f"{p}: a link or special file inside a folder: not read")
+    names.sort()
     lines = b"".join(
         sha256_file(folder / os.fsdecode(n)).encode() + b"  " + n + b"\n" for n in names
     )
