@@ -20,7 +20,7 @@ from .. import __version__
 from ..core.cache import Cache
 from ..core.cache import digest as cache_digest
 from ..core.executors import Executor, SerialExecutor, run_stage
-from ..core.outputs import safe_name, sha256_log, staged_folder, write_json
+from ..core.outputs import safe_name, save_parquet, sha256_log, staged_folder, write_json
 from ..core.progress import Reporter
 from ..core.runs import RESERVED
 from ..systems import System
@@ -121,9 +121,9 @@ def _flight_id(path: Path, metadata: dict[str, str], taken: set[str]) -> str:
 
 def _write_flight(out: Path, flight_id: str, tables: FlightTables) -> Path:
     with staged_folder(out / flight_id) as staging:
-        tables.signals.write_parquet(staging / "signals.parquet")
+        save_parquet(tables.signals, staging / "signals.parquet")
         if tables.residuals is not None:
-            tables.residuals.write_parquet(staging / "residuals.parquet")
+            save_parquet(tables.residuals, staging / "residuals.parquet")
     return out / flight_id
 
 
@@ -184,9 +184,9 @@ def _read_task(task: ReadTask) -> dict[str, Any]:
 
     def build(folder: Path) -> None:
         tables, metadata, info = ingest_one(system, profile, path)
-        tables.signals.write_parquet(folder / "signals.parquet")
+        save_parquet(tables.signals, folder / "signals.parquet")
         if tables.residuals is not None:
-            tables.residuals.write_parquet(folder / "residuals.parquet")
+            save_parquet(tables.residuals, folder / "residuals.parquet")
         doc = {"metadata": metadata, "info": info, "report": tables.report}
         (folder / "read.json").write_text(json.dumps(doc, default=str))
 
@@ -284,7 +284,7 @@ def ingest_logs(
     )  # fmt: skip
     with staged_folder(out / "batches") as batch_dir:
         for b in batches:
-            b.table.write_parquet(batch_dir / f"batch_{b.index}.parquet")
+            save_parquet(b.table, batch_dir / f"batch_{b.index}.parquet")
     result.batches = [
         {
             "batch": b.index,

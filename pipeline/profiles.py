@@ -122,28 +122,96 @@ def _parse_index(text: str, where: str) -> tuple[int | None, int | None]:
         raise ProfileError(f"{where}: index {text!r} is not 'a:b' or 'k'") from None
 
 
+#: The TOML types each key of a variable takes (a string is never a boolean or a number).
+_TYPES: dict[str, tuple[type, ...]] = {
+    "topic": (str,), "field": (str,), "reduce": (str,), "index": (str, int),
+    "select": (dict,), "scale": (int, float), "offset": (int, float), "time": (str,),
+    "hold": (bool,), "optional": (bool,), "derivative_of": (str,), "use": (str,),
+    "unit": (str,), "lag_of": (str,), "time_constant": (str,),
+}  # fmt: skip
+#: The largest profile read [bytes].
+MAX_PROFILE_BYTES = 1 << 20
+
+
+def _typed(spec: dict[str, Any], where: str) -> None:
+    """Refuse a value of the wrong TOML type, naming the key and what it takes."""
+    for key, value in spec.items():
+        kinds = _TYPES[key]
+        wrong = isinstance(value, bool) and bool not in kinds
+        if wrong or not isinstance(value, kinds):
+            names = " or ".join(
+                {
+                    str: "a string",
+                    int: "an integer",
+                    float: "a number",
+                    bool: "true or false",
+                    dict: "a table",
+                }[k]
+                for k in kinds
+            )
+            raise ProfileError(f"{where}.{key} = {value!r}: must be {names}")  # fmt: skip
+        if isinstance(value, float) and not np.isfinite(value):
+            raise ProfileError(f"{where}.{key} = {value!r}: must be finite")
+
+
+def _read_text(read: Any, where: str) -> str:
+    """A profile's text (UTF-8, at most :data:`MAX_PROFILE_BYTES`)."""
+    data = read()
+    if len(data) > MAX_PROFILE_BYTES:
+        raise ProfileError(f"{where}: {len(data)} bytes, more than a profile may hold "
+                           f"({MAX_PROFILE_BYTES})")  # fmt: skip
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProfileError(
+            f"{where}: not UTF-8 text (byte {exc.start}): save it as UTF-8"
+        ) from None
+
+
+def _cycle(variables: dict[str, Variable], name: str) -> list[str] | None:
+    """The chain of ``derivative_of`` from ``name`` if it comes back on itself."""
+    chain = [name]
+    while (up := variables[chain[-1]].derivative_of) is not None and up in variables:
+        if up in chain:
+            return [*chain[chain.index(up) :], up]
+        chain.append(up)
+    return None
+
+
 def load_profile(profile: str | Path) -> Profile:
     """A built-in profile by system name (``quadrotor``) or a profile file."""
     if isinstance(profile, str) and not Path(profile).exists() and "/" not in profile:
         ref = resources.files("reachaudit.data") / "profiles" / f"{profile}.toml"
         if not ref.is_file():
             raise ProfileError(f"no built-in profile {profile!r} and no such file")
-        text, where = ref.read_text(), f"<builtin profile {profile}>"
+        where = f"<builtin profile {profile}>"
+        text = _read_text(ref.read_bytes, where)
     else:
         path = Path(profile)
         if not path.is_file():
             raise ProfileError(f"profile {str(profile)!r}: no such file")
-        text, where = path.read_text(), str(path)
+        text, where = _read_text(path.read_bytes, str(path)), str(path)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{where}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ProfileError(f"{where}: nested too deeply to be a profile") from None
+    tables = doc.get("variables", {})
+    if not isinstance(tables, dict):
+        raise ProfileError(f"{where}: variables must be a table ([variables.NAME])")
+    for key in ("name", "system"):
+        if key in doc and not isinstance(doc[key], str):
+            raise ProfileError(f"{where}: {key} = {doc[key]!r}: must be a string")
     variables: dict[str, Variable] = {}
-    for name, spec in doc.get("variables", {}).items():
+    for name, spec in tables.items():
         vwhere = f"{where}: variables.{name}"
+        if not isinstance(spec, dict):
+            raise ProfileError(f"{vwhere}: must be a table of keys")
         unknown = set(spec) - _KEYS
         if unknown:
             raise ProfileError(f"{vwhere}: unknown keys {sorted(unknown)}")
+        _typed(spec, vwhere)
         if ("topic" in spec) != ("field" in spec):
             raise ProfileError(f"{vwhere}: give both topic and field, or neither")
         if "topic" not in spec and "derivative_of" not in spec and "lag_of" not in spec:
@@ -158,8 +226,13 @@ def load_profile(profile: str | Path) -> Profile:
         if reduce not in (None, "mean", "select", "index"):
             raise ProfileError(f"{vwhere}: reduce must be mean, select or index")
         select = spec.get("select")
-        if reduce == "select" and (not isinstance(select, dict) or set(select) != {"by", "equals"}):
-            raise ProfileError(f'{vwhere}: reduce = "select" needs select = {{by, equals}}')
+        if reduce == "select" and (
+            not isinstance(select, dict) or set(select) != {"by", "equals"}
+            or not all(isinstance(x, str | int) and not isinstance(x, bool)
+                       for x in select.values())
+        ):  # fmt: skip
+            raise ProfileError(f'{vwhere}: reduce = "select" needs select = {{by, equals}}, '
+                               "strings")  # fmt: skip
         if spec.get("time", "auto") not in ("auto", "header", "log"):
             raise ProfileError(f"{vwhere}: time must be auto, header or log")
         if spec.get("use", "log") not in ("log", "derivative"):
@@ -184,6 +257,10 @@ def load_profile(profile: str | Path) -> Profile:
     for v in variables.values():
         if v.derivative_of is not None and v.derivative_of not in variables:
             raise ProfileError(f"{where}: {v.name} is the derivative of unknown {v.derivative_of}")
+        if v.derivative_of is not None and (loop := _cycle(variables, v.name)) is not None:
+            raise ProfileError(f"{where}: derivative_of goes round in a circle "
+                               f"({' -> '.join(loop)}): a variable is the derivative of "
+                               "another, never of itself")  # fmt: skip
         if v.lag_of is not None and variables.get(v.lag_of, v).topic is None:
             raise ProfileError(f"{where}: {v.name} lags {v.lag_of}, which no topic gives")
     if "system" not in doc:

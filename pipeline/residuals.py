@@ -47,6 +47,8 @@ class FlightTables:
 #: The most resampled samples one log may give (14 h at 100 Hz, 83 min at 1 kHz; the
 #: tables and filters of that many take about 2 GB).
 MAX_SAMPLES = 5_000_000
+#: The fewest resampled rows a flight may have.
+MIN_ROWS = 20
 
 
 def _valid_range(system: System, name: str) -> tuple[float, float]:
@@ -471,6 +473,14 @@ def flight_tables(
     rate = profile.rate
     dt = 1.0 / rate
     samples = sum((b - a) * rate for a, b in segs)
+    if samples < MIN_ROWS:
+        seconds = sum(b - a for a, b in segs)
+        raise LogError(
+            path,
+            f"{seconds:.1f} s of flight at the profile's rate of {rate:g} Hz is {samples:.0f} "
+            f"rows, fewer than the {MIN_ROWS} an analysis needs: raise the profile's rate "
+            "(about that of the logged states)",
+        )
     if samples > MAX_SAMPLES:
         seconds = sum(b - a for a, b in segs)
         raise LimitError(

@@ -193,6 +193,8 @@ def read_ulog(path: Path, requests: Mapping[str, Sequence[str]], limits: ReadLim
         if d is None:
             continue
         arrays = d.data
+        if "timestamp" not in arrays:
+            raise LogError(path, f"messages of type {name} have no timestamp field", topic)
         fields: dict[str, list[Any]] = {}
         for p in requests[topic]:
             values = _field(arrays, p)

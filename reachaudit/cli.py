@@ -86,6 +86,10 @@ def _fail(ctx: Any, line: str, code: int) -> None:
 warnings_to(err)
 
 
+#: Whether this invocation asked for ``--debug`` (for code that has no click context).
+_DEBUG = {"on": False}
+
+
 def _debug(ctx: Any) -> bool:
     return bool(ctx.meta.get("debug")) or os.environ.get("REACHAUDIT_DEBUG", "") not in ("", "0")
 
@@ -102,6 +106,20 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+
+def _interrupted(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_as_interrupt() -> None:
+    """SIGTERM (a scheduler's stop, ``kill``) ends a run as Ctrl-C does: workers stopped,
+    nothing half-written left looking current, exit 130."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupted)
 
 
 def _version(value: bool) -> None:
@@ -121,8 +139,12 @@ def main(
 ) -> None:
     """reachaudit: was this flight safe, would it have been under a learned supervisor?"""
     ctx.meta["debug"] = ctx.meta.get("debug", False) or debug
+    _DEBUG["on"] = bool(ctx.meta["debug"])
+    _terminate_as_interrupt()
     if config is not None:
-        ctx.default_map = opt.load_config(config)
+        doc = opt.load_config(config)
+        opt.check_config(doc, ctx.command.commands, config)
+        ctx.default_map = doc
 
 
 def _run(
@@ -131,13 +153,39 @@ def _run(
     """Run a command body and return its exit code; with ``out``, as the one run of
     ``command`` on ``inputs`` that owns that output folder
     (:func:`reachaudit.core.runs.run_folder`)."""
-    if out is None:
-        return int(fn() or 0)
-    from .core.runs import run_folder
+    from .core.executors import take_bugs
 
-    with run_folder(out, command, inputs or []) as outcome:
-        outcome["exit_code"] = int(fn() or 0)
-    return outcome["exit_code"]
+    take_bugs()
+    try:
+        if out is None:
+            return _after_bugs(int(fn() or 0))
+        from .core.runs import run_folder
+
+        with run_folder(out, command, inputs or []) as outcome:
+            outcome["exit_code"] = _after_bugs(int(fn() or 0))
+        return outcome["exit_code"]
+    except ReachauditError:
+        if _after_bugs(0) == 3:  # a stage failed for want of a task that failed by a bug
+            raise typer.Exit(3) from None
+        raise
+
+
+def _after_bugs(code: int) -> int:
+    """``code``, or exit 3 when a task of the run failed by a bug (its traceback shown
+    under ``--debug``); the other tasks' results are written as usual."""
+    from .core.executors import take_bugs
+
+    bugs = take_bugs()
+    if not bugs:
+        return code
+    debug = _DEBUG["on"] or os.environ.get("REACHAUDIT_DEBUG", "") not in ("", "0")
+    for stage, label, bug in bugs:
+        if debug:
+            err.print(escape(bug.trace))
+        err.print(f"[red]internal error[/] in {stage} of {escape(label)}: {escape(str(bug))}")
+    err.print(f"{len(bugs)} task(s) failed by a bug in reachaudit, not by their input"
+              + ("" if debug else ": rerun with --debug for the tracebacks"))  # fmt: skip
+    return 3
 
 
 @contextmanager

@@ -3,6 +3,7 @@ the options that several commands share (CLI.md)."""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from enum import StrEnum
 from pathlib import Path
@@ -278,7 +279,41 @@ def load_config(path: Path) -> dict[str, Any]:
     """``--config``: options from a TOML file, one table per command (``[simulate]
     seed = 3``), as typer's default map."""
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise UsageError(f"cannot read config {path}: {exc}") from None
-    return {k.replace("-", "_"): v for k, v in doc.items()}
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"config {path}: not UTF-8 text (byte {exc.start})") from None
+    except RecursionError:
+        raise UsageError(f"config {path}: nested too deeply to be a config") from None
+    for name, table in doc.items():
+        if not isinstance(table, dict):
+            raise UsageError(f"config {path}: {name} = {table!r}: each command's options go "
+                             f"in a table of its own ([{name}])")  # fmt: skip
+    return {k.replace("-", "_"): {o.replace("-", "_"): v for o, v in t.items()}
+            for k, t in doc.items()}  # fmt: skip
+
+
+def check_config(doc: dict[str, Any], commands: dict[str, Any], path: Path) -> None:
+    """Refuse, naming the table and key, a ``--config`` entry that names no command or
+    option of ``commands`` (click commands by name), or whose TOML type cannot be the
+    option's: a flag takes true or false, and nothing else takes true or false."""
+    names = {n.replace("-", "_"): c for n, c in commands.items()}
+    for command, table in doc.items():
+        if command not in names:
+            raise UsageError(f"config {path}: [{command}] is not a command "
+                             f"({', '.join(sorted(names))})")  # fmt: skip
+        params = {p.name: p for p in names[command].params if p.name}
+        for key, value in table.items():
+            param = params.get(key)
+            if param is None:
+                raise UsageError(f"config {path}: [{command}] {key}: no such option of "
+                                 f"{command} (see reachaudit {command} --help)")  # fmt: skip
+            flag = bool(getattr(param, "is_flag", False))
+            if flag != isinstance(value, bool):
+                want = "true or false" if flag else f"a value for --{key.replace('_', '-')}"
+                raise UsageError(f"config {path}: [{command}] {key} = {value!r}: must be "
+                                 f"{want}")  # fmt: skip
+            if isinstance(value, float) and not math.isfinite(value):
+                raise UsageError(f"config {path}: [{command}] {key} = {value!r}: must be "
+                                 "finite")  # fmt: skip

@@ -105,10 +105,14 @@ def copy_out(entry: Path, target: Path) -> Path:
     the cache's index."""
 
     def copy(tmp: Path) -> None:
-        if entry.is_dir():
-            shutil.copytree(entry, tmp, ignore=shutil.ignore_patterns(INDEX))
-        else:
-            shutil.copyfile(entry, tmp)
+        try:
+            if entry.is_dir():
+                shutil.copytree(entry, tmp, ignore=shutil.ignore_patterns(INDEX))
+            else:
+                shutil.copyfile(entry, tmp)
+        except shutil.Error as exc:  # copytree's list of (source, target, why)
+            first = exc.args[0][0] if exc.args and exc.args[0] else (entry, tmp, str(exc))
+            raise OSError(f"cannot copy {first[0]} to {target}: {first[2]}") from None
 
     return write_with(target, copy)
 

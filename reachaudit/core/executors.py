@@ -73,16 +73,36 @@ def worker_env(threads: int) -> dict[str, str]:
 INPUT_ERRORS = (ReachauditError, OSError)
 
 
+class Bug(str):
+    """The message of a task that failed by a bug (not by its input), carrying the
+    worker's traceback as ``trace``: the batch goes on, and the command exits 3."""
+
+    trace: str = ""
+
+
+#: The bugs the stages of this process met, as (stage, label, bug), for the command line.
+_BUGS: list[tuple[str, str, Bug]] = []
+
+
+def take_bugs() -> list[tuple[str, str, Bug]]:
+    """The bugs met since the last call, and forget them."""
+    out = list(_BUGS)
+    _BUGS.clear()
+    return out
+
+
 def run_task(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
     """Call ``fn(item)`` in a worker: ``(True, value)``, or ``(False, message)`` if it
-    raised."""
+    raised (a :class:`Bug` for anything but bad input)."""
     try:
         return True, fn(item)
     except INPUT_ERRORS as exc:
         return False, str(exc)
     except Exception as exc:  # a bug: still reported, never fatal to the other items
         where = traceback.extract_tb(exc.__traceback__)[-1]
-        return False, f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"
+        bug = Bug(f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})")
+        bug.trace = traceback.format_exc()
+        return False, bug
 
 
 class ExecutorError(InputError):
@@ -362,6 +382,8 @@ def run_stage(
         results[done.index] = done
         if not done.ok:
             reporter.error(stage, labels[done.index], str(done.error))
+            if isinstance(done.error, Bug):
+                _BUGS.append((stage, labels[done.index], done.error))
         reporter.advance(stage, labels[done.index], done.ok)
     reporter.finish(stage)
     return [d for d in results if d is not None]

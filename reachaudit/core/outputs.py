@@ -188,10 +188,27 @@ def finite(value: Any) -> Any:
     return value
 
 
+_OS_ERROR = re.compile(r"\(os error (\d+)\)")
+
+
+def save_parquet(frame: pl.DataFrame, path: Path) -> Path:
+    """Write a table to ``path`` (in a folder being staged); an I/O failure inside
+    polars (a full disk) is raised as the :class:`OSError` it was, naming ``path``."""
+    try:
+        frame.write_parquet(path)
+    except pl.exceptions.PolarsError as exc:
+        found = _OS_ERROR.search(str(exc))
+        if found is None:
+            raise
+        code = int(found[1])
+        raise OSError(code, os.strerror(code), str(path)) from None
+    return path
+
+
 def write_parquet(path: Path, frame: pl.DataFrame) -> Path:
     """Write a table to ``path`` atomically."""
     with atomic_path(path) as tmp:
-        frame.write_parquet(tmp)
+        save_parquet(frame, tmp)
     return path
 
 
