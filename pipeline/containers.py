@@ -40,6 +40,8 @@ from . import bag1
 from .fastdecode import extract_group
 from .limits import Budget, ReadLimits
 
+_NAME, _ARRAY, _SEQUENCE = 2, 3, 4  # rosbags Nodetype of a field: another type, T[n], T[]
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG1_MAGIC = b"#ROSBAG V2.0\n"
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -195,7 +197,50 @@ class _Collector:
         return TopicData(self.topic, self.msgtype, log_ns, stamp_ns, values, self.connections)
 
 
-def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
+def check_type(store: Any, name: str, path: Path, topic: str, limits: ReadLimits) -> None:
+    """Refuse, before rosbags generates a deserialiser for it, a message type that holds
+    itself (directly, through another type or a sequence: the generator would recurse
+    without end), nests deeper than ``limits.schema_depth``, or whose fixed-size arrays
+    flatten to more than ``limits.schema_fields`` fields."""
+    flat: dict[str, int] = {}
+
+    def size(kind: int, detail: Any, trail: tuple[str, ...]) -> int:
+        if kind == _NAME:
+            return count(detail, trail)
+        if kind == _ARRAY:
+            return max(int(detail[1]), 1) * size(*detail[0], trail)
+        if kind == _SEQUENCE:
+            return size(*detail[0], trail)
+        return 1
+
+    def count(t: str, trail: tuple[str, ...]) -> int:
+        if t in flat:
+            return flat[t]
+        if t in trail:
+            loop = " -> ".join((*trail[trail.index(t) :], t))
+            raise LogError(path, f"message type {name} holds itself ({loop}): a damaged or "
+                           "hostile schema", topic)  # fmt: skip
+        if len(trail) >= limits.schema_depth:
+            raise LimitError(f"{path}: {topic}: message type {name} nests more than "
+                             f"{limits.schema_depth} levels deep (a damaged or hostile "
+                             "schema)")  # fmt: skip
+        total = 0
+        for _, (kind, detail) in store.fielddefs.get(t, ((), ()))[1]:
+            total += size(int(kind), detail, (*trail, t))
+            if total > limits.schema_fields:
+                break
+        flat[t] = total
+        return total
+
+    if count(name, ()) > limits.schema_fields:
+        raise LimitError(
+            f"{path}: {topic}: message type {name} flattens to more than "
+            f"{limits.schema_fields} fields, the limit per type (a damaged or hostile schema; "
+            "for a real one raise the profile's [limits] schema_fields)"
+        )
+
+
+def _mcap_codec(path: Path, schema: Any, channel: Any, limits: ReadLimits) -> _Codec:
     """How to decode one MCAP channel's messages."""
     enc = channel.message_encoding
     if enc == "json":
@@ -207,9 +252,11 @@ def _mcap_codec(path: Path, schema: Any, channel: Any) -> _Codec:
     try:
         if schema.encoding in ("ros2msg", "ros2idl") and enc == "cdr":
             store = schema_store(schema.encoding, text, name)
+            check_type(store, name, path, channel.topic, limits)
             return _Codec(lambda data: store.deserialize_cdr(data, name), store)
         if schema.encoding == "ros1msg" and enc == "ros1":
             store = schema_store("ros1msg", text, name)
+            check_type(store, name, path, channel.topic, limits)
             return _Codec(lambda data: store.deserialize_ros1(data, name), store, ros1=True)
     except TypesysError as exc:
         raise LogError(
@@ -391,7 +438,7 @@ def _read_mcap(
                 if schema is not None:
                     schemas.setdefault(schema.id, schema)
                 if channel.id not in codecs:
-                    codecs[channel.id] = _mcap_codec(path, schema, channel)
+                    codecs[channel.id] = _mcap_codec(path, schema, channel, limits)
                     name = _msgtype_name(schema.name) if schema is not None else "json"
                     col = collectors.get(channel.topic)
                     if col is None:
@@ -447,6 +494,7 @@ def _read_bag1_fast(
                 store = schema_store("ros1msg", conn.msgdef, conn.msgtype)
             except TypesysError as exc:
                 raise bag1.BagLayoutError(str(exc)) from None
+            check_type(store, conn.msgtype, path, conn.topic, limits)
 
             def decode(raw: bytes, store: Any = store, msgtype: str = conn.msgtype) -> Any:
                 return store.deserialize_ros1(raw, msgtype)
@@ -466,7 +514,11 @@ def _read_bag1_fast(
 
 
 def _read_rosbag(
-    path: Path, requests: Mapping[str, Sequence[str]], kind: str, refuse: str = ""
+    path: Path,
+    requests: Mapping[str, Sequence[str]],
+    kind: str,
+    limits: ReadLimits,
+    refuse: str = "",
 ) -> LogContents:
     """A bag through rosbags' ``AnyReader``; with ``refuse`` (why), only opened, for the
     precise error it gives, and otherwise refused."""
@@ -489,6 +541,7 @@ def _read_rosbag(
             col = collectors.get(conn.topic)
             if col is None:
                 msgtype = conn.msgtype
+                check_type(store, msgtype, path, conn.topic, limits)
 
                 def decode(raw: bytes, msgtype: str = msgtype) -> Any:
                     return reader.deserialize(raw, msgtype)
@@ -627,7 +680,7 @@ def read_log(
             # rosbags reads it, or says precisely what is wrong with it; a compressed one
             # it only opens, since it would decompress without a limit
             unbounded = f"{exc}; its chunks are compressed" if bag1.compressed_chunks(path) else ""
-            return _read_rosbag(path, requests, kind, refuse=unbounded)
+            return _read_rosbag(path, requests, kind, limits, refuse=unbounded)
     if kind == "PX4 ULog":
         from .ulog import read_ulog  # it builds on this module's types
 
@@ -640,4 +693,4 @@ def read_log(
                 check_log_path(f)
                 parts.append(_read_mcap(f, requests, limits))
             return _merge(path, kind, parts)
-    return _read_rosbag(path, requests, kind)
+    return _read_rosbag(path, requests, kind, limits)

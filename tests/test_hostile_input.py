@@ -348,12 +348,11 @@ def test_a_failed_run_leaves_nothing_that_looks_current(tmp_path: Path) -> None:
     out = tmp_path / "o"
     assert runner.invoke(app, ["ingest", str(GOOD), "--out", str(out)]).exit_code == 0
     assert json.loads((out / "complete.json").read_text())["exit_code"] == 0
-    (out / "summary.json").write_text("{}")  # as a previous audit left it
     res = runner.invoke(app, ["ingest", str(GOOD), "--profile", "/nonexistent.toml",
                               "--out", str(out)])  # fmt: skip
     assert res.exit_code == 2
     assert not (out / "complete.json").exists() and not (out / "ingest.json").exists()
-    assert not (out / "summary.json").exists() and (out / ".previous" / "summary.json").exists()
+    assert (out / ".previous" / "ingest.json").exists()  # the last run's, set aside
     assert runner.invoke(app, ["ingest", str(GOOD), "--out", str(out)]).exit_code == 0
     assert (out / "complete.json").exists() and not (out / ".previous").exists()
 
