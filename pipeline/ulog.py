@@ -57,6 +57,7 @@ class Layout:
     intact: int
     formats: dict[str, list[tuple[str, int, str]]]
     added: list[str]
+    data_start: int | None = None  # where the data section begins (None: never reached)
 
 
 _FORMAT, _ADD, _END_OF_DEFINITIONS = ord("F"), ord("A"), (ord("A"), ord("L"), ord("C"))
@@ -84,20 +85,21 @@ def walk(data: bytes) -> Layout:
     pos, end = HEADER_BYTES, len(data)
     formats: dict[str, list[tuple[str, int, str]]] = {}
     added: list[str] = []
-    definitions = True
+    definitions, data_start = True, None
     while pos + 3 <= end:
         size, kind = struct.unpack_from("<HB", data, pos)
         if kind == 0 or pos + 3 + size > end:
             break
         body = data[pos + 3 : pos + 3 + size]
-        definitions = definitions and kind not in _END_OF_DEFINITIONS
+        if definitions and kind in _END_OF_DEFINITIONS:
+            definitions, data_start = False, pos
         if definitions and kind == _FORMAT:
             name, _, spec = body.decode("utf-8", "replace").partition(":")
             formats[name] = [f for part in spec.split(";") if (f := _format_field(part))]
         elif kind == _ADD and size > 3:
             added.append(body[3:].decode("utf-8", "replace"))
         pos += 3 + size
-    return Layout(pos, formats, added)
+    return Layout(pos, formats, added, data_start)
 
 
 #: ULog's scalar types (a field of any other type names a nested format).
@@ -172,6 +174,11 @@ def read_ulog(path: Path, requests: Mapping[str, Sequence[str]], limits: ReadLim
     layout = walk(data)
     check_layout(path, layout, limits)
     intact = layout.intact
+    if layout.data_start is None and intact < size:
+        # pyulog's definitions reader steps back over a message that overruns the file
+        # and can loop there for ever: a log whose definitions are broken has no data
+        raise LogError(path, f"a damaged PX4 ULog: its definitions section breaks at byte "
+                             f"{intact} of {size}, before any data")  # fmt: skip
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its warnings
             ulog = ULog(io.BytesIO(data), None, True)  # every topic: 30 ms a MB

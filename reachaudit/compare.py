@@ -38,7 +38,7 @@ class AuditFolder:
         k = int(meta["omega"])
         path = self.path / "kernels" / f"omega_{k}.npz"
         safe = SafeSet.load(path)
-        kernel = KernelInfo.of(k, "", path, safe, None)
+        kernel = KernelInfo.of(k, "", path, safe, None, safe.problem(self.system))
         audited = load_flight(
             self.system,
             fid,

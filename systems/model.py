@@ -238,7 +238,11 @@ def system_file_text(system: str | Path) -> tuple[str, str]:
         raise SystemFileError(
             f"system {str(system)!r} is neither a built-in ({', '.join(BUILTIN)}) nor a file"
         )
-    return path.read_text(), str(path)
+    try:
+        return path.read_bytes().decode("utf-8"), str(path)
+    except UnicodeDecodeError as exc:
+        why = f"{path}: not UTF-8 text (byte {exc.start}): save it as UTF-8"
+        raise SystemFileError(why) from None
 
 
 def parse_system_spec(spec: str) -> tuple[str, str | None]:
@@ -290,6 +294,8 @@ def _build(text: str, where: str, variant: str | None) -> System:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SystemFileError(f"{where}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise SystemFileError(f"{where}: nested too deeply to be a system file") from None
     raw_constants = dict(doc.get("constants", {}))
     priors_override: dict[str, Any] = {}
     simulator = dict(doc.get("simulator", {}))

@@ -148,3 +148,11 @@ def ulog_nested(path: Path, outer: int, inner: int) -> Path:
 def ulog_cyclic(path: Path) -> Path:
     """A format that holds itself, through another."""
     return ulog(path, ["a:uint64_t timestamp;b x;", "b:uint64_t timestamp;a y;"], ["a"], 1)
+
+
+def ulog_broken_definitions(path: Path) -> Path:
+    """About 40 kB of valid formats, then a message of an unknown type that claims 20000
+    bytes with 100 left: pyulog steps back over it into the formats and loops for ever."""
+    ulog(path, [f"pad{i}:uint64_t timestamp;float x{i};" for i in range(1000)], [])
+    path.write_bytes(path.read_bytes() + struct.pack("<HB", 20000, ord("z")) + b"x" * 100)
+    return path

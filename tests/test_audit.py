@@ -220,7 +220,7 @@ def test_a_hostile_flight_name_stays_text_in_the_browser(hostile: Path) -> None:
 
 @pytest.mark.browser
 @needs_chromium
-def test_report_in_a_headless_browser(audited: Path) -> None:
+def test_report_in_a_headless_browser(audited: Path, tmp_path: Path) -> None:
     """No network request, no console error; the overview and a flight's panels are
     drawn, and zooming the flight's time axis moves every one of its panels."""
     with report_page(audited / "report.html") as visit:
@@ -239,7 +239,7 @@ def test_report_in_a_headless_browser(audited: Path) -> None:
         for i in range(images.count()):
             ok = images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0")
             assert ok, f"image {i} did not render"
-        page.screenshot(path=str(audited / "report.png"), full_page=False)
+        page.screenshot(path=str(tmp_path / "report.png"), full_page=False)  # not in the audit
     assert visit.external == [] and visit.errors == [] and visit.dialogs == []
 
 

@@ -154,3 +154,16 @@ def test_sigterm_is_an_interruption(tmp_path: Path) -> None:
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in stderr, stderr
     assert not (tmp_path / "k.npz").exists()
+
+
+@pytest.mark.parametrize("damage", ["deep", "utf16"])
+def test_a_malformed_system_file_is_exit_2(tmp_path: Path, damage: str) -> None:
+    text = (resources.files("reachaudit.data") / "systems" / "quadrotor.toml").read_text()
+    path = tmp_path / "sys.toml"
+    if damage == "deep":
+        path.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n" + text)
+    else:
+        path.write_bytes(b"\xff\xfe" + text.encode("utf-16-le"))
+    res = runner.invoke(app, ["kernel", "--system", str(path), "--out", str(tmp_path / "k.npz")])
+    said = _said(res)
+    assert res.exit_code == 2 and str(path) in said and "internal error" not in said, said

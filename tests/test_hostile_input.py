@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hostile import bag1_bomb, mcap_bomb, ulog_cyclic, ulog_nested
+from hostile import bag1_bomb, mcap_bomb, ulog_broken_definitions, ulog_cyclic, ulog_nested
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
 from reachaudit.core.cache import INDEX, Cache
 from reachaudit.core.errors import LimitError, OutputError
-from reachaudit.pipeline.containers import read_log
+from reachaudit.pipeline.containers import LogError, read_log
 from reachaudit.pipeline.limits import MiB, ReadLimits
 from reachaudit.pipeline.profiles import ProfileError, load_profile
 from reachaudit.systems import SystemFileError, load_system
@@ -180,6 +180,18 @@ def test_a_self_nesting_ulog_format_is_bad_input_not_a_recursion(tmp_path: Path)
     res = runner.invoke(app, ["ingest", str(bomb), "--system", "quadrotor", "--profile",
                               "px4-quadrotor", "--out", str(tmp_path / "o")])  # fmt: skip
     assert res.exit_code == 2 and "nests itself (a -> b -> a)" in _said(res), res.output
+
+
+def test_a_ulog_whose_definitions_break_is_refused_not_looped_over(tmp_path: Path) -> None:
+    """pyulog, given this file, seeks back and forth over the broken message for ever
+    (found by the fuzz campaign: 13 of 10,000 inputs); refused here from the header walk."""
+    import time
+
+    bad = ulog_broken_definitions(tmp_path / "broken.ulg")
+    start = time.perf_counter()
+    with pytest.raises(LogError, match="definitions section breaks at byte"):
+        read_log(bad, {"pad0": ["timestamp"]})
+    assert time.perf_counter() - start < 5
 
 
 def test_a_real_ulog_is_far_below_the_format_limits() -> None:
