@@ -162,6 +162,8 @@ class FlightAudit:
     traces: dict[str, pl.DataFrame] = field(repr=False)
     #: The depth below which an exit is within the evidence (replay/severity.py).
     tolerance: dict[str, float] | None = None
+    #: The one sentence on this flight (reports/headlines.py).
+    sentence: str = ""
 
 
 @dataclass
@@ -177,6 +179,7 @@ class UnauditedFlight:
     recorded: dict[str, Any] | None
     verdict: str
     verdict_reason: str
+    sentence: str = ""
 
 
 @dataclass
@@ -200,10 +203,37 @@ class AuditResult:
         return len(self.flights)
 
     @property
-    def unsafe(self) -> bool:
+    def supervised_unsafe(self) -> bool:
         """Whether any counterfactual replay FAILed: collided, or left K deeper than the
         evidence resolves (:mod:`reachaudit.replay.severity`)."""
         return any(f.verdicts.get(s) == "FAIL" for f in self.flights for s in SUPERVISORS)
+
+    @property
+    def recorded_unsafe(self) -> bool:
+        """Whether any recorded flight FAILed (audited or not)."""
+        return any(f.verdicts.get("recorded") == "FAIL" for f in self.flights) or any(
+            u.verdict == "FAIL" for u in self.unaudited
+        )
+
+    @property
+    def unsafe(self) -> bool:
+        """A safety finding: a recorded flight or a supervised replay FAILed
+        (:data:`reachaudit.reports.headlines.EXIT_RULE`)."""
+        return self.recorded_unsafe or self.supervised_unsafe
+
+    @property
+    def headline(self) -> str:
+        """The audit's first line (:mod:`reachaudit.reports.headlines`)."""
+        from .reports.headlines import audit_headline
+
+        recorded = [f.verdicts.get("recorded", "NOT JUDGED") for f in self.flights]
+        recorded += [u.verdict for u in self.unaudited]
+        supervised = {k: [f.verdicts[k] for f in self.flights if k in f.verdicts]
+                      for k in SUPERVISORS}  # fmt: skip
+        why = [f"{u.flight_id}: {u.reason}" for u in self.unaudited]
+        why += [f"{f.get('flight', f.get('log', '?'))}: {f['error']}" for f in self.failures]
+        total = self.flights_audited + len(self.unaudited)
+        return audit_headline(recorded, supervised, self.flights_audited, total, why)
 
 
 def causes(metrics: dict[str, Any]) -> str:
@@ -385,10 +415,16 @@ def _unaudited(system: System, profile: Profile, flight: Any, grid: Grid) -> Una
     except InputError as exc:
         return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, None,
                                "NOT JUDGED", f"not judged against K: {exc}")  # fmt: skip
+    from .reports.headlines import recorded_phrase
+
     metrics = logged_metrics(system, t, X)
     tolerance = exit_tolerance(system, grid, X)
     v, why = recorded_verdict(metrics, tolerance)
-    return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, metrics, v, why)
+    duration = float(t[-1] - t[0]) if len(t) > 1 else None
+    text = recorded_phrase(metrics, system.l_unit, duration, v)
+    sentence = f"{text[0].upper()}{text[1:]}; no supervisor replayed it ({reason})."
+    return UnauditedFlight(flight.flight_id, name, str(flight.log), reason, metrics, v, why,
+                           sentence)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -673,8 +709,13 @@ def load_flight(
             verdicts[kind], reasons[kind] = recorded_verdict(m, tolerance)
         else:
             verdicts[kind], reasons[kind] = verdict(m, info.usable, tolerance)
+    from .reports.headlines import flight_sentence
+
+    t = flight.t
+    duration = float(t[-1] - t[0]) if len(t) > 1 else None
+    sentence = flight_sentence(metrics, verdicts, system.l_unit, duration)
     return FlightAudit(flight_id, name, log, info.index, metrics, verdicts, reasons, traces,
-                       tolerance)  # fmt: skip
+                       tolerance, sentence)  # fmt: skip
 
 
 def _replays(

@@ -557,6 +557,7 @@ def paper(
     threshold: opt.ThresholdOpt = 0.0,
     alpha: Annotated[float, typer.Option(min=0.0, help="fig1: PGSD step size.")] = 0.003,
     horizon: Annotated[int, typer.Option(min=1, help="fig1: PGSD horizon in control ticks.")] = 50,
+    as_json: opt.SummaryOpt = False,
 ) -> None:
     """Re-run the paper's experiments, simulated end to end: the cart-pole learning of
     section V-A (fig1) and the quadrotor flights of V-B (fig3-fig5).
@@ -573,6 +574,11 @@ def paper(
             files = run_paper(figure, out, settings)
         err.print(f"paper {figure} in {time.perf_counter() - start:.0f} s: "
                   + ", ".join(str(f) for f in files))  # fmt: skip
+        if as_json:
+            found = [Path(f) for f in files if str(f).endswith(".json")]
+            doc = json.loads(found[0].read_text()) if found else {}
+            typer.echo(json.dumps({"figure": str(figure), "files": [str(f) for f in files],
+                                   "results": doc}, indent=2))  # fmt: skip
         return 0
 
     raise typer.Exit(_run(body, out, "paper"))
@@ -612,6 +618,22 @@ def _audit(
     return result, files
 
 
+def _audit_json(result: Any, files: dict[str, Path]) -> dict[str, Any]:
+    """What ``audit --json`` prints: the files, the headline, and per flight its verdicts
+    and its sentence (as summary.json)."""
+    flights = {f.flight_id: {"name": f.name, "sentence": f.sentence, "verdicts": f.verdicts}
+               for f in result.flights}  # fmt: skip
+    flights |= {u.flight_id: {"name": u.name, "sentence": u.sentence,
+                              "verdicts": {"recorded": u.verdict}, "not_replayed": u.reason}
+                for u in result.unaudited}  # fmt: skip
+    return {k: str(v) for k, v in files.items()} | {
+        "headline": result.headline, "unsafe": result.unsafe,
+        "recorded_unsafe": result.recorded_unsafe, "supervised_unsafe": result.supervised_unsafe,
+        "flights_audited": result.flights_audited, "flights": flights,
+        "failures": result.failures,
+    }  # fmt: skip
+
+
 @app.command()
 def audit(
     logs: opt.LogsArg,
@@ -633,11 +655,12 @@ def audit(
     as_json: opt.JsonOpt = False,
 ) -> None:
     """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
+    Exit code 1 when a recorded flight or a supervised replay FAILs, 2 when a log could not
+    be read or a flight not replayed (and nothing FAILed), 0 otherwise.
 
     Example: reachaudit audit data/sample/quadrotor/*.mcap --system quadrotor --out audit/
     """
     from .audit import AuditSettings
-    from .reports.audit_report import headline
 
     def body() -> int:
         _check_rule(rule, threshold)
@@ -646,14 +669,10 @@ def audit(
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             result, files = _audit(logs, system, profile, out, settings, workers, reporter)
         if as_json:
-            typer.echo(
-                json.dumps(
-                    {k: str(v) for k, v in files.items()}
-                    | {"unsafe": result.unsafe, "flights_audited": result.flights_audited}
-                )
-            )
+            typer.echo(json.dumps(_audit_json(result, files), indent=2))
+        colour = "red" if result.unsafe or result.flights_audited == 0 else "green"
+        err.print(f"[{colour}]{escape(result.headline)}[/]")
         if result.flights_audited == 0:
-            err.print(f"[red]{escape(headline(result))}[/]")
             return 2
         if result.unsafe:
             return 1
@@ -669,10 +688,14 @@ def demo(
     ),
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
     runs), and audit the paper's experiment 2 (2 quadrotor flights under a prior ten times
-    too small: the standard supervisor collides, the validated one does not).
+    too small: the standard supervisor collides, the validated one does not). The sample
+    flights are made to leave K: their FAILs are the demo's findings, printed as each
+    audit's headline. Exit code 0 when every case ran (not 1 for those FAILs), 2 when one
+    could not.
 
     Example: reachaudit demo --out reachaudit-demo
     """
@@ -682,19 +705,27 @@ def demo(
 
     def body() -> int:
         cases = demo_cases(out)
+        summary: dict[str, Any] = {}
         for case in cases:
             where = out / case.folder
-            with _engine(executor, jobs, None, False) as (workers, reporter):
-                result, _ = _audit(case.logs, case.system, None, where, AuditSettings(), workers,
-                                   reporter)  # fmt: skip
+            with _engine(executor, jobs, None, as_json) as (workers, reporter):
+                result, files = _audit(case.logs, case.system, None, where, AuditSettings(),
+                                       workers, reporter)  # fmt: skip
+                summary[case.folder] = _audit_json(result, files)
+                err.print(f"[bold]{escape(case.folder)}[/]: {escape(result.headline)}")
                 if case.gap:
                     diag = run_gap(result.system, result.ingested, where, GapSettings(), workers,
                                    reporter)  # fmt: skip
                     err.print(f"gap: {diag.doc['verdict']}")
+                    summary[case.folder]["gap"] = diag.doc["verdict"]
         reports = ", ".join(str(out / case.folder / "report.html") for case in cases)
         err.print(f"demo reports: {reports} (report.pdf beside each; gap.html and gap.pdf "
-                  "beside the first two)")  # fmt: skip
-        return 0
+                  "beside the first two). The sample flights are made to leave K: their "
+                  "FAILs are the findings, and the demo exits 0.")  # fmt: skip
+        if as_json:
+            typer.echo(json.dumps(summary, indent=2))
+        failed = any(doc["flights_audited"] == 0 for doc in summary.values())
+        return 2 if failed else 0
 
     raise typer.Exit(_run(body, out, "demo"))
 
@@ -759,6 +790,7 @@ def compare(
             "flights several audits share.",
         ),
     ] = None,
+    as_json: opt.SummaryOpt = False,
 ) -> None:
     """Put two or more audited flights side by side on the same axes.
 
@@ -770,11 +802,45 @@ def compare(
     from .compare import run_compare
 
     def body() -> int:
-        path = run_compare(audits, flight or [], out)
-        err.print(f"wrote {path}")
+        doc = run_compare(audits, flight or [], out)
+        for label, f in doc["flights"].items():
+            err.print(f"{escape(label)}: {escape(f['sentence'])}")
+        err.print(f"wrote {doc['html']} and {doc['json']}")
+        if as_json:
+            typer.echo(json.dumps(doc, indent=2))
         return 0
 
     raise typer.Exit(_run(body, out, "compare"))
+
+
+@app.command()
+def export(
+    audit: Annotated[
+        Path, typer.Argument(help="The output folder of `reachaudit audit`.", show_default=False)
+    ],
+    out: opt.OutOpt,
+    as_json: opt.SummaryOpt = False,
+) -> None:
+    """Write each audited flight as one MCAP file (DIR/<flight>.mcap) for Foxglove or
+    PlotJuggler: the recorded flight and each counterfactual replay as topics
+    (/recorded/..., /standard/..., /validated/...) of standard ROS 2 types (states,
+    controls, W, V_L, D(x)'s bounds; exits and collisions as log messages), on the log's
+    own clock.
+
+    Example: reachaudit export reachaudit-demo/quadrotor --out replays/
+    """
+    from .export import run_export
+
+    def body() -> int:
+        written = run_export(audit, out)
+        for fid, doc in written.items():
+            err.print(f"{escape(fid)}: {doc['mcap']} ({len(doc['topics'])} topics, "
+                      f"{doc['messages']} messages)")  # fmt: skip
+        if as_json:
+            typer.echo(json.dumps(written, indent=2))
+        return 0
+
+    raise typer.Exit(_run(body, out, "export", [audit]))
 
 
 @app.command("gap-validate", hidden=True)

@@ -11,9 +11,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .audit import FlightAudit, KernelInfo, load_flight
 from .core.errors import InputError, UsageError
+from .core.outputs import write_json
 from .kernels.safeset import SafeSet
 from .reports.compare_report import Compared, write_compare
 from .systems import System, load_system
@@ -134,7 +136,18 @@ def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:
     return [Compared(f"{label[id(a)]}/{fid}", a.system, *a.flight(fid)) for a, fid in chosen]
 
 
-def run_compare(folders: list[Path], flights: list[str], out: Path) -> Path:
-    """``compare.html`` in ``out``: the chosen flights of the audits in ``folders``."""
+def run_compare(folders: list[Path], flights: list[str], out: Path) -> dict[str, Any]:
+    """``compare.html`` and ``compare.json`` in ``out``: the chosen flights of the audits
+    in ``folders``; the JSON's content (each flight's label, sentence and verdicts, and
+    the files)."""
     audits = [load_audit(f) for f in folders]
-    return write_compare(choose(audits, flights), out / "compare.html")
+    chosen = choose(audits, flights)
+    html = write_compare(chosen, out / "compare.html")
+    doc = {
+        "flights": {c.label: {"sentence": c.flight.sentence, "verdicts": c.flight.verdicts,
+                              "omega": c.flight.omega} for c in chosen},
+        "html": str(html),
+        "json": str(out / "compare.json"),
+    }  # fmt: skip
+    write_json(out / "compare.json", doc)
+    return doc

@@ -20,11 +20,11 @@ from ..core.executors import Executor, SerialExecutor, every_value, run_stage
 from ..core.outputs import write_bytes, write_json
 from ..core.progress import Reporter
 from ..kernels.safeset import SafeSet
-from ..replay.supervisors import SUPERVISORS
 from ..systems.tables import DisturbanceTable
 from .figures import disturbance_figure, flight_figure, png_bytes, section_point, slices_figure
 from .flight_view import flight_figure as interactive_flight
 from .flight_view import flight_height
+from .headlines import EXIT_RULE
 from .interactive import Embedded, bokeh_js, embed
 from .overview import overview_figure, overview_height
 from .panels import FlightPanels, flight_panels
@@ -90,6 +90,30 @@ FLIGHT_HOW = (
     "dashed lines mark a re-run's exits on every panel. Beside: the re-runs in the plane "
     "of the first two states over the boundary of the safe set they were replayed under."
 )
+#: The same, for paper: nothing to drag or hover; the events are in the table below.
+FLIGHT_HOW_PRINT = (
+    "On one time axis: the recorded flight (grey, dotted) against K and its counterfactual "
+    "re-runs under the standard (orange, dashed) and the validated (blue, solid) "
+    "supervisor, crosses at exits from K (their causes in the table of events); V of each "
+    "re-run with the validated supervisor's critical level V_L; the disturbance the "
+    "validated supervisor measured against the band D(x), triangles where it contracted; "
+    "the desired and the applied control, shaded where the safe control u* acted. Dashed "
+    "vertical lines mark a re-run's exits on every panel. Beside: the re-runs in the plane "
+    "of the first two states over the boundary of their safe set."
+)
+#: The symbols, defined where a reader first meets them (HTML and PDF).
+TERMS = (
+    "K: the states the flight must stay in (l(x) >= 0, from the system file). D(x): the "
+    "disturbance bound learned from earlier flights, mu +/- m sigma of the GP. V: the "
+    "safety value, V >= 0 on the discriminating kernel, the states from which some control "
+    "keeps the state in K whatever disturbance in D(x) acts. W: the same for a supervisor "
+    "that decides once per control period and holds its control in between; W >= 0 is "
+    "the set the supervisors keep. The standard supervisor lets the flight's own "
+    "controller act while W stays >= 0 one period ahead, else applies the safe control "
+    "u*. The validated supervisor also compares each measured disturbance with D(x): when "
+    "one falls outside the model's reliability margin it raises its critical level V_L "
+    "to the current W (a contraction) and keeps W >= V_L from then on."
+)
 
 
 def _render_flight(task: FlightFigures) -> tuple[bytes, Embedded]:
@@ -117,7 +141,7 @@ def _figures(result: Any, executor: Executor, reporter: Reporter) -> dict[str, A
     done = run_stage(executor, _render_flight, tasks, "figures", labels, reporter)
     rendered = every_value(done, labels, "drawing the figures")
     flights = [
-        Figure(png, f"{system.tracked or system.state_names[0]} along the flight", FLIGHT_HOW)
+        Figure(png, f"{system.tracked or system.state_names[0]} along the flight", FLIGHT_HOW_PRINT)
         for png, _ in rendered
     ]
     shown = [result.kernels[i] for i in _spread(len(result.kernels))]
@@ -200,9 +224,35 @@ def _rows(result: Any) -> list[dict[str, Any]]:
                 "omega": f.omega,
                 "supervisors": per,
                 "notes": notes.get(f.flight_id, []),
+                "sentence": f.sentence,
+                "events": event_rows(per, result.system.l_unit),
             }
         )
     return rows
+
+
+def event_rows(per: list[dict[str, Any]], unit: str) -> list[dict[str, str]]:
+    """One row per event of every replay: an exit and a collision at the same time with
+    the same cause and detail are one event ("exit, collision"); depths with their unit
+    and two significant digits."""
+    from .headlines import depth_text
+
+    out: list[dict[str, str]] = []
+    for s in per:
+        merged: dict[tuple[float, str, str], dict[str, Any]] = {}
+        for e in s["events"]:
+            key = (round(float(e["t"]), 2), str(e["cause"]), str(e["detail"]))
+            if key in merged:
+                m = merged[key]
+                m["kind"] = ", ".join(sorted({*m["kind"].split(", "), str(e["kind"])}))
+                m["depth"] = max(m["depth"], float(e["depth"]))
+            else:
+                merged[key] = {"kind": str(e["kind"]), "depth": float(e["depth"]), "e": e}
+        for (t, cause, detail), m in merged.items():
+            out.append({"replay": s["kind"], "kind": m["kind"], "t": f"{t:.2f}",
+                        "depth": depth_text(m["depth"], unit), "cause": cause,
+                        "detail": detail})  # fmt: skip
+    return out
 
 
 def _calibration(result: Any) -> list[dict[str, Any]]:
@@ -248,6 +298,12 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
         plant=result.plant,
         unsafe=result.unsafe,
         headline=headline(result),
+        terms=TERMS,
+        sentences=[
+            (f.name, f"#flight-{i}", f.sentence, f.verdicts)
+            for i, f in enumerate(result.flights, start=1)
+        ]
+        + [(u.name, "#not-audited", u.sentence, {"recorded": u.verdict}) for u in result.unaudited],
         audited=result.flights_audited,
         unaudited=result.unaudited,
         severity=SEVERITY_RULE,
@@ -262,15 +318,20 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
     pdf = doc.pdf
     doc.heading("Verdicts")
     doc.para(headline(result))
-    doc.para(
-        f"System {result.system.name}; counterfactual plant: {result.plant}. "
-        f"{SEVERITY_RULE} Each flight's name links to its section."
-    )
     rows = _rows(result)
     links = [pdf.add_link() for _ in rows]
     doc.table(("flight", "safe set", *SUPERVISOR_ORDER),
               [[r["id"], f"Omega_{r['omega']}", *(s["verdict"] for s in r["supervisors"])]
                for r in rows], (50, 14, 12, 12, 12), links)  # fmt: skip
+    for r in rows:
+        doc.para(f"{r['id']}: {r['sentence']}")
+    for u in result.unaudited:
+        doc.para(f"{u.flight_id}: {u.sentence}")
+    doc.para(
+        f"System {result.system.name}; counterfactual plant: {result.plant}. "
+        f"{SEVERITY_RULE} Each flight's name links to its section."
+    )
+    doc.para(TERMS)
     for u in result.unaudited:
         doc.para(f"Not audited: {u.flight_id}: {u.reason}. The flight as logged: "
                  f"{u.verdict} - {u.verdict_reason}")  # fmt: skip
@@ -281,6 +342,7 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
         # page, and the figure (under half a page) starts the next page only if need be
         doc.heading(f"Flight {row['id']}", then=40.0)
         pdf.set_link(link, page=pdf.page_no(), y=pdf.get_y())
+        doc.para(row["sentence"])
         doc.para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
         for note in row["notes"]:
             doc.para(f"Ingest: {note}")
@@ -290,11 +352,10 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
                   [[name, *(s["values"][j] for s in row["supervisors"])]
                    for j, name in enumerate(m[1] for m in METRICS)], (40, 20, 20, 20))  # fmt: skip
         doc.figure(fig)
-        events = [(s["kind"], e) for s in row["supervisors"] for e in s["events"]]
-        if events:
+        if row["events"]:
             doc.table(("replay", "event", "time [s]", "depth", "cause", "detail"),
-                      [[k, e["kind"], f"{e['t']:.2f}", f"{e['depth']:.3f}", e["cause"],
-                        e["detail"]] for k, e in events], (16, 12, 12, 12, 28, 60))  # fmt: skip
+                      [[e["replay"], e["kind"], e["t"], e["depth"], e["cause"], e["detail"]]
+                       for e in row["events"]], (16, 14, 12, 12, 28, 58))  # fmt: skip
     doc.heading("Safe sets", then=doc.figure_height(figures["kernels"]))
     doc.figure(figures["kernels"])
     for k in result.kernels:
@@ -329,27 +390,14 @@ SEVERITY_RULE = (
     "larger of half a grid cell and twice the state estimate's noise, measured per flight: "
     "flight_info.exit_tolerance); WARN: only exits within that, a contradicted model "
     "(contractions), safe control more than half the time, or a safe set that did not "
-    "converge; PASS: none of these. Exit code 1 only for a FAIL of a supervised replay."
+    "converge; PASS: none of these. " + EXIT_RULE
 )
 
 
 def headline(result: Any) -> str:
-    """The one line a reviewer reads first: how many flights were audited and whether
-    any supervised replay failed; never "safe" when nothing was audited."""
-    total = result.flights_audited + len(result.unaudited)
-    if result.flights_audited == 0:
-        why = [f"{u.flight_id}: {u.reason}" for u in result.unaudited]
-        why += [f"{f.get('log', f.get('flight', '?'))}: {f['error']}" for f in result.failures]
-        return "No flight audited: " + ("; ".join(why) or "no log was given")
-    fails = sum(f.verdicts.get(k) == "FAIL" for f in result.flights for k in SUPERVISORS)
-    warns = sum(f.verdicts.get(k) == "WARN" for f in result.flights for k in SUPERVISORS)
-    line = f"{result.flights_audited} of {total} flight(s) audited"
-    if result.unaudited:
-        line += f" ({len(result.unaudited)} could not be replayed: see below)"
-    if fails:
-        return line + f"; {fails} supervised replay(s) left K beyond the tolerance or collided."
-    return line + (f"; no supervised replay failed ({warns} warning(s))." if warns else
-                   "; no supervised replay left K or collided.")  # fmt: skip
+    """The one line a reviewer reads first (:mod:`reachaudit.reports.headlines`); never
+    "safe" when nothing was audited."""
+    return str(result.headline)
 
 
 def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
@@ -358,7 +406,7 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
     flights = {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights}
     info = {
         f.flight_id: {"name": f.name, "log": f.log, "omega": f.omega, "audited": True,
-                      "exit_tolerance": f.tolerance}
+                      "sentence": f.sentence, "exit_tolerance": f.tolerance}
         for f in result.flights
     }  # fmt: skip
     for u in result.unaudited:
@@ -366,7 +414,8 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
             "recorded": {"verdict": u.verdict, "reason": u.verdict_reason,
                          "events": (u.recorded or {}).get("events", [])}
         }  # fmt: skip
-        info[u.flight_id] = {"name": u.name, "log": u.log, "audited": False, "reason": u.reason}
+        info[u.flight_id] = {"name": u.name, "log": u.log, "audited": False, "reason": u.reason,
+                             "sentence": u.sentence}  # fmt: skip
     for fail in result.failures:
         where = str(fail.get("flight", fail.get("log", "?")))
         info.setdefault(where, {"log": fail.get("log", ""), "audited": False,
@@ -377,7 +426,10 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         "flights_audited": result.flights_audited,
         "headline": headline(result),
         "unsafe": result.unsafe,
+        "recorded_unsafe": result.recorded_unsafe,
+        "supervised_unsafe": result.supervised_unsafe,
         "severity_rule": SEVERITY_RULE,
+        "exit_rule": EXIT_RULE,
         "flights": flights,
         "flight_info": info,
         "kernels": [k.record() for k in getattr(result, "kernels", [])],
@@ -392,12 +444,14 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
         failures=str(sum(f.verdicts[k] == "FAIL" for f, k in cases)),
         errors=str(len(result.failures) + len(result.unaudited)),
     )
+    props = ET.SubElement(suite, "properties")
+    ET.SubElement(props, "property", name="headline", value=headline(result))
     for f, k in cases:
         case = ET.SubElement(suite, "testcase", classname=f.flight_id, name=k)
         if f.verdicts[k] == "FAIL":
             ET.SubElement(case, "failure", message=f.reasons[k])
-        elif f.verdicts[k] == "WARN":
-            ET.SubElement(case, "system-out").text = f"WARN: {f.reasons[k]}"
+        said = f"{f.verdicts[k]}: {f.reasons[k]}\n{f.sentence}"
+        ET.SubElement(case, "system-out").text = said
     for fail in result.failures:
         case = ET.SubElement(
             suite, "testcase", classname=fail.get("flight", fail.get("log", "?")), name="ingest"

@@ -7,11 +7,14 @@ import io
 import struct
 
 from fpdf import FPDF
+from fpdf.fonts import FontFace
 
 from .render import Figure, latin1
 
 #: PDF page margins [mm]: figures take the whole width between them.
 MARGIN = 12.0
+#: Cell colours of the verdicts (RGB), those of the HTML report's classes.
+VERDICT_FILL = {"PASS": (212, 237, 218), "WARN": (255, 238, 186), "FAIL": (248, 200, 204)}
 
 
 class FlowingPDF:
@@ -70,7 +73,8 @@ class FlowingPDF:
         links: list[int] | None = None,
     ) -> None:
         """A table at the full width (``widths`` are relative), header repeated on each
-        page; the first cell of row i links to ``links[i]``."""
+        page; the first cell of row i links to ``links[i]``; a cell that starts with a
+        verdict (PASS, WARN, FAIL) takes its colour, as in the HTML report."""
         self.keep(5.0 * min(len(rows) + 1, 6))
         self.pdf.set_font("Helvetica", "", 8)
         with self.pdf.table(
@@ -82,6 +86,8 @@ class FlowingPDF:
             for i, row in enumerate(rows):
                 r = table.row()
                 for j, v in enumerate(row):
-                    r.cell(latin1(v), link=links[i] if links and j == 0 else None)
+                    fill = VERDICT_FILL.get(str(v).split(" ", 1)[0].rstrip(":"))
+                    style = None if fill is None else FontFace(fill_color=fill)
+                    r.cell(latin1(v), link=links[i] if links and j == 0 else None, style=style)
         self.pdf.ln(2)
         self.pdf.set_font("Helvetica", "", 9)

@@ -99,6 +99,7 @@ class System:
     module: ModuleType = field(repr=False)
     variant: str | None = None
     text: str = field(default="", repr=False)
+    l_unit: str = ""  # the unit of l(x), so of a depth outside K ([constraint] unit)
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         """Pickled as its file's text (and its simulator settings, which a study may
@@ -458,6 +459,7 @@ def _build(text: str, where: str, variant: str | None) -> System:
         grid_shape=shape,
         gp_inputs=gp_inputs,
         lambda_L=float(doc.get("supervisor", {}).get("lambda_L", 0.1)),
+        l_unit=str(cons.get("unit", "")),
         tracked=_tracked(doc, src.states, where),
         rates={k2: float(v) for k2, v in doc.get("rates", {}).items()},
         effects=effects,

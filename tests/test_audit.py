@@ -300,3 +300,104 @@ def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
     clean = json.loads((audited / "replay.json").read_text())
     assert json.loads((out / "replay.json").read_text()) == clean
     assert not list((out / "replay").rglob(".index.json"))  # the cache's, not an output
+
+
+def test_each_flight_has_one_sentence_that_says_what_it_did_and_what_they_would(
+    audited: Path,
+) -> None:
+    """The sentence and the headline, read back against replay.json's figures (the
+    recorded flight's exits, each supervisor's), in summary.json, the report's first
+    table, JUnit and the PDF's first page; the exit-code rule counts the recorded flight."""
+    summary = json.loads((audited / "summary.json").read_text())
+    replay = json.loads((audited / "replay.json").read_text())["flights"]
+    recorded_fail = False
+    for fid, info in summary["flight_info"].items():
+        sentence, rec = info["sentence"], replay[fid]["recorded"]
+        assert sentence.startswith("The recorded flight")
+        if rec["violations"] == 0 and rec["collisions"] == 0:
+            assert "stayed in K" in sentence.split(";")[0]
+        elif summary["flights"][fid]["recorded"]["verdict"] == "FAIL":
+            recorded_fail = True
+            n = rec["violations"]
+            assert (f"left K {n} times" if n > 2 else "left K") in sentence
+            assert f"{rec['worst_depth']:.2g} m deep at most" in sentence
+        for kind in ("standard", "validated"):
+            assert f"the {kind} supervisor would" in sentence
+            if replay[fid][kind]["contractions"]:
+                assert f"contracting {replay[fid][kind]['contractions']}" in sentence or (
+                    "contracting once" in sentence or "contracting twice" in sentence
+                )
+    assert summary["recorded_unsafe"] is recorded_fail
+    assert summary["unsafe"] is (summary["recorded_unsafe"] or summary["supervised_unsafe"])
+    assert summary["headline"].startswith("As recorded, ")
+    assert "Exit code 1 when a recorded flight or a supervised replay FAILs" in summary["exit_rule"]
+    html = (audited / "report.html").read_text()
+    assert 'class="glance"' in html and html.index("glance") < html.index('id="flights"')
+    suite = ET.parse(audited / "junit.xml").getroot()
+    assert suite.find("properties/property[@name='headline']").get("value") == summary["headline"]
+    pypdf = pytest.importorskip("pypdf")
+    first = " ".join(pypdf.PdfReader(audited / "report.pdf").pages[0].extract_text().split())
+    assert summary["headline"].split(".")[0] in first
+    assert "W: the same for a supervisor" in first or "W: the same" in " ".join(
+        p.extract_text() for p in pypdf.PdfReader(audited / "report.pdf").pages[:2]
+    )
+
+
+def test_an_exit_and_a_collision_at_once_are_one_event_with_its_unit() -> None:
+    from reachaudit.reports.audit_report import event_rows
+
+    e = {"t": 19.78, "cause": "disturbance_outside_D", "detail": "accel: up to 3.1"}
+    per = [{"kind": "standard", "events": [e | {"kind": "exit", "depth": 0.012},
+                                             e | {"kind": "collision", "depth": 0.0}]}]  # fmt: skip
+    (row,) = event_rows(per, "m")
+    assert row["kind"] == "collision, exit" and row["depth"] == "0.012 m"
+
+
+def test_export_writes_an_mcap_per_flight_that_the_mcap_library_reads_back(
+    audited: Path, tmp_path: Path
+) -> None:
+    """Each flight's MCAP, decoded with the mcap library's own ROS 2 decoder: the
+    recorded and replayed topics, every replay sample at the log's time (the ingest's
+    start plus the trace's t) with the trace's value, and one log message per event of
+    replay.json."""
+    import polars as pl
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    res = CliRunner().invoke(app, ["export", str(audited), "--out", str(tmp_path / "x"),
+                                   "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    written = json.loads(res.stdout[res.stdout.index("{") :])
+    replay = json.loads((audited / "replay.json").read_text())["flights"]
+    starts = {
+        f["flight_id"]: f["start_ns"]
+        for f in json.loads((audited / "ingest" / "ingest.json").read_text())["flights"]
+    }
+    assert set(written) == set(replay)
+    for fid, doc in written.items():
+        seen: dict[str, list[tuple[int, object]]] = {}
+        with open(doc["mcap"], "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, decoded in reader.iter_decoded_messages():
+                seen.setdefault(channel.topic, []).append((message.log_time, decoded))
+        assert {
+            "/recorded/state/z",
+            "/standard/state/z",
+            "/validated/W",
+            "/validated/V_L",
+            "/validated/D_hi/accel",
+            "/standard/control/u",
+            "/audit/summary",
+        } <= set(seen)
+        for run in ("standard", "validated"):
+            trace = pl.read_parquet(audited / "replay" / fid / f"{run}.parquet")
+            got = seen[f"/{run}/state/z"]
+            want_t = starts[fid] + np.round(trace["t"].to_numpy() * 1e9).astype(np.int64)
+            assert [t for t, _ in got] == want_t.tolist()
+            assert np.allclose([m.data for _, m in got], trace["z"].to_numpy())
+            events = replay[fid][run]["events"]
+            logged = seen.get(f"/{run}/events", [])
+            assert len(logged) == len(events)
+            assert all(e["cause"] in m.msg for (_, m), e in zip(logged, events, strict=True))
+        (summary,) = seen["/audit/summary"]
+        assert json.loads(summary[1].data)["sentence"] == doc["sentence"]

@@ -71,7 +71,7 @@ def test_px4_hop_audits_end_to_end_without_rotor_speeds(px4) -> None:
     manifest = _json(out / "audit" / "manifest.json")
     assert manifest["system"]["source"].endswith("id/quadrotor_thrust.toml")
     html = (out / "audit" / "report.html").read_text()
-    assert "1 of 1 flight(s) audited" in html
+    assert "As recorded, the flight" in html and "would have" in html
     assert "not flight (the profile&#39;s exclude rules): landed 0.00-2.35 s" in html
 
 
