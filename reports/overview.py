@@ -15,8 +15,12 @@ from bokeh.models import (
     CustomJS,
     DataTable,
     FactorRange,
+    FixedTicker,
     HoverTool,
+    Legend,
+    LegendItem,
     NumberFormatter,
+    SingleIntervalTicker,
     TableColumn,
     TapTool,
 )
@@ -58,7 +62,7 @@ def _matrix(result: Any) -> Any:
             cells["anchor"].append(f"flight-{i}")
     source = ColumnDataSource(cells)
     p = figure(
-        height=170,
+        height=200 if n <= 40 else 170,
         sizing_mode="stretch_width",
         y_range=FactorRange(*reversed(KINDS)),
         x_range=(0.5, n + 0.5),
@@ -69,6 +73,18 @@ def _matrix(result: Any) -> Any:
     cells_r = p.rect(
         "i", "kind", width=0.92, height=0.9, fill_color="colour", line_color=None, source=source
     )
+    # the flights' names under their columns (every k-th where there are many), whole ticks
+    step = max(1, math.ceil(n / 40))
+    ticks = list(range(1, n + 1, step))
+    p.xaxis.ticker = FixedTicker(ticks=ticks)
+    p.xaxis.major_label_overrides = {i: _short(result.flights[i - 1].name, 24) for i in ticks}
+    p.xaxis.major_label_orientation = 0.6 if n > 6 else 0.0
+    swatches = [p.rect([None], [None], width=0, height=0, fill_color=VERDICT_COLOURS[v],
+                       line_color=None) for v in ("PASS", "WARN", "FAIL")]  # fmt: skip
+    p.add_layout(Legend(items=[LegendItem(label=v, renderers=[r]) for v, r in
+                               zip(("PASS", "WARN", "FAIL"), swatches, strict=True)],
+                        orientation="horizontal", label_text_font_size="10px", margin=2,
+                        padding=2), "above")  # fmt: skip
     p.add_tools(
         HoverTool(
             renderers=[cells_r],
@@ -105,14 +121,17 @@ def _volumes(result: Any) -> Any:
             ],
         }
     )
+    top = max([k.volume_fraction for k in ks] + [k.sampled_volume or 0.0 for k in ks] + [0.01])
     p = figure(
         height=260,
         width=380,
         title="Safe-set volume across batches",
         x_axis_label="k (Omega_k: after k batches)",
         y_axis_label="fraction of the grid",
+        y_range=(0.0, 1.1 * top),  # from zero: a 1.6% change looks like one
         tools="box_zoom,pan,reset,save",
     )
+    p.xaxis.ticker = SingleIntervalTicker(interval=max(1, math.ceil(len(ks) / 10)))
     r = p.line("k", "volume", source=source, line_width=1.5, legend_label="V >= 0 (kernel)")
     p.scatter("k", "volume", source=source, size=6)
     p.line(
@@ -152,6 +171,7 @@ def _coverage(result: Any) -> Any:
         y_axis_label="fraction inside",
         tools="box_zoom,pan,reset,save",
     )
+    p.xaxis.ticker = SingleIntervalTicker(interval=max(1, math.ceil(len(result.batches) / 10)))
     per: dict[str, dict[str, list[Any]]] = {}
     for b in result.batches:
         cal = b.get("calibration") or {}
