@@ -424,6 +424,8 @@ def sampled_kernel(
         if quiet is not None and periods - quiet[0] >= max(quiet[0], confirm):
             converged = True
             break
+        if inside == 0:  # W only falls: an empty {W >= 0} stays empty
+            break
     history.append((periods, int(np.count_nonzero(W >= 0)), float(W.max())))
     del succ
     kernel = V.ravel() >= 0

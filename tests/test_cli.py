@@ -226,3 +226,22 @@ def test_replay_inputs_that_do_not_go_together_exit_2_before_any_work(
     result = runner.invoke(app, args)
     assert result.exit_code == 2 and message in result.output, result.output
     assert not (tmp_path / "r" / "ingest").exists()  # refused before ingesting
+
+
+def test_help_and_usage_errors_import_nothing_heavy() -> None:
+    """``--help`` and a usage error answer at once: the command line imports no numerical
+    or container library until a command runs (measured: ``reachaudit compare --help``
+    0.4-0.7 s on 2 cores, where a usage error took 18-20 s when the stages were imported
+    up front)."""
+    code = (
+        "import sys\nfrom typer.testing import CliRunner\nfrom reachaudit.cli import app\n"
+        "for args in (['--help'], ['compare', '--help'], ['compare'], ['export', '--help']):\n"
+        "    CliRunner().invoke(app, args)\n"
+        "heavy = ('numba', 'polars', 'bokeh', 'sklearn', 'scipy', 'matplotlib', 'rosbags',\n"
+        "         'mcap', 'pyulog', 'fpdf', 'numpy')\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", done.stdout
