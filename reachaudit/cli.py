@@ -642,7 +642,11 @@ def audit(
     profile: opt.ProfileOpt = None,
     grid: opt.AuditGridOpt = None,
     accuracy: Annotated[
-        opt.Accuracy, typer.Option(help="Kernels: fast or accurate.")
+        opt.Accuracy,
+        typer.Option(
+            help="Kernels: fast (ENO2 + RK2; the default here, a kernel per "
+            "batch) or accurate (WENO5 + RK3; the default of `reachaudit kernel`)."
+        ),
     ] = opt.Accuracy.fast,
     desired: opt.DesiredOpt = opt.Desired.controller,
     rule: opt.RuleOpt = opt.Rule.sampled,

@@ -173,7 +173,14 @@ KernelGridOpt = Annotated[
     GridShape | None,
     grid_option("Nodes per dimension, e.g. 61,61,41 (default: the system file's)."),
 ]
-AccuracyOpt = Annotated[Accuracy, typer.Option(help="fast (ENO2 + RK2) or accurate (WENO5 + RK3).")]
+AccuracyOpt = Annotated[
+    Accuracy,
+    typer.Option(
+        help="fast (ENO2 + RK2) or accurate (WENO5 + RK3). One kernel defaults to accurate; "
+        "audit, which solves a kernel per batch, defaults to fast (on the quadrotor's default "
+        "grid its kernel holds 0.242 of the grid, accurate's 0.245)."
+    ),
+]
 PeriodOpt = Annotated[
     float | None,
     typer.Option(
