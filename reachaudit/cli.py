@@ -261,7 +261,7 @@ def _ingest(
 def ingest(
     logs: opt.LogsArg,
     out: opt.OutOpt,
-    system: opt.SystemOpt = "quadrotor",
+    system: opt.LogSystemOpt = None,
     profile: opt.ProfileOpt = None,
     batch_mode: opt.BatchModeOpt = "cumulative",
     batch_window: opt.BatchWindowOpt = 3,
@@ -280,13 +280,12 @@ def ingest(
     OUT/batches/batch_<k>.parquet and OUT/ingest.json. A log that cannot be read is
     listed with the reason and the others go on; the exit code is then 2.
     """
-
-    from .jobs import system_and_profile
+    from .jobs import named_system, system_and_profile
     from .pipeline.batches import BatchSettings
     from .pipeline.ingest import ingest_logs
 
     def body() -> int:
-        model, prof = system_and_profile(system, profile)
+        model, prof = system_and_profile(named_system(system, profile, logs), profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             result = ingest_logs(logs, model, prof, out, batching, workers, reporter=reporter)
@@ -362,7 +361,7 @@ def identify(
 def learn(
     logs: opt.OrderedLogsArg,
     out: opt.OutOpt,
-    system: opt.SystemOpt = "quadrotor",
+    system: opt.LogSystemOpt = None,
     profile: opt.ProfileOpt = None,
     m: Annotated[float, typer.Option(min=0.0, help="D(x) = mu +/- m sigma.")] = 2.0,
     batch_mode: opt.BatchModeOpt = "cumulative",
@@ -385,12 +384,12 @@ def learn(
     OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts and
     the calibration of batch k on flight k + 1).
     """
-    from .jobs import run_learn, system_and_profile
+    from .jobs import named_system, run_learn, system_and_profile
     from .pipeline.batches import BatchSettings
     from .pipeline.learn import LearnSettings
 
     def body() -> int:
-        model, prof = system_and_profile(system, profile)
+        model, prof = system_and_profile(named_system(system, profile, logs), profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
         settings = LearnSettings(m, seed, restarts, fallback, warm_start)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
@@ -479,7 +478,7 @@ def replay(
     logs: opt.LogsArg,
     safe_set: opt.SafeSetOpt,
     out: opt.OutOpt,
-    system: opt.SystemOpt = "quadrotor",
+    system: opt.LogSystemOpt = None,
     supervisor: opt.SupervisorOpt = opt.SupervisorChoice.both,
     plant: opt.PlantOpt = opt.PlantKind.learned,
     plant_model: opt.PlantModelOpt = None,
@@ -502,6 +501,7 @@ def replay(
     --safe-set omega0.npz --plant truth --out replay/
     """
     from .counterfactuals import ReplayInputs, ReplaySettings, run_replay
+    from .jobs import named_system
     from .replay.batch import SupervisionSettings, unsafe
     from .replay.supervisors import SUPERVISORS
 
@@ -513,7 +513,8 @@ def replay(
         inputs = ReplayInputs(safe_set, disturbance, plant_model, truth, policy)
         inputs.check(settings)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, reporter)
+            name = named_system(system, profile, logs)
+            sys_model, result = _ingest(logs, name, profile, out / "ingest", workers, reporter)
             doc = run_replay(sys_model, result, out, inputs, settings, workers, reporter,
                              status=err.status)  # fmt: skip
         findings = unsafe(doc)
@@ -638,7 +639,7 @@ def _audit_json(result: Any, files: dict[str, Path]) -> dict[str, Any]:
 def audit(
     logs: opt.LogsArg,
     out: opt.OutOpt,
-    system: opt.SystemOpt = "quadrotor",
+    system: opt.LogSystemOpt = None,
     profile: opt.ProfileOpt = None,
     grid: opt.AuditGridOpt = None,
     accuracy: Annotated[
@@ -665,13 +666,15 @@ def audit(
     Example: reachaudit audit data/sample/quadrotor/*.mcap --system quadrotor --out audit/
     """
     from .audit import AuditSettings
+    from .jobs import named_system
 
     def body() -> int:
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
                                  rule=rule, threshold=threshold, warm_start=warm_start)  # fmt: skip
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            result, files = _audit(logs, system, profile, out, settings, workers, reporter)
+            name = named_system(system, profile, logs)
+            result, files = _audit(logs, name, profile, out, settings, workers, reporter)
         if as_json:
             typer.echo(json.dumps(_audit_json(result, files), indent=2))
         colour = "red" if result.unsafe or result.flights_audited == 0 else "green"
@@ -738,7 +741,7 @@ def demo(
 def gap(
     logs: opt.LogsArg,
     out: opt.OutOpt,
-    system: opt.SystemOpt = "quadrotor",
+    system: opt.LogSystemOpt = None,
     profile: opt.ProfileOpt = None,
     safety: opt.SafetyOpt = True,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
@@ -752,12 +755,13 @@ def gap(
 
     `reachaudit gap validate --help`: the diagnosis judged on simulated flights.
     """
-
     from .diagnosis import GapSettings, run_gap
+    from .jobs import named_system
 
     def body() -> int:
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
-            sys_model, result = _ingest(logs, system, profile, out / "ingest", workers, reporter)
+            name = named_system(system, profile, logs)
+            sys_model, result = _ingest(logs, name, profile, out / "ingest", workers, reporter)
             if not result.flights:
                 raise UsageError("no log could be read")
             diag = run_gap(sys_model, result, out, GapSettings(safety), workers, reporter)

@@ -9,8 +9,9 @@ line, calls one of these (or :func:`~reachaudit.audit.run_audit`,
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,39 @@ from .pipeline.ingest import IngestResult, ingest_logs
 from .pipeline.learn import BatchModel, LearnSettings, learn
 from .pipeline.profiles import Profile, ProfileError, load_profile
 from .systems import System, load_system
+
+
+def named_system(system: str | None, profile: str | None, logs: Sequence[Path] = ()) -> str:
+    """The system a command reads its logs with: ``--system``; else the one the profile
+    names; else the one the first log whose metadata names one gives (an MCAP metadata
+    record, a ROS 2 bag's custom data, a ROS 1 bag's ``/reachaudit/metadata``); else a
+    usage error. A log is never read as a system by default."""
+    if system:
+        return system
+    if profile:
+        try:
+            return load_profile(profile).system
+        except ProfileError as exc:
+            raise UsageError(str(exc)) from None
+    from .pipeline.containers import LogError, read_log
+
+    for path in logs:
+        try:
+            contents = read_log(path, {"/reachaudit/metadata": ["data"]})
+        except (LogError, OSError, ValueError):
+            continue  # the ingest says what is wrong with it
+        meta = dict(contents.metadata)
+        topic = contents.topics.get("/reachaudit/metadata")
+        if topic is not None and topic.fields.get("data"):
+            with contextlib.suppress(ValueError, TypeError):
+                meta |= json.loads(topic.fields["data"][0])
+        if meta.get("system"):
+            return str(meta["system"])  # the first log that names one
+    raise UsageError(
+        "give --system (quadrotor, cartpole, quadrotor_thrust, a variant such as "
+        "quadrotor:experiment2, or a system file): neither a --profile nor the logs name "
+        "the system"
+    )
 
 
 def system_and_profile(system: str, profile: str | None) -> tuple[System, Profile]:

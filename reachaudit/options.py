@@ -56,6 +56,16 @@ SystemOpt = Annotated[
         help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file.",
     ),
 ]
+LogSystemOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--system",
+        "-s",
+        help="quadrotor, cartpole, a variant such as quadrotor:experiment2, or a system file "
+        "(default: the one the --profile or the logs' metadata names; required otherwise).",
+        show_default=False,
+    ),
+]
 LogsArg = Annotated[
     list[Path], typer.Argument(help="Log files (MCAP, ROS 1 bag, PX4 ULog) or ROS 2 bag folders.")
 ]

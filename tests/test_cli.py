@@ -245,3 +245,19 @@ def test_help_and_usage_errors_import_nothing_heavy() -> None:
                           timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", done.stdout
+
+
+def test_no_log_is_read_as_a_system_by_default(tmp_path) -> None:
+    """Without --system: a log that names its system is read as that system (the bundled
+    cart-pole bag as a cart-pole, not the quadrotor it used to default to); one that
+    names none, with no profile, is a usage error that says what to give."""
+    bag = DATA / "sample" / "cartpole" / "cartpole_s7_f001.bag"
+    res = runner.invoke(app, ["ingest", str(bag), "--out", str(tmp_path / "i"), "--executor",
+                              "serial", "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "i" / "ingest.json").read_text())["system"] == "cartpole"
+    ulog = Path(__file__).parent / "fuzz_corpus" / "px4_hop.ulg"
+    res = runner.invoke(app, ["audit", str(ulog), "--out", str(tmp_path / "a")])
+    said = " ".join(res.output.split())
+    assert res.exit_code == 2 and "give --system" in said, res.output
+    assert not (tmp_path / "a" / "ingest").exists()

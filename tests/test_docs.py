@@ -37,7 +37,8 @@ def test_each_reference_page_carries_its_commands_current_help(name: str) -> Non
     gen = _gen()
     path = DOCS / "reference" / f"{name}.md"
     assert path.read_text() == gen.page(name, path.read_text()), (
-        f"{path} differs from --help: run python docs/gen_reference.py")
+        f"{path} differs from --help: run python docs/gen_reference.py"
+    )
 
 
 def test_no_user_document_points_into_files_that_do_not_ship() -> None:
