@@ -25,7 +25,7 @@ def cart():
 
 @pytest.fixture(scope="module")
 def omega0(cart):
-    return compute_kernel(cart, (15, 15, 15, 15), None)
+    return compute_kernel(cart, (17, 17, 16, 17), None)  # the coarsest whose W settles
 
 
 def test_moving_average_is_the_trailing_window_mean() -> None:

@@ -141,7 +141,7 @@ def test_px4_ulog_with_the_px4_profile_reads_the_estimator_s_climb_rate(tmp_path
     ("cut", "outcome"),
     [
         (lambda b: b[:16], "a damaged PX4 ULog: no message definitions"),
-        (lambda b: b[:200], "a damaged PX4 ULog: no message definitions"),
+        (lambda b: b[:200], "a damaged PX4 ULog: its definitions section breaks at byte 188"),
         (lambda b: b[:16] + bytes(range(256)) * 400, "a damaged PX4 ULog"),
         (lambda b: b[: len(b) // 2], "partial"),
         (lambda b: b[:300_000] + bytes(20_000) + b[320_000:], "partial"),
