@@ -44,11 +44,13 @@ def named_system(system: str | None, profile: str | None, logs: Sequence[Path] =
             raise UsageError(str(exc)) from None
     from .pipeline.containers import LogError, read_log
 
+    unread = []
     for path in logs:
         try:
             contents = read_log(path, {"/reachaudit/metadata": ["data"]})
-        except (LogError, OSError, ValueError):
-            continue  # the ingest says what is wrong with it
+        except (LogError, OSError, ValueError) as exc:
+            unread.append(str(exc))  # the ingest says it too, where a system is given
+            continue
         meta = dict(contents.metadata)
         topic = contents.topics.get("/reachaudit/metadata")
         if topic is not None and topic.fields.get("data"):
@@ -56,10 +58,11 @@ def named_system(system: str | None, profile: str | None, logs: Sequence[Path] =
                 meta |= json.loads(topic.fields["data"][0])
         if meta.get("system"):
             return str(meta["system"])  # the first log that names one
+    why = f"; and of the logs, {'; '.join(unread[:5])}" if unread else ""
     raise UsageError(
         "give --system (quadrotor, cartpole, quadrotor_thrust, a variant such as "
         "quadrotor:experiment2, or a system file): neither a --profile nor the logs name "
-        "the system"
+        f"the system{why}"
     )
 
 

@@ -17,8 +17,6 @@ from bokeh.models import (
     FactorRange,
     FixedTicker,
     HoverTool,
-    Legend,
-    LegendItem,
     NumberFormatter,
     SingleIntervalTicker,
     TableColumn,
@@ -67,7 +65,8 @@ def _matrix(result: Any) -> Any:
         y_range=FactorRange(*reversed(KINDS)),
         x_range=(0.5, n + 0.5),
         tools="xpan,xwheel_zoom,reset,tap",
-        title="Verdicts: one column per flight (hover: why; click: go to the flight)",
+        title="Verdicts, one column per flight: green PASS, amber WARN, pink FAIL "
+        "(hover: why; click: go to the flight)",
         x_axis_label="flight",
     )
     cells_r = p.rect(
@@ -79,12 +78,6 @@ def _matrix(result: Any) -> Any:
     p.xaxis.ticker = FixedTicker(ticks=ticks)
     p.xaxis.major_label_overrides = {i: _short(result.flights[i - 1].name, 24) for i in ticks}
     p.xaxis.major_label_orientation = 0.6 if n > 6 else 0.0
-    swatches = [p.rect([None], [None], width=0, height=0, fill_color=VERDICT_COLOURS[v],
-                       line_color=None) for v in ("PASS", "WARN", "FAIL")]  # fmt: skip
-    p.add_layout(Legend(items=[LegendItem(label=v, renderers=[r]) for v, r in
-                               zip(("PASS", "WARN", "FAIL"), swatches, strict=True)],
-                        orientation="horizontal", label_text_font_size="10px", margin=2,
-                        padding=2), "above")  # fmt: skip
     p.add_tools(
         HoverTool(
             renderers=[cells_r],

@@ -106,7 +106,7 @@ def hostile(tmp_path_factory) -> Path:
     messages = SENSORS["quadrotor_default"](QUAD, truth, np.random.default_rng(1), EPOCH_NS)
     log = write_log(messages, root / "hostile.mcap", "mcap", {"flight_id": NASTY})
     out = root / "h"
-    res = CliRunner().invoke(app, ["audit", str(log), "--out", str(out)])
+    res = CliRunner().invoke(app, ["audit", str(log), "--system", "quadrotor", "--out", str(out)])
     assert res.exit_code in (0, 1), res.output
     return out
 

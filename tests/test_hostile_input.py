@@ -291,7 +291,8 @@ def _renamed(tmp_path: Path, flight_id: str) -> Path:
     system = load_system("quadrotor")
     truth = simulate_flight(system, {}, duration=6.0, seed=3)
     messages = quadrotor_default(system, truth, np.random.default_rng(3), EPOCH_NS)
-    return write_log(messages, tmp_path / "f.mcap", "mcap", {"flight_id": flight_id})
+    return write_log(messages, tmp_path / "f.mcap", "mcap",
+                     {"flight_id": flight_id, "system": "quadrotor"})  # fmt: skip
 
 
 @pytest.mark.parametrize("flight_id", ["batches", "ingest.json", "x" * 5000, "../../up"])
