@@ -350,8 +350,15 @@ def test_gap_validate_command_writes_the_confusion_table(tmp_path: Path) -> None
     assert "Confusion table" in html and "bias" in html
 
 
-EVERY_EFFECT = [(name, effect) for name in ("quadrotor", "cartpole")
-                for effect in load_system(name).effects]  # fmt: skip
+#: In the default run, one effect of each kind that can trip the writers: parameters the
+#: residual cannot identify (battery sag's decay), the second channel of each system
+#: (rotor, pivot) and an effect of the command (a delay); the others under -m slow.
+DEFAULT_EFFECTS = {("quadrotor", "battery_sag"), ("quadrotor", "actuator_lag"),
+                   ("cartpole", "pivot_damping"), ("cartpole", "actuator_delay")}  # fmt: skip
+EVERY_EFFECT = [
+    pytest.param(name, effect, marks=() if (name, effect) in DEFAULT_EFFECTS else pytest.mark.slow)
+    for name in ("quadrotor", "cartpole") for effect in load_system(name).effects
+]  # fmt: skip
 
 
 @pytest.mark.parametrize(("name", "effect"), EVERY_EFFECT)
