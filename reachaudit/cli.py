@@ -803,7 +803,8 @@ def compare(
     """Put two or more audited flights side by side on the same axes.
 
     Flights of one audit against each other, or one flight audited twice (another
-    system variant, grid or rule) against itself: DIR/compare.html.
+    system variant, grid or rule) against itself: DIR/compare.html, DIR/compare.pdf and
+    DIR/compare.json (each flight's verdicts and sentence).
 
     Example: reachaudit compare audit-a/ audit-b/ --flight quadrotor_s7_f002 --out cmp/
     """
@@ -813,7 +814,7 @@ def compare(
         doc = run_compare(audits, flight or [], out)
         for label, f in doc["flights"].items():
             err.print(f"{escape(label)}: {escape(f['sentence'])}")
-        err.print(f"wrote {doc['html']} and {doc['json']}")
+        err.print(f"wrote {doc['html']}, {doc['pdf']} and {doc['json']}")
         if as_json:
             typer.echo(json.dumps(doc, indent=2))
         return 0

@@ -17,7 +17,7 @@ from .audit import FlightAudit, KernelInfo, load_flight
 from .core.errors import InputError, UsageError
 from .core.outputs import write_json
 from .kernels.safeset import SafeSet
-from .reports.compare_report import Compared, write_compare
+from .reports.compare_report import Compared, write_compare, write_compare_pdf
 from .systems import System, load_system
 
 #: More flights than this on one set of axes cannot be told apart.
@@ -137,16 +137,18 @@ def choose(audits: list[AuditFolder], flights: list[str]) -> list[Compared]:
 
 
 def run_compare(folders: list[Path], flights: list[str], out: Path) -> dict[str, Any]:
-    """``compare.html`` and ``compare.json`` in ``out``: the chosen flights of the audits
-    in ``folders``; the JSON's content (each flight's label, sentence and verdicts, and
-    the files)."""
+    """``compare.html``, ``compare.pdf`` and ``compare.json`` in ``out``: the chosen flights
+    of the audits in ``folders``; the JSON's content (each flight's label, sentence and
+    verdicts, and the files)."""
     audits = [load_audit(f) for f in folders]
     chosen = choose(audits, flights)
     html = write_compare(chosen, out / "compare.html")
+    pdf = write_compare_pdf(chosen, out / "compare.pdf")
     doc = {
         "flights": {c.label: {"sentence": c.flight.sentence, "verdicts": c.flight.verdicts,
                               "omega": c.flight.omega} for c in chosen},
         "html": str(html),
+        "pdf": str(pdf),
         "json": str(out / "compare.json"),
     }  # fmt: skip
     write_json(out / "compare.json", doc)

@@ -191,3 +191,34 @@ def write_compare(compared: list[Compared], path: Path) -> Path:
     )
     write_bytes(path, html.encode())
     return path
+
+
+def write_compare_pdf(compared: list[Compared], path: Path) -> Path:
+    """``compare.pdf``: the compared flights' verdicts (coloured) and sentences, then per
+    flight its static panels and metrics; written atomically."""
+    from .audit_report import FLIGHT_HOW_PRINT, TERMS
+    from .figures import flight_figure, png_bytes
+    from .pdf import FlowingPDF
+    from .render import Figure
+
+    doc = FlowingPDF(f"reachaudit comparison: {compared[0].system.name}")
+    doc.heading("Verdicts")
+    doc.table(("flight", "safe set", *SUPERVISOR_ORDER),
+              [[c.label, f"Omega_{c.flight.omega}",
+                *(c.flight.verdicts.get(k, "-") for k in SUPERVISOR_ORDER)]
+               for c in compared], (50, 14, 12, 12, 12))  # fmt: skip
+    for c in compared:
+        doc.para(f"{c.label}: {c.flight.sentence}")
+    doc.para(TERMS)
+    for c in compared:
+        panels = flight_panels(c.system, c.flight, c.safe)
+        png = png_bytes(flight_figure(panels, c.label))
+        doc.heading(c.label, then=40.0)
+        doc.para(c.flight.sentence)
+        doc.figure(Figure(png, f"{c.label} along the flight", FLIGHT_HOW_PRINT))
+        doc.table(("metric", *SUPERVISOR_ORDER),
+                  [[name, *(fmt(c.flight.metrics.get(k, {}).get(key), spec)
+                            for k in SUPERVISOR_ORDER)]
+                   for key, name, spec in METRICS], (40, 20, 20, 20))  # fmt: skip
+    write_bytes(path, bytes(doc.pdf.output()))
+    return path

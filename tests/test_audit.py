@@ -159,6 +159,16 @@ def test_compare_puts_audited_flights_on_one_time_axis(audited: Path, hostile: P
     assert all(f"{audited.name}/{i}" in html for i in ids)
     assert html.count('class="FAIL"') + html.count('class="PASS"') + html.count(
         'class="WARN"') == 3 * len(ids)  # fmt: skip
+    doc = json.loads((out / "compare.json").read_text())
+    summary = json.loads((audited / "summary.json").read_text())
+    for i in ids:
+        assert (
+            doc["flights"][f"{audited.name}/{i}"]["sentence"]
+            == (summary["flight_info"][i]["sentence"])
+        )
+    pypdf = pytest.importorskip("pypdf")
+    first = " ".join(pypdf.PdfReader(out / "compare.pdf").pages[0].extract_text().split())
+    assert "Verdicts" in first and summary["flight_info"][ids[0]]["sentence"][:40] in first
     res = CliRunner().invoke(app, ["compare", str(audited), str(hostile), "--out", str(out)])
     assert res.exit_code == 2 and "share no flight" in res.output
     both = ["--flight", f"{audited.name}/{ids[0]}", "--flight", "_script_alert__x____script__amp"]
