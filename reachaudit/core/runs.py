@@ -113,7 +113,10 @@ def run_folder(out: Path, command: str, inputs: Iterable[Path] = ()) -> Iterator
         raise OutputError(f"--out {out} is a file, not a folder: choose a folder")
     check_outside(out, list(inputs))
     created = not out.exists()
-    existed = not created and any(True for _ in os.scandir(out))
+    existed = False
+    if not created:
+        with os.scandir(out) as entries:
+            existed = any(True for _ in entries)
     had_lock = os.path.lexists(out / LOCK)
     try:
         out.mkdir(parents=True, exist_ok=True)
