@@ -142,10 +142,14 @@ def test_a_bug_inside_a_task_is_exit_3_the_other_logs_kept(tmp_path: Path, monke
 
 
 def test_sigterm_is_an_interruption(tmp_path: Path) -> None:
-    """A kernel long enough to be stopped: SIGTERM ends it with 130, as Ctrl-C does. On a
-    machine with nothing compiled yet the signal may land inside Numba's compilation,
-    which Python cannot interrupt: it takes effect when that returns (a fresh clone's CI
-    run needed more than 60 s)."""
+    """A kernel long enough to be stopped: SIGTERM during the solve ends it with 130, as
+    Ctrl-C does. A small kernel first compiles what the large one runs: on a machine with
+    nothing compiled yet, a SIGTERM during Numba's first compilation was not acted on
+    (a known gap, in the issue's note)."""
+    warm = subprocess.run([sys.executable, "-m", "reachaudit", "kernel", "--grid", "11,11,11",
+                           "--out", str(tmp_path / "warm.npz"), "--keep-unusable"],
+                          capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert warm.returncode == 0, warm.stderr
     proc = subprocess.Popen(
         [sys.executable, "-m", "reachaudit", "kernel", "--grid", "101,101,81", "--out",
          str(tmp_path / "k.npz")], stderr=subprocess.PIPE, text=True,
@@ -154,7 +158,7 @@ def test_sigterm_is_an_interruption(tmp_path: Path) -> None:
     time.sleep(8.0)
     assert proc.poll() is None, "the kernel finished before it could be stopped"
     proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=300)
+    _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted" in stderr, stderr
     assert not (tmp_path / "k.npz").exists()
 
