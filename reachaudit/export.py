@@ -17,7 +17,8 @@ it lines up with the recorded log when both are opened:
 * ``/<run>/events``: each exit from K and collision as an ``rcl_interfaces/msg/Log``
   (level ERROR for a collision, WARN for an exit), its cause and detail in the text;
 * ``/audit/summary``: the flight's sentence and verdicts as one ``std_msgs/msg/String``
-  at the start; an MCAP metadata record ``reachaudit.export`` with the same.
+  at the start (the ingest's first time stamp); an MCAP metadata record
+  ``reachaudit.flight`` with the same.
 """
 
 from __future__ import annotations
@@ -108,8 +109,7 @@ def flight_messages(audit: Any, fid: str) -> tuple[list[Message], dict[str, str]
     meta = {"flight_id": fid, "name": flight.name, "sentence": flight.sentence,
             "verdicts": json.dumps(flight.verdicts), "system": system.name,
             "audit": str(audit.path), "log": flight.log}  # fmt: skip
-    start = int(min(t_rec[0] if len(t_rec) else t0, t0))
-    out.append(Message("/audit/summary", "std_msgs/msg/String", start,
+    out.append(Message("/audit/summary", "std_msgs/msg/String", t0,
                        fields={"data": json.dumps(meta)}))  # fmt: skip
     return out, meta
 

@@ -57,7 +57,8 @@ def recorded_phrase(
         return (f"the recorded flight touched the edge of K {_times(int(m['violations']))} "
                 f"(no deeper than {depth_text(float(m.get('worst_depth', 0.0)), unit)}, "
                 "within what the evidence resolves)")  # fmt: skip
-    parts = [p for p in (_exits(m, unit, duration),) if p]
+    exits = _exits(m, unit, duration)
+    parts = [exits] if exits else []
     c = int(m.get("collisions", 0))
     if c:
         parts.append(f"collided {_times(c)}")
@@ -70,9 +71,8 @@ def supervisor_phrase(kind: str, m: dict[str, Any], verdict: str, unit: str) -> 
     who = SUPERVISOR_NAMES.get(kind, kind)
     v, c = int(m.get("violations", 0)), int(m.get("collisions", 0))
     if verdict == "FAIL" or c:
-        parts = [p for p in (_exits(m, unit, None),) if p] + (
-            [f"collided {_times(c)}"] if c else []
-        )
+        exits = _exits(m, unit, None)
+        parts = ([exits] if exits else []) + ([f"collided {_times(c)}"] if c else [])
         return f"{who} would also have " + " and ".join(parts)
     text = f"{who} would have kept it in K"
     if v:
