@@ -95,7 +95,8 @@ def _ghost_rows(V: np.ndarray, a: int, j0: int, n: int, periodic: bool, out: np.
     for k in range(out.shape[0]):
         j = j0 + k
         if 0 <= j < n or periodic:
-            out[k] = V[a, j % n]
+            for b in range(out.shape[1]):  # not out[k] = ...: no shape-error path to compile
+                out[k, b] = V[a, j % n, b]
         elif j < 0:
             c = F(j)
             for b in range(out.shape[1]):

@@ -210,7 +210,9 @@ def scan_chunk(buf: np.ndarray) -> tuple[np.ndarray, int]:
             return out[:n], pos
         if n == out.shape[0]:  # grown by doubling: memory follows the records found
             grown = np.empty((2 * n, 5), np.int64)
-            grown[:n] = out
+            for r in range(n):  # not grown[:n] = out: no shape-error path to compile
+                for c in range(5):
+                    grown[r, c] = out[r, c]
             out = grown
         out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = op, conn, time, data, length
         n += 1

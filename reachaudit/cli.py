@@ -30,6 +30,14 @@ from .core.errors import ReachauditError, UsageError
 from .core.executors import open_executor
 from .core.progress import reporter_for, warnings_to
 
+# BLAS single-threaded here as in every worker, before numpy loads it. An OpenBLAS that
+# starts with several threads gives GP fits that differ in the last bits from a worker's,
+# even when capped to one thread around each task (measured on the demo: serial and worker
+# runs then differed in W's volume in the fifth digit); the GP's matrices are too small to
+# gain from threads. A user's own setting is kept.
+for _name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
 err = Console(stderr=True)
 
 
@@ -688,13 +696,56 @@ def audit(
     raise typer.Exit(_run(body, out, "audit", logs))
 
 
+def _demo_case(case: Any, out: Path, executor: Any, reporter: Any) -> tuple[dict[str, Any], str]:
+    """One case of the demo: its audit, then its gap diagnosis where it has one; its
+    summary (as ``--json``) and what it printed."""
+    from .audit import AuditSettings
+    from .diagnosis import GapSettings, run_gap
+
+    where = out / case.folder
+    with err.capture() as printed:
+        result, files = _audit(case.logs, case.system, None, where, AuditSettings(), executor,
+                               reporter)  # fmt: skip
+        summary = _audit_json(result, files)
+        if case.gap:
+            diag = run_gap(result.system, result.ingested, where, GapSettings(), executor,
+                           reporter)  # fmt: skip
+            summary["gap"] = diag.doc["verdict"]
+    return summary, printed.get()
+
+
+def _demo_worker(item: tuple[Any, Path]) -> tuple[dict[str, Any], str]:
+    """Worker: one demo case with its stages in this process."""
+    from .core.executors import SerialExecutor
+    from .core.progress import Reporter
+
+    return _demo_case(item[0], item[1], SerialExecutor(), Reporter())
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path(
         "reachaudit-demo"
     ),
-    executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
-    jobs: opt.JobsOpt = None,
+    executor: Annotated[
+        opt.ExecutorKind,
+        typer.Option(
+            "--executor",
+            help="serial: the cases side by side (--jobs at once), each in one "
+            "process, which compiles each kernel once; processes or dask: one case after "
+            "another, its stages on that executor.",
+        ),
+    ] = opt.ExecutorKind.serial,
+    jobs: Annotated[
+        int | None,
+        typer.Option(
+            "--jobs",
+            "-j",
+            min=1,
+            help="serial: cases at once (default: the usable "
+            "cores, at most 3); processes, dask: workers.",
+        ),
+    ] = None,
     as_json: opt.JsonOpt = False,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
@@ -706,32 +757,50 @@ def demo(
 
     Example: reachaudit demo --out reachaudit-demo
     """
-    from .audit import AuditSettings
-    from .diagnosis import GapSettings, run_gap
+    from .core.executors import ProcessExecutor
     from .jobs import demo_cases
+
+    def headline(folder: str, summary: dict[str, Any], printed: str) -> None:
+        err.out(printed, end="", highlight=False)
+        err.print(f"[bold]{escape(folder)}[/]: {escape(summary['headline'])}")
+        if "gap" in summary:
+            err.print(f"gap: {escape(summary['gap'])}")
 
     def body() -> int:
         cases = demo_cases(out)
         summary: dict[str, Any] = {}
-        for case in cases:
-            where = out / case.folder
-            with _engine(executor, jobs, None, as_json) as (workers, reporter):
-                result, files = _audit(case.logs, case.system, None, where, AuditSettings(),
-                                       workers, reporter)  # fmt: skip
-                summary[case.folder] = _audit_json(result, files)
-                err.print(f"[bold]{escape(case.folder)}[/]: {escape(result.headline)}")
-                if case.gap:
-                    diag = run_gap(result.system, result.ingested, where, GapSettings(), workers,
-                                   reporter)  # fmt: skip
-                    err.print(f"gap: {diag.doc['verdict']}")
-                    summary[case.folder]["gap"] = diag.doc["verdict"]
+        failed: list[str] = []
+        cores = len(os.sched_getaffinity(0))
+        side_by_side = min(jobs or cores, 3, len(cases)) if executor == "serial" else 1
+        if side_by_side > 1:
+            err.print(f"running the {len(cases)} cases, {side_by_side} at a time")
+            pool = ProcessExecutor(side_by_side, threads=max(1, cores // side_by_side))
+            try:
+                for done in pool.map(_demo_worker, [(case, out) for case in cases]):
+                    case = cases[done.index]
+                    if done.ok:
+                        summary[case.folder] = done.value[0]
+                        headline(case.folder, *done.value)
+                    else:
+                        failed.append(f"{case.folder}: {done.error}")
+            except BaseException:
+                pool.close(abandon=True)
+                raise
+            pool.close()
+        else:
+            for case in cases:
+                with _engine(executor, jobs, None, as_json) as (workers, reporter):
+                    summary[case.folder], printed = _demo_case(case, out, workers, reporter)
+                headline(case.folder, summary[case.folder], printed)
+        for line in failed:
+            err.print(f"[red]failed[/] {escape(line)}")
         reports = ", ".join(str(out / case.folder / "report.html") for case in cases)
         err.print(f"demo reports: {reports} (report.pdf beside each; gap.html and gap.pdf "
                   "beside the first two). The sample flights are made to leave K: their "
                   "FAILs are the findings, and the demo exits 0.")  # fmt: skip
         if as_json:
             typer.echo(json.dumps(summary, indent=2))
-        failed = any(doc["flights_audited"] == 0 for doc in summary.values())
+        failed += [k for k, doc in summary.items() if doc["flights_audited"] == 0]
         return 2 if failed else 0
 
     raise typer.Exit(_run(body, out, "demo"))

@@ -225,9 +225,9 @@ def _effect_function(src: ModelSource, index: int, eff: EffectSource) -> str:
     body.append(f"    return {code}")
     head = f"\n\n@njit(**JIT)\ndef effect_{index}(x, u, ulag, sig, p):\n"
     batch = (
-        f"\n\n@njit(parallel=True, **JIT)\ndef effect_{index}_batch(X, U, ULAG, SIG, p):\n"
+        f"\n\n@njit(**JIT)\ndef effect_{index}_batch(X, U, ULAG, SIG, p):\n"
         f"    out = np.empty(X.shape[0])\n"
-        f"    for i in prange(X.shape[0]):\n"
+        f"    for i in range(X.shape[0]):\n"
         f"        out[i] = effect_{index}(X[i], U[i], ULAG[i], SIG[i], p)\n"
         f"    return out\n"
     )
@@ -266,34 +266,38 @@ def f(x, u, d):
     return out
 
 
-@njit(parallel=True, **JIT)
+@njit(**JIT)
 def hgd_batch(X):
     """h, g, G_d at N states: shapes (N, n), (N, n, m), (N, n, k)."""
     N = X.shape[0]
     H = np.empty((N, NX))
     G = np.empty((N, NX, NU))
     GD = np.empty((N, NX, ND))
-    for i in prange(N):
-        H[i] = h(X[i])
-        G[i] = g(X[i])
-        GD[i] = gd(X[i])
+    for i in range(N):
+        hi, gi, gdi = h(X[i]), g(X[i]), gd(X[i])
+        for r in range(NX):
+            H[i, r] = hi[r]
+            for j in range(NU):
+                G[i, r, j] = gi[r, j]
+            for q in range(ND):
+                GD[i, r, q] = gdi[r, q]
     return H, G, GD
 
 
-@njit(parallel=True, **JIT)
+@njit(**JIT)
 def l_batch(X):
     """The constraint function l at N states, shape (N,)."""
     out = np.empty(X.shape[0])
-    for i in prange(X.shape[0]):
+    for i in range(X.shape[0]):
         out[i] = l(X[i])
     return out
 
 
-@njit(parallel=True, **JIT)
+@njit(**JIT)
 def contact_batch(X):
     """Whether each of N states is in contact (floor, ceiling, end stop), shape (N,)."""
     out = np.empty(X.shape[0], np.bool_)
-    for i in prange(X.shape[0]):
+    for i in range(X.shape[0]):
         out[i] = contact(X[i])
     return out
 
@@ -331,7 +335,8 @@ def flow_batch(X, u, D, dt, steps):
     L = np.empty(N)
     for i in prange(N):
         y, lmin = flow(X[i], u, D[i % D.shape[0]], dt, steps)
-        Y[i] = y
+        for r in range(NX):
+            Y[i, r] = y[r]
         L[i] = lmin
     return Y, L
 
@@ -346,16 +351,17 @@ def successors(x, U, Dc, dt, steps):
     for a in range(c):
         for b in range(q):
             y, lmin = flow(x, U[a], Dc[b], dt, steps)
-            Y[a * q + b] = y
+            for r in range(NX):
+                Y[a * q + b, r] = y[r]
             L[a * q + b] = lmin
     return Y, L
 
 
-@njit(parallel=True, **JIT)
+@njit(**JIT)
 def collision_batch(X):
     """Whether each of N states is a physical collision, shape (N,)."""
     out = np.empty(X.shape[0], np.bool_)
-    for i in prange(X.shape[0]):
+    for i in range(X.shape[0]):
         out[i] = collision(X[i])
     return out
 '''

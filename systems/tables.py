@@ -124,7 +124,9 @@ def interpolate_many(
     """Values (M, F) at M states ``X`` (M, n)."""
     out = np.empty((X.shape[0], fields.shape[0]))
     for j in prange(X.shape[0]):
-        out[j] = interpolate(fields, lo, dx, shape, periodic, X[j])
+        row = interpolate(fields, lo, dx, shape, periodic, X[j])
+        for f in range(fields.shape[0]):  # not out[j] = row: no shape-error path to compile
+            out[j, f] = row[f]
     return out
 
 
