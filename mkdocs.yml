@@ -41,6 +41,8 @@ nav:
       - JSK Hydra: cases/jsk-hydra.md
   - Batch processing: batch.md
   - Hostile input: hostile-input.md
+  - Benchmarks: benchmarks.md
   - Development: development.md
 exclude_docs: |
   gen_reference.py
+  screenshots.py

@@ -38,7 +38,9 @@ from .core.progress import reporter_for, warnings_to
 for _name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
-err = Console(stderr=True)
+# soft wrap: a long line is left to the terminal to wrap, never broken by a newline inside
+# a path that a user copies (or a script greps)
+err = Console(stderr=True, soft_wrap=True)
 
 
 class _Guarded(TyperGroup):

@@ -1,6 +1,53 @@
 """Test-wide settings: batch commands run in-process unless a test asks for workers
-(tests/test_executors.py), so that the suite does not start a pool per command."""
+(tests/test_executors.py), so that the suite does not start a pool per command; under
+pytest-xdist (the default run: one test process per core) each test process's Numba and
+BLAS run on one thread, so that the processes do not oversubscribe the cores."""
 
+import fcntl
+import json
 import os
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
 
 os.environ.setdefault("REACHAUDIT_EXECUTOR", "serial")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_name, "1")
+
+_invoke = CliRunner.invoke
+
+
+def _invoke_stopping_on_ctrl_c(self: CliRunner, *args, **kwargs):
+    """``CliRunner.invoke``, except that a command stopped by Ctrl-C (which the CLI turns
+    into exit code 130) stops the test run, as Ctrl-C means, instead of failing one test
+    and going on to the next."""
+    result = _invoke(self, *args, **kwargs)
+    if result.exit_code == 130:
+        raise KeyboardInterrupt
+    return result
+
+
+CliRunner.invoke = _invoke_stopping_on_ctrl_c
+
+
+@pytest.fixture(scope="session")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """README command 1, ``reachaudit demo``, run once for every test that reads the
+    bundled cases (the quadrotor audit and gap, the cart-pole audit and gap, experiment
+    2's audit), and once for all pytest-xdist processes (the first to ask runs it, under a
+    lock the others wait on): its output folder and its ``--json`` summary."""
+    from reachaudit.cli import app
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # shared by the test processes of this run
+    out, summary = root / "demo", root / "demo.json"
+    with open(root / "demo.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not summary.exists():
+            res = CliRunner().invoke(app, ["demo", "--out", str(out), "--json"])
+            assert res.exit_code == 0, res.output
+            summary.write_text(res.stdout[res.stdout.index("{") :])
+    return out, json.loads(summary.read_text())

@@ -68,13 +68,15 @@ def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: 
 
 
 def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
-    logs, tmp_path: Path
+    logs, audited: Path, tmp_path: Path
 ) -> None:
+    import shutil
+
     out = tmp_path / "a"
-    first = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
-    assert first.exit_code in (0, 1), first.output
+    shutil.copytree(audited, out)  # the audit of the first two logs, run again
     again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
-    assert again.exit_code == first.exit_code
+    first = json.loads((audited / "summary.json").read_text())
+    assert again.exit_code == int(first["recorded_unsafe"] or first["supervised_unsafe"])
     cache = json.loads((out / "manifest.json").read_text())["cache"]
     assert cache["built"] == {}
     assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3, "replay": 2}
@@ -260,21 +262,14 @@ def test_figures_of_a_campaign_draw_a_spread_of_its_sets() -> None:
     assert _spread(41) == [0, 8, 16, 24, 32, 40]
 
 
-def test_experiment2_audit_fails_the_standard_supervisor_with_its_cause(tmp_path: Path) -> None:
+def test_experiment2_audit_fails_the_standard_supervisor_with_its_cause(demo) -> None:
     """The bundled flights of the paper's experiment 2 (a prior ten times too small, a
-    bias of -2 m/s^2): under Omega_0 the standard supervisor trusts the prior and hits the
-    floor, FAIL with the cause named in summary.json, junit.xml and the report; the
-    validated one sees the disturbance outside D0, contracts and stays in K; once the GP
-    has learned the bias (Omega_1) neither leaves K."""
-    from importlib import resources
-
-    sample = Path(str(resources.files("reachaudit.data") / "sample" / "quadrotor_experiment2"))
-    out = tmp_path / "audit"
-    logs = [str(p) for p in sorted(sample.glob("*.mcap"))]
-    res = CliRunner().invoke(
-        app, ["audit", *logs, "--system", "quadrotor:experiment2", "--out", str(out)]
-    )
-    assert res.exit_code == 1, res.output  # a safety finding
+    bias of -2 m/s^2), audited by the demo: under Omega_0 the standard supervisor trusts
+    the prior and hits the floor, FAIL with the cause named in summary.json, junit.xml and
+    the report; the validated one sees the disturbance outside D0, contracts and stays in
+    K; once the GP has learned the bias (Omega_1) neither leaves K."""
+    out = demo[0] / "quadrotor_experiment2"
+    assert demo[1]["quadrotor_experiment2"]["supervised_unsafe"]  # audit's exit code 1
     summary = json.loads((out / "summary.json").read_text())
     first, second = summary["flights"].values()
     assert first["standard"]["verdict"] == "FAIL"

@@ -10,8 +10,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from reachaudit.core.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
@@ -204,6 +206,13 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _arrays(path: Path) -> dict[str, str]:
+    """The hash of every array of an ``.npz`` but its metadata (which holds timings)."""
+    with np.load(path) as data:
+        return {k: hashlib.sha256(data[k].tobytes()).hexdigest() for k in data.files
+                if k != "meta"}  # fmt: skip
+
+
 def _executor_args(kind: str) -> list[str]:
     return ["--executor", kind] + ([] if kind == "serial" else ["--jobs", "2"])
 
@@ -218,33 +227,47 @@ def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory)
 
 
 @pytest.fixture(scope="module")
-def serial_gaps(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """The serial gap diagnosis of the campaign, with its safety check and without."""
-    outs = {}
-    for safety in (True, False):
-        out = tmp_path_factory.mktemp("serial_gap")
-        done = _cli("gap", *map(str, campaign), "--out", str(out), *_executor_args("serial"),
-                    *([] if safety else ["--no-safety"]))  # fmt: skip
-        assert done.returncode in (0, 1), done.stderr
-        outs[safety] = out
-    doc = json.loads((outs[True] / "gap.json").read_text())
-    assert "linear_drag" in doc["selected"] and doc["safety"]["accel"]["kernel_volume_after"]
-    return outs
+def serial_gaps(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory):
+    """The serial gap diagnosis of the campaign with its safety check (``True``) or
+    without, each run once, when first asked for."""
+    outs: dict[bool, Path] = {}
+
+    def get(safety: bool) -> Path:
+        if safety not in outs:
+            out = tmp_path_factory.mktemp("serial_gap")
+            extra = [] if safety else ["--no-safety"]
+            done = _cli("gap", *map(str, campaign), "--out", str(out), *_executor_args("serial"),
+                        *extra)  # fmt: skip
+            assert done.returncode in (0, 1), done.stderr
+            if safety:
+                doc = json.loads((out / "gap.json").read_text())
+                assert "linear_drag" in doc["selected"]
+                assert doc["safety"]["accel"]["kernel_volume_after"]
+            outs[safety] = out
+        return outs[safety]
+
+    return get
 
 
-# the safety check (two GP fits and kernels, about a minute) on one parallel executor only;
-# the in-process Dask run (52 s) is opt-in (`-m slow`) to keep the default run under 15
-# minutes: the audit on Dask is checked by the external-scheduler test below
+# the audit on the process pool in the default run; its gap diagnosis with the safety
+# check (two GP fits, kernels and replays on the pool, about a minute with the serial one)
+# and the in-process Dask run (52 s) are opt-in (`-m slow`): the audit on Dask is checked
+# by the external-scheduler test below
 @pytest.mark.parametrize(
-    ("kind", "safety"),
-    [("processes", True), pytest.param("dask", False, marks=pytest.mark.slow)],
+    ("kind", "gap", "safety"),
+    [
+        ("processes", False, False),
+        pytest.param("processes", True, True, marks=pytest.mark.slow),
+        pytest.param("dask", True, False, marks=pytest.mark.slow),
+    ],
 )
 def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
     kind: str,
+    gap: bool,
     safety: bool,
     campaign: list[Path],
     serial_audit: Path,
-    serial_gaps: dict,
+    serial_gaps: Callable[[bool], Path],
     tmp_path: Path,
 ) -> None:
     if kind == "dask":
@@ -254,12 +277,16 @@ def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
                 *_executor_args(kind))  # fmt: skip
     assert done.returncode in (0, 1), done.stderr
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
+    for name in ("omega_1.npz", "omega_2.npz"):  # the GPs and kernels, to the bit
+        assert _arrays(out / "kernels" / name) == _arrays(serial_audit / "kernels" / name)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["executor"] == {"kind": kind, "workers": 2}
-    gap = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"), *_executor_args(kind),
-               *([] if safety else ["--no-safety"]))  # fmt: skip
-    assert gap.returncode in (0, 1), gap.stderr  # 1: a gap no effect explains
-    assert _sha(tmp_path / "gap" / "gap.json") == _sha(serial_gaps[safety] / "gap.json")
+    if not gap:
+        return
+    done = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"),
+                *_executor_args(kind), *([] if safety else ["--no-safety"]))  # fmt: skip
+    assert done.returncode in (0, 1), done.stderr  # 1: a gap no effect explains
+    assert _sha(tmp_path / "gap" / "gap.json") == _sha(serial_gaps(safety) / "gap.json")
 
 
 @pytest.fixture

@@ -42,13 +42,9 @@ def _diagnose(system, root: Path, flights: int, effects: dict, seed: int, **kw) 
 
 
 @pytest.fixture(scope="module")
-def bundled_gap(tmp_path_factory) -> Path:
-    """``reachaudit gap`` on the bundled quadrotor flights."""
-    out = tmp_path_factory.mktemp("gap")
-    logs = [str(p) for p in sorted((ROOT / "quadrotor").glob("*.mcap"))]
-    res = CliRunner().invoke(app, ["gap", *logs, "--out", str(out), "--json"])
-    assert res.exit_code == 0, res.output  # no alarm: the truth holds no other effect
-    return out
+def bundled_gap(demo: tuple[Path, dict]) -> Path:
+    """The gap diagnosis of the bundled quadrotor flights, as the demo writes it."""
+    return demo[0] / "quadrotor"
 
 
 def test_bundled_quadrotor_flights_name_both_effects_with_their_sizes(bundled_gap: Path) -> None:
@@ -106,12 +102,8 @@ def test_gap_report_in_a_headless_browser(bundled_gap: Path) -> None:
     assert visit.external == [] and visit.errors == [] and visit.dialogs == []
 
 
-def test_bundled_cartpole_runs_name_coulomb_friction(tmp_path: Path) -> None:
-    logs = [str(p) for p in sorted((ROOT / "cartpole").glob("*.bag"))]
-    args = ["gap", *logs, "--system", "cartpole", "--no-safety", "--out", str(tmp_path)]
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 0, res.output
-    doc = json.loads((tmp_path / "gap.json").read_text())
+def test_bundled_cartpole_runs_name_coulomb_friction(demo: tuple[Path, dict]) -> None:
+    doc = json.loads((demo[0] / "cartpole" / "gap.json").read_text())
     assert doc["selected"] == ["coulomb_friction"]
     assert not any(alarm(ch) for ch in doc["channels"].values())
     assert doc["channels"]["force"]["params"]["coulomb_friction"]["mu"] == pytest.approx(

@@ -125,8 +125,9 @@ def test_a_warm_start_at_the_optimum_stays_there_in_a_few_evaluations() -> None:
     cold = DisturbanceGP((False, False), restarts=1).fit(X, y)
     warm = DisturbanceGP((False, False), restarts=1).fit(X, y, start=cold.hyper_fit_.hyper)
     assert warm.hyper_fit_.start == "warm"
-    # measured: 10 evaluations (3 of them the search's starts, probed) against 48
-    assert warm.hyper_fit_.evaluations < cold.hyper_fit_.evaluations / 3
+    # measured: 10 evaluations (3 of them the search's starts, probed) with multi-threaded
+    # BLAS, 16 with one thread (the optimiser's path moves with the last bits), against 48
+    assert warm.hyper_fit_.evaluations < cold.hyper_fit_.evaluations / 2
     assert warm.log_marginal_likelihood_ == pytest.approx(cold.log_marginal_likelihood_,
                                                           abs=1e-6)  # fmt: skip
     np.testing.assert_allclose(warm.predict(X[:50])[0], cold.predict(X[:50])[0], atol=1e-5)
