@@ -710,8 +710,8 @@ def _demo_case(case: Any, out: Path, executor: Any, reporter: Any) -> tuple[dict
                                reporter)  # fmt: skip
         summary = _audit_json(result, files)
         if case.gap:
-            diag = run_gap(result.system, result.ingested, where, GapSettings(), executor,
-                           reporter)  # fmt: skip
+            diag = run_gap(result.system, result.ingested, where, GapSettings(case.safety),
+                           executor, reporter)  # fmt: skip
             summary["gap"] = diag.doc["verdict"]
     return summary, printed.get()
 
@@ -751,8 +751,9 @@ def demo(
     as_json: opt.JsonOpt = False,
 ) -> None:
     """Audit and gap-diagnose the bundled sample logs (3 quadrotor flights, 3 cart-pole
-    runs), and audit the paper's experiment 2 (2 quadrotor flights under a prior ten times
-    too small: the standard supervisor collides, the validated one does not). The sample
+    runs; the cart-pole's gap without its safety check), and audit the paper's experiment
+    2 (2 quadrotor flights under a prior ten times too small: the standard supervisor
+    collides, the validated one does not). The sample
     flights are made to leave K: their FAILs are the demo's findings, printed as each
     audit's headline. Exit code 0 when every case ran (not 1 for those FAILs), 2 when one
     could not.

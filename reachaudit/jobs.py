@@ -346,12 +346,13 @@ def run_paper(figure: str, out: Path, settings: PaperSettings) -> list[Path]:
 @dataclass(frozen=True)
 class DemoCase:
     """One audit of the demo: the system, its output folder's name, the bundled logs,
-    and whether the gap diagnosis runs too."""
+    whether the gap diagnosis runs too, and whether with its safety check."""
 
     system: str
     folder: str
     logs: list[Path]
     gap: bool
+    safety: bool = True
 
 
 def demo_cases(out: Path) -> list[DemoCase]:
@@ -362,15 +363,17 @@ def demo_cases(out: Path) -> list[DemoCase]:
 
     sample = Path(data.__file__).parent / "sample"
     cases = []
-    for system, folder, pattern, gap in (
-        ("quadrotor", "quadrotor", "*.mcap", True),
-        ("cartpole", "cartpole", "*.bag", True),
-        ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False),
+    # the cart-pole's gap without its safety check (kernels on its 4-D grid with and
+    # without the effect: half a minute of a first run); `reachaudit gap` adds it
+    for system, folder, pattern, gap, safety in (
+        ("quadrotor", "quadrotor", "*.mcap", True, True),
+        ("cartpole", "cartpole", "*.bag", True, False),
+        ("quadrotor:experiment2", "quadrotor_experiment2", "*.mcap", False, False),
     ):
         logs = sorted((sample / folder).glob(pattern))
         if not logs:
             raise UsageError(f"no sample logs in {sample / folder}: reinstall reachaudit")
-        cases.append(DemoCase(system, folder, logs, gap))
+        cases.append(DemoCase(system, folder, logs, gap, safety))
     for case in cases:
         if (out / case.folder).is_dir():
             set_aside(out / case.folder)
