@@ -320,6 +320,9 @@ def dask_cluster(tmp_path: Path):
                 proc.kill()
 
 
+# a campaign (opt-in): Dask's executor is checked in the default run by the local cluster
+# test above
+@pytest.mark.slow
 def test_campaign_on_an_external_dask_scheduler_matches_serial(
     campaign: list[Path], serial_audit: Path, dask_cluster: str, tmp_path: Path
 ) -> None:
@@ -375,6 +378,8 @@ def _run_until(args: list[str], stage: str, events: int) -> tuple[subprocess.Pop
     raise AssertionError(f"the run ended before {events} {stage} item(s): {seen}")
 
 
+# a campaign (opt-in): a killed worker's retry is checked in the default run above
+@pytest.mark.slow
 def test_killing_a_worker_mid_campaign_still_completes(
     campaign: list[Path], serial_audit: Path, tmp_path: Path
 ) -> None:
@@ -390,6 +395,9 @@ def test_killing_a_worker_mid_campaign_still_completes(
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
 
 
+# a campaign (opt-in): Ctrl-C's stop is checked in the default run above, a rerun's reuse of
+# the cache in tests/test_audit.py
+@pytest.mark.slow
 def test_an_interrupted_campaign_resumes_and_redoes_nothing_finished(
     campaign: list[Path], serial_audit: Path, tmp_path: Path
 ) -> None:
@@ -399,9 +407,12 @@ def test_an_interrupted_campaign_resumes_and_redoes_nothing_finished(
     proc, seen = _run_until(args, "replay", 1)
     proc.send_signal(signal.SIGINT)  # Ctrl-C during the replays
     assert proc.wait(timeout=120) != 0
-    # nothing that looks finished: no report, no replay.json, no half-built cache entry
+    # nothing that looks finished: no report, no replay.json; a half-built cache entry is
+    # a dot-folder named by the dead run's pid (its removal can lose the race with a
+    # library's writer thread under load), which the next run sweeps
     assert not (out / "replay.json").exists() and not (out / "report.html").exists()
-    assert not list((out / "cache").rglob(".*.tmp"))
+    left = list((out / "cache").rglob(".*.tmp"))
+    assert all(p.name.split(".")[-2] == str(proc.pid) for p in left), left
     done_before = sum(e["event"] == "item" and e["stage"] == "replay" for e in seen)
     time.sleep(0.1)
     again = _cli(*args)
@@ -413,3 +424,4 @@ def test_an_interrupted_campaign_resumes_and_redoes_nothing_finished(
     assert cache["built"]["replay"] <= len(campaign) - done_before
     assert cache["reused"]["replay"] >= done_before
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
+    assert not list((out / "cache").rglob(".*.tmp"))  # swept
