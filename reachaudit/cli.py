@@ -698,30 +698,32 @@ def audit(
     raise typer.Exit(_run(body, out, "audit", logs))
 
 
-def _demo_case(case: Any, out: Path, executor: Any, reporter: Any) -> tuple[dict[str, Any], str]:
+def _demo_case(case: Any, out: Path, executor: Any, reporter: Any) -> dict[str, Any]:
     """One case of the demo: its audit, then its gap diagnosis where it has one; its
-    summary (as ``--json``) and what it printed."""
+    summary (as ``--json``)."""
     from .audit import AuditSettings
     from .diagnosis import GapSettings, run_gap
 
     where = out / case.folder
-    with err.capture() as printed:
-        result, files = _audit(case.logs, case.system, None, where, AuditSettings(), executor,
-                               reporter)  # fmt: skip
-        summary = _audit_json(result, files)
-        if case.gap:
-            diag = run_gap(result.system, result.ingested, where, GapSettings(case.safety),
-                           executor, reporter)  # fmt: skip
-            summary["gap"] = diag.doc["verdict"]
-    return summary, printed.get()
+    result, files = _audit(case.logs, case.system, None, where, AuditSettings(), executor,
+                           reporter)  # fmt: skip
+    summary = _audit_json(result, files)
+    if case.gap:
+        diag = run_gap(result.system, result.ingested, where, GapSettings(case.safety),
+                       executor, reporter)  # fmt: skip
+        summary["gap"] = diag.doc["verdict"]
+    return summary
 
 
 def _demo_worker(item: tuple[Any, Path]) -> tuple[dict[str, Any], str]:
-    """Worker: one demo case with its stages in this process."""
+    """Worker: one demo case with its stages in this process, without progress bars; its
+    summary and what it printed (for the parent to print whole, not interleaved)."""
     from .core.executors import SerialExecutor
     from .core.progress import Reporter
 
-    return _demo_case(item[0], item[1], SerialExecutor(), Reporter())
+    with err.capture() as printed:
+        summary = _demo_case(item[0], item[1], SerialExecutor(), Reporter())
+    return summary, printed.get()
 
 
 @app.command()
@@ -793,8 +795,8 @@ def demo(
         else:
             for case in cases:
                 with _engine(executor, jobs, None, as_json) as (workers, reporter):
-                    summary[case.folder], printed = _demo_case(case, out, workers, reporter)
-                headline(case.folder, summary[case.folder], printed)
+                    summary[case.folder] = _demo_case(case, out, workers, reporter)
+                headline(case.folder, summary[case.folder], "")
         for line in failed:
             err.print(f"[red]failed[/] {escape(line)}")
         reports = ", ".join(str(out / case.folder / "report.html") for case in cases)
