@@ -762,7 +762,6 @@ def demo(
 
     Example: reachaudit demo --out reachaudit-demo
     """
-    from .core.executors import ProcessExecutor
     from .jobs import demo_cases
 
     def headline(folder: str, summary: dict[str, Any], printed: str) -> None:
@@ -779,8 +778,8 @@ def demo(
         side_by_side = min(jobs or cores, 3, len(cases)) if executor == "serial" else 1
         if side_by_side > 1:
             err.print(f"running the {len(cases)} cases, {side_by_side} at a time")
-            pool = ProcessExecutor(side_by_side, threads=max(1, cores // side_by_side))
-            try:
+            threads = max(1, cores // side_by_side)
+            with open_executor("processes", side_by_side, None, threads) as pool:
                 for done in pool.map(_demo_worker, [(case, out) for case in cases]):
                     case = cases[done.index]
                     if done.ok:
@@ -788,10 +787,6 @@ def demo(
                         headline(case.folder, *done.value)
                     else:
                         failed.append(f"{case.folder}: {done.error}")
-            except BaseException:
-                pool.close(abandon=True)
-                raise
-            pool.close()
         else:
             for case in cases:
                 with _engine(executor, jobs, None, as_json) as (workers, reporter):

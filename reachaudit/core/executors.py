@@ -407,8 +407,10 @@ def make_executor(
     jobs: int | None = None,
     scheduler: str | None = None,
     retries: int = 2,
+    threads: int = 1,
 ) -> Executor:
-    """The executor ``kind`` with ``jobs`` workers (default: the usable cores)."""
+    """The executor ``kind`` with ``jobs`` workers (default: the usable cores), each with
+    ``threads`` threads."""
     if kind not in EXECUTORS:
         raise ExecutorError(f"executor {kind!r}: use one of {', '.join(EXECUTORS)}")
     if scheduler is not None and kind != "dask":
@@ -417,16 +419,18 @@ def make_executor(
     if kind == "serial" or (kind == "processes" and jobs == 1):
         return SerialExecutor()
     if kind == "processes":
-        return ProcessExecutor(jobs, retries=retries)
-    return DaskExecutor(scheduler, jobs, retries=retries)
+        return ProcessExecutor(jobs, threads, retries)
+    return DaskExecutor(scheduler, jobs, threads, retries)
 
 
 @contextmanager
-def open_executor(kind: str, jobs: int | None, scheduler: str | None) -> Iterator[Executor]:
+def open_executor(
+    kind: str, jobs: int | None, scheduler: str | None, threads: int = 1
+) -> Iterator[Executor]:
     """:func:`make_executor` for one command, closed at the end; on Ctrl-C or a failure
     the running tasks are abandoned, not waited for."""
     try:
-        executor = make_executor(kind, jobs, scheduler)
+        executor = make_executor(kind, jobs, scheduler, threads=threads)
     except (ValueError, RuntimeError, OSError) as exc:
         raise UsageError(str(exc)) from None
     try:
