@@ -58,5 +58,9 @@ def test_ctrl_c_during_an_in_process_command_stops_the_run(tmp_path: Path) -> No
     finally:
         proc.kill()
     took = time.monotonic() - sent
-    assert proc.returncode == 2 and "KeyboardInterrupt" in out, out  # pytest: interrupted
+    # pytest's "interrupted" status, 2, or the SIGINT itself after pytest had reported the
+    # interruption (seen once in CI: CPython ends with the signal at exit when it believes
+    # a KeyboardInterrupt went unhandled); both are Ctrl-C stopping the run
+    assert proc.returncode in (2, -signal.SIGINT), out
+    assert "KeyboardInterrupt" in out and "no tests ran" in out, out  # the next one did not
     assert took < 15, took
