@@ -17,6 +17,7 @@ nav:
   - Home: index.md
   - User guide: guide.md
   - Concepts: concepts.md
+  - Calibrated bounds: calibration.md
   - Commands:
       - audit and demo: reference/audit.md
       - export: reference/export.md

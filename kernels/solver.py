@@ -131,8 +131,8 @@ class DisturbanceBox:
         mu, sigma = table.at_many(grid.points())
         k = table.channel_indices(system)
         lo[:, k], hi[:, k] = mu - table.m * sigma, mu + table.m * sigma
-        m, used = table.m, table.channels
-        return cls(lo, hi, f"table {Path(path).name} ({', '.join(used)}; m = {m:g})")
+        m = ", ".join(f"m = {v:.4g}" for v in table.m)
+        return cls(lo, hi, f"table {Path(path).name} ({', '.join(table.channels)}; {m})")
 
     def contains(self, other: DisturbanceBox) -> bool:
         """Whether this box holds ``other`` at every node (both on the same grid)."""

@@ -31,6 +31,20 @@ flights can support, ``J / (J + 1)``. It assumes only exchangeable flights, not 
 correct GP, Gaussian noise or independent samples; it says nothing about one flight
 chosen after the fact, or about flights from other conditions.
 
+**Whole flights.** The guarantee of a safe set is about a flight's every moment: the
+supervisor keeps a flight in K if the disturbance stays inside D(x) *throughout*
+(:mod:`reachaudit.replay.supervisors`). A flight's whole-flight score is its largest
+sample score, ``S_j = max_t z_j(t)`` (over every learned channel), so that the flight
+stays inside ``mu +/- m sigma`` at every sample if and only if ``S_j <= m``. With ``S_(1)
+<= ... <= S_(J)`` the sorted scores of J calibration flights and ``k = ceil((1 - alpha)(J +
+1))``, the whole-flight multiplier is ``m = S_(k)`` (:func:`whole_flight_multiplier`),
+and for a new exchangeable flight ``P(S_{J+1} <= S_(k)) >= k / (J + 1) >= 1 - alpha``
+(the rank of ``S_{J+1}`` among J + 1 exchangeable scores is uniform; ties only help).
+For a multiplier fixed before these flights were seen (the paper's m = 2), the same
+argument gives ``P(S_{J+1} <= m) >= #{j : S_j <= m} / (J + 1)``
+(:func:`probability_inside`): the fraction of calibration flights that stayed inside,
+with one flight's worth of doubt.
+
 **Coverage interval.** The held-out fraction inside D(x) is given with a Clopper-Pearson
 interval on the *effective* number of independent samples: N samples over J flights of
 mean length n, divided by the design effect ``1 + (n - 1) rho`` with ``rho`` the
@@ -85,19 +99,43 @@ def flight_multiplier(by_flight: Sequence[np.ndarray], coverage: float) -> float
     return float(values[order][min(at, len(values) - 1)])
 
 
+def whole_flight_scores(by_flight: Sequence[np.ndarray]) -> np.ndarray:
+    """``S_j``, each flight's largest score (one array (n_j,) or (n_j, channels) each)."""
+    return np.array([float(np.max(np.asarray(z, dtype=float))) for z in by_flight])
+
+
+def whole_flight_multiplier(whole: np.ndarray, coverage: float) -> float:
+    """``S_(k)``, ``k = ceil(coverage (J + 1))``, of J whole-flight scores: a new flight stays
+    inside ``mu +/- m sigma`` throughout with probability at least ``coverage``; ``inf``
+    when J is below :func:`least_flights`."""
+    _check_coverage(coverage)
+    S = np.sort(np.asarray(whole, dtype=float))
+    k = math.ceil(coverage * (len(S) + 1) - 1e-9)
+    return math.inf if k > len(S) else float(S[k - 1])
+
+
+def probability_inside(whole: np.ndarray, m: float) -> float:
+    """The lower bound ``#{j : S_j <= m} / (J + 1)`` on the probability that a new flight
+    stays inside ``mu +/- m sigma`` throughout, for a multiplier ``m`` chosen without
+    these J calibration flights."""
+    S = np.asarray(whole, dtype=float)
+    return float(np.sum(m >= S) / (len(S) + 1))
+
+
 @dataclass(frozen=True)
 class Coverage:
     """A held-out fraction inside D(x), counted in flights as well as samples.
 
-    ``fraction``: of all samples; ``flights``, ``samples``: J and N; ``icc``: intraclass
-    correlation of the inside indicators; ``effective_samples``: N / design effect;
+    ``fraction``: of all samples; ``flights``, ``samples``: J and N; ``correlation``: of
+    the inside indicators, intraclass over flights (:func:`coverage`) or lag-1 within one
+    flight (:func:`serial_coverage`); ``effective_samples``: N / design effect;
     ``low``, ``high``: the Clopper-Pearson interval at ``confidence`` on the effective
     samples."""
 
     fraction: float
     flights: int
     samples: int
-    icc: float
+    correlation: float
     effective_samples: float
     low: float
     high: float
@@ -106,7 +144,7 @@ class Coverage:
     def as_dict(self) -> dict[str, float | int]:
         """JSON-able form, rounded to what the estimate supports."""
         return {"fraction": round(self.fraction, 4), "flights": self.flights,
-                "samples": self.samples, "icc": round(self.icc, 4),
+                "samples": self.samples, "correlation": round(self.correlation, 4),
                 "effective_samples": round(self.effective_samples, 1),
                 "low": round(self.low, 4), "high": round(self.high, 4),
                 "confidence": self.confidence}  # fmt: skip
@@ -149,6 +187,35 @@ def coverage(inside_by_flight: Sequence[np.ndarray], confidence: float = 0.95) -
     effective = N / (1.0 + (n_mean - 1.0) * icc)
     low, high = clopper_pearson(fraction * effective, effective, confidence)
     return Coverage(fraction, len(groups), N, icc, effective, low, high, confidence)
+
+
+def serial_coverage(inside: np.ndarray, confidence: float = 0.95) -> Coverage:
+    """The fraction of one flight's samples inside D(x) (booleans in time order) with its
+    interval on the effective samples ``n / tau``, ``tau = 1 + 2 sum_k r_k`` the
+    integrated autocorrelation time of the indicator, summed over the lags before its
+    autocorrelation ``r_k`` first drops to 0 or below (Geyer's initial positive sequence,
+    in its simplest form): runs of samples inside or outside count as the fewer
+    independent draws they are. ``correlation`` holds ``r_1``. With every sample inside
+    (or outside) no correlation can be estimated and the samples count as independent:
+    the interval is then optimistic."""
+    x = np.asarray(inside, dtype=float)
+    n = len(x)
+    if n == 0:
+        raise ValueError("no samples")
+    fraction = float(x.mean())
+    tau, r1 = 1.0, 0.0
+    if n > 2 and 0.0 < fraction < 1.0:
+        c = x - fraction
+        size = 1 << (2 * n - 1).bit_length()
+        spectrum = np.fft.rfft(c, size)
+        acf = np.fft.irfft(spectrum * np.conj(spectrum), size)[:n]
+        r = acf / acf[0]
+        stop = int(np.argmax(r[1:] <= 0.0)) + 1 if np.any(r[1:] <= 0.0) else n
+        r1 = float(r[1])
+        tau = max(1.0, 1.0 + 2.0 * float(np.sum(r[1:stop])))
+    effective = n / tau
+    low, high = clopper_pearson(fraction * effective, effective, confidence)
+    return Coverage(fraction, 1, n, r1, effective, low, high, confidence)
 
 
 def _check_coverage(value: float) -> None:

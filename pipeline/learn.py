@@ -3,16 +3,18 @@
 Batch k (flights 1..k, see :mod:`reachaudit.pipeline.batches`) gives, per learned
 channel (those whose prior box has width), a :class:`~reachaudit.pipeline.gp.DisturbanceGP`
 on the system's GP inputs. Its mean and standard deviation are tabulated on the system's
-grid over those inputs: ``D(x) = mu(x) +/- m sigma(x)`` (paper eq. 9). The calibration of
-batch k is measured on flight k + 1, which it has not seen.
+grid over those inputs: ``D(x) = mu(x) +/- m sigma(x)`` (paper eq. 9). Batch k is then
+calibrated on the flights after it, which it has not seen (:func:`calibrate`): on flight
+k + 1 at the fixed m, and by conformal calibration over all of them
+(:mod:`reachaudit.pipeline.conformal`), which can set the table's multipliers.
 
 The hyperparameters of batch k start from batch k - 1's (``warm_start``), a search from
 scratch following only where the likelihood says the warm optimum may be wrong
 (:meth:`~reachaudit.pipeline.gp.DisturbanceGP.fit_hyperparameters`) and in the batches
 of :func:`fresh_searches` (the first, then each time the data have doubled). That makes the
 hyperparameters a chain, found batch after batch in this process (each search a few
-likelihood evaluations); the posteriors, tables and calibrations then run on the
-executor. With ``warm_start=False`` every batch searches from scratch, on the executor.
+likelihood evaluations); the posteriors and tables then run on the executor. With
+``warm_start=False`` every batch searches from scratch, on the executor.
 
 Writes ``OUT/batch_<k>/gp.npz`` (the fitted models as arrays), ``OUT/batch_<k>/
 disturbance.npz`` (CLI.md) and ``OUT/learn.json``; everything atomically.
@@ -21,6 +23,7 @@ disturbance.npz`` (CLI.md) and ``OUT/learn.json``; everything atomically.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,6 +40,8 @@ from ..core.outputs import write_json, write_npz
 from ..core.progress import Reporter
 from ..kernels.grid import Grid
 from ..systems import System
+from ..systems.tables import DisturbanceTable
+from . import conformal
 from .gp import DisturbanceGP, GPError, HyperparameterFit, Hyperparameters
 from .ingest import IngestResult
 
@@ -51,7 +56,14 @@ class LearnSettings:
     (see the module's docstring). ``fallback``: where the GP's latent
     standard deviation exceeds this fraction of ``sigma_f`` (it knows nothing there), the
     table holds the prior D0 instead (as ``mu`` = its centre, ``sigma`` = its half-width
-    / m); None keeps the paper's plain ``mu +/- m sigma`` everywhere.
+    / m); None keeps the paper's plain ``mu +/- m sigma`` everywhere. ``coverage``: the
+    level of the conformal calibration (:mod:`reachaudit.pipeline.conformal`) each batch
+    reports on the flights after it. ``bound``: the multiplier its table holds: ``fixed``
+    (``m``, the paper's), ``per-sample`` (each channel's calibrated multiplier: a new
+    flight's expected fraction of samples inside is at least ``coverage``) or
+    ``whole-flight`` (one multiplier: a new flight stays inside throughout with
+    probability at least ``coverage``); a batch with too few later flights to calibrate
+    keeps ``m`` and says so.
     """
 
     m: float = 2.0
@@ -59,10 +71,22 @@ class LearnSettings:
     restarts: int = 2
     fallback: float | None = None
     warm_start: bool = True
+    coverage: float = 0.95
+    bound: str = "fixed"
+
+    def __post_init__(self) -> None:
+        if self.bound not in BOUNDS:
+            raise InputError(f"bound {self.bound!r}: use one of {', '.join(BOUNDS)}")
+        if not 0.0 < self.coverage < 1.0:
+            raise InputError(f"coverage {self.coverage}: give a number between 0 and 1")
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
         return dict(self.__dict__)
+
+
+#: The multipliers a table may hold (:class:`LearnSettings`).
+BOUNDS = ("fixed", "per-sample", "whole-flight")
 
 
 @dataclass(frozen=True)
@@ -75,22 +99,121 @@ class BatchModel:
 
 
 def calibration(
-    models: dict[str, DisturbanceGP], inputs: tuple[str, ...], table: pl.DataFrame, m: float
+    system: System, table: DisturbanceTable, residuals: pl.DataFrame
 ) -> dict[str, dict[str, float]]:
-    """Per channel, on a flight's valid residuals: the fraction inside mu +/- m sigma and
-    the RMS of residual minus mu."""
-    valid = table.filter(pl.col("valid"))
-    X = valid.select(list(inputs)).to_numpy()
+    """Per table channel, on a flight's valid residuals: the fraction inside the table's
+    ``mu +/- m sigma`` and the RMS of residual minus mu."""
+    valid = residuals.filter(pl.col("valid"))
+    mu, sigma = table.at_many(_states(system, valid))
     out = {}
-    for channel, gp in models.items():
+    for j, channel in enumerate(table.channels):
         y = valid[f"d_{channel}"].to_numpy()
-        mu, sd = gp.predict(X)
         out[channel] = {
             "samples": len(y),
-            "inside_m_sigma": float(np.mean(np.abs(y - mu) <= m * sd)),
-            "rms_residual_minus_mu": float(np.sqrt(np.mean((y - mu) ** 2))),
+            "inside_m_sigma": float(np.mean(np.abs(y - mu[:, j]) <= table.m[j] * sigma[:, j])),
+            "rms_residual_minus_mu": float(np.sqrt(np.mean((y - mu[:, j]) ** 2))),
         }
     return out
+
+
+def _states(system: System, rows: pl.DataFrame) -> np.ndarray:
+    """States (n, nx) with the GP inputs filled from ``rows`` (what a table reads)."""
+    X = np.zeros((len(rows), system.nx))
+    for name in system.gp_inputs:
+        X[:, system.state_index(name)] = rows[name].to_numpy()
+    return X
+
+
+def calibration_scores(
+    system: System,
+    table: DisturbanceTable,
+    flights: list[tuple[str, pl.DataFrame]],
+    period: float | None = None,
+) -> dict[str, list[np.ndarray]]:
+    """Per table channel, each flight's scores ``|d - mu(x)| / sigma(x)`` (n_j,) on its
+    valid residuals, against the table as kernels and supervisors read it; with a
+    ``period`` [s], of the residuals and states averaged over each control period of
+    each segment (the disturbance as the sampled supervisor meets it, held over a
+    period; averaging also takes out most of the differentiation noise)."""
+    out: dict[str, list[np.ndarray]] = {c: [] for c in table.channels}
+    columns = [*system.gp_inputs, *(f"d_{c}" for c in table.channels)]
+    for _, residuals in flights:
+        valid = residuals.filter(pl.col("valid"))
+        if period is not None and len(valid):
+            tick = ((pl.col("t") - pl.col("t").min().over("segment")) / period).floor()
+            valid = (valid.with_columns(tick.alias("_tick"))
+                     .group_by("segment", "_tick", maintain_order=True)
+                     .agg(pl.col(columns).mean()))  # fmt: skip
+        mu, sigma = table.at_many(_states(system, valid))
+        for j, channel in enumerate(table.channels):
+            d = valid[f"d_{channel}"].to_numpy()
+            out[channel].append(conformal.scores(d, mu[:, j], np.maximum(sigma[:, j], 1e-12)))
+    return out
+
+
+def conformal_report(
+    by_channel: dict[str, list[np.ndarray]],
+    by_period: dict[str, list[np.ndarray]],
+    ids: list[str],
+    m: float,
+    coverage: float,
+) -> dict[str, Any]:
+    """What the J flights after a batch say of its table (:mod:`~reachaudit.pipeline.
+    conformal`), from the scores of their samples and of their control periods
+    (:func:`calibration_scores`): per channel the calibrated per-sample multiplier (None
+    with fewer than :func:`~reachaudit.pipeline.conformal.least_flights`), its held-out
+    coverage (each flight judged by the multiplier of the others) and the coverage at the
+    fixed ``m``, each with its interval; over all channels and control periods, the
+    whole-flight scores, multiplier and the probability that a new flight stays inside
+    at ``m`` throughout."""
+    J, need = len(ids), conformal.least_flights(coverage)
+    channels: dict[str, Any] = {}
+    for channel, by_flight in by_channel.items():
+        kept = [z for z in by_flight if len(z)]
+        if not kept:
+            continue
+        mult = conformal.flight_multiplier(kept, coverage)
+        held = None
+        if len(kept) - 1 >= need:
+            inside = [z <= conformal.flight_multiplier(kept[:i] + kept[i + 1 :], coverage)
+                      for i, z in enumerate(kept)]  # fmt: skip
+            held = conformal.coverage(inside).as_dict()
+        channels[channel] = {
+            "multiplier": None if math.isinf(mult) else round(mult, 4),
+            "held_out": held,
+            "at_m": conformal.coverage([z <= m for z in kept]).as_dict(),
+        }
+    joint = [np.max(np.stack([by_period[c][j] for c in by_period]), axis=0)
+             for j in range(J) if all(len(by_period[c][j]) for c in by_period)]  # fmt: skip
+    whole = conformal.whole_flight_scores(joint) if joint else np.zeros(0)
+    wmult = conformal.whole_flight_multiplier(whole, coverage) if len(whole) else math.inf
+    return {
+        "coverage": coverage,
+        "m": m,
+        "flights": ids,
+        "least_flights": need,
+        "channels": channels,
+        "whole_flight_scores": [round(float(v), 4) for v in whole],
+        "whole_flight_multiplier": None if math.isinf(wmult) else round(wmult, 4),
+        "probability_inside_at_m": round(conformal.probability_inside(whole, m), 4),
+    }
+
+
+def _multipliers(doc: dict[str, Any], bound: str, m: float) -> tuple[dict[str, float], str]:
+    """The multiplier per channel that a batch's table holds under ``bound``, and why
+    (from its :func:`conformal_report`)."""
+    channels = doc["channels"]
+    if bound == "per-sample" and all(c["multiplier"] is not None for c in channels.values()):
+        return {c: v["multiplier"] for c, v in channels.items()}, "per-sample"
+    if bound == "whole-flight" and doc["whole_flight_multiplier"] is not None:
+        return {c: doc["whole_flight_multiplier"] for c in channels}, "whole-flight"
+    if bound == "fixed":
+        return {c: m for c in channels}, "fixed"
+    J = len(doc["flights"])
+    return {c: m for c in channels}, (
+        f"fixed: {J} later flight{'s' * (J != 1)}, a {bound} calibration at coverage "
+        f"{doc['coverage']:g} needs {doc['least_flights']}"
+    )
 
 
 #: One batch's hyperparameters by channel: the search's record, or why it failed.
@@ -196,30 +319,26 @@ def hyperparameter_chain(
 
 @dataclass(frozen=True)
 class FitTask:
-    """One batch to fit: its entry of ``ingest.json``, the folders, the (id, residuals) of
-    its last flight and the one that calibrates it, the fit's settings, and its
-    hyperparameters where the chain found them (None: search from scratch here)."""
+    """One batch to fit: its entry of ``ingest.json``, the folders, the fit's settings,
+    and its hyperparameters where the chain found them (None: search from scratch
+    here)."""
 
     system: System
     entry: dict[str, Any]
     ingest_dir: Path
     out: Path
-    flights: list[tuple[str, pl.DataFrame]]
     settings: LearnSettings
     hyper: BatchHyper | None = None
 
 
 def _fit_batch(task: FitTask) -> BatchModel:
     """Worker: fit one batch's GPs and write its folder ``out/batch_<k>``."""
-    system, entry, ingest_dir, out, flights = (
-        task.system, task.entry, task.ingest_dir, task.out, task.flights
-    )  # fmt: skip
+    system, entry, ingest_dir, out = task.system, task.entry, task.ingest_dir, task.out
     m, fallback = task.settings.m, task.settings.fallback
     channels = system.learned_channels
     inputs = system.gp_inputs
     grid = Grid.for_system(system).section(inputs)
     points = grid.points()
-    order = [fid for fid, _ in flights]
     k = entry["batch"]
     table = pl.read_parquet(ingest_dir / entry["file"])
     X = table.select(list(inputs)).to_numpy()
@@ -261,17 +380,6 @@ def _fit_batch(task: FitTask) -> BatchModel:
             "prior_fallback_fraction": float(unknown.mean()),
             "seconds": round(time.perf_counter() - start, 3),
         }
-    last = order.index(entry["flights"][-1])
-    if last + 1 < len(flights) and models:
-        held_out, held_table = flights[last + 1]
-        report["calibration"] = {
-            "flight": held_out,
-            "m": m,
-            "channels": calibration(models, inputs, held_table, m),
-        }
-    folder = out / f"batch_{k}"
-    folder.mkdir(exist_ok=True)
-    write_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
     table_arrays: dict[str, np.ndarray] = {
         "grid_min": grid.lo, "grid_max": grid.hi, "shape": np.asarray(grid.shape),
         "dim_names": np.asarray(grid.names), "m": np.asarray(m),
@@ -279,9 +387,50 @@ def _fit_batch(task: FitTask) -> BatchModel:
     for channel in models:
         table_arrays[f"mu_{channel}"] = arrays[f"{channel}__table_mu"]
         table_arrays[f"sigma_{channel}"] = arrays[f"{channel}__table_sigma"]
+    folder = out / f"batch_{k}"
+    folder.mkdir(exist_ok=True)
+    write_npz(folder / "gp.npz", arrays | {"meta": np.asarray(json.dumps(report))})
     meta = report | {"system": system.name, "reachaudit": __version__}
     write_npz(folder / "disturbance.npz", table_arrays | {"meta": np.asarray(json.dumps(meta))})
     return BatchModel(k, models, report)
+
+
+def calibrate(
+    system: System,
+    folder: Path,
+    report: dict[str, Any],
+    later: list[tuple[str, pl.DataFrame]],
+    settings: LearnSettings,
+) -> dict[str, Any]:
+    """Calibrate the batch in ``folder`` (its ``disturbance.npz``) on the ``later``
+    flights (id, residuals), those after its last: its report gains ``conformal``
+    (:func:`conformal_report`), ``bound`` and ``multipliers``, and its table the
+    multipliers (``m_<c>``) the settings' bound asks for; rewritten atomically. The first
+    later flight also gives the plain ``calibration`` at the table's m. A step
+    of its own after the fit, so that a cached fit is not refitted when a flight is
+    added: only its calibration changes."""
+    path = folder / "disturbance.npz"
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files if not k.startswith("m_")}
+    meta = json.loads(str(arrays["meta"]))
+    m = float(arrays["m"])
+    table = DisturbanceTable.from_arrays(arrays, system, str(path))
+    report["bound"], report["multipliers"] = "fixed", dict.fromkeys(table.channels, m)
+    if later and table.channels:
+        report["calibration"] = {"flight": later[0][0], "m": m,
+                                 "channels": calibration(system, table, later[0][1])}  # fmt: skip
+        period = 1.0 / system.rates["cmd"]
+        doc = conformal_report(calibration_scores(system, table, later),
+                               calibration_scores(system, table, later, period),
+                               [fid for fid, _ in later], m, settings.coverage)  # fmt: skip
+        multipliers, report["bound"] = _multipliers(doc, settings.bound, m)
+        report["conformal"], report["multipliers"] = doc, multipliers
+        if settings.bound != "fixed":
+            arrays |= {f"m_{c}": np.asarray(v) for c, v in multipliers.items()}
+    keys = ("calibration", "conformal", "bound", "multipliers")
+    meta |= {k: report[k] for k in keys if k in report}
+    write_npz(path, arrays | {"meta": np.asarray(json.dumps(meta))})
+    return report
 
 
 def learn_batches(
@@ -294,30 +443,32 @@ def learn_batches(
     executor: Executor | None = None,
     reporter: Reporter | None = None,
     hyper: list[BatchHyper | None] | None = None,
+    conformal_step: bool = True,
 ) -> list[BatchModel]:
     """Fit the ``batches`` (entries of ``ingest.json``, files in ``ingest_dir``) and write
     each one's files and ``learn.json`` into ``out``.
 
-    ``flights`` are the (id, residual table) of the flights in order, at least each
-    batch's last and the one after it (its calibration). ``hyper``: each batch's
+    ``flights`` are the (id, residual table) of the flights in order: each batch is
+    calibrated on those after its last (:func:`calibrate`; none with ``conformal_step``
+    off). ``hyper``: each batch's
     hyperparameters where found already (default: the warm-started chain, or with
     ``settings.warm_start`` off a search from scratch in each batch's task). The batches
     are fitted on ``executor`` (default: here, in order); a batch that fails raises after
-    the others are done.
+    the others are done. ``conformal_step`` off leaves the calibration to the caller
+    (an audit calibrates its cached fits on every later flight).
     """
     out.mkdir(parents=True, exist_ok=True)
     if hyper is None and settings.warm_start:
         hyper = hyperparameter_chain(system, batches, ingest_dir, settings, reporter)
-    order = [fid for fid, _ in flights]
-    tasks = []
-    for i, entry in enumerate(batches):
-        last = order.index(entry["flights"][-1])
-        needed = flights[last : last + 2]  # the batch's last flight and the calibrating one
-        chained = None if hyper is None else hyper[i]
-        tasks.append(FitTask(system, entry, ingest_dir, out, needed, settings, chained))
+    tasks = [FitTask(system, entry, ingest_dir, out, settings, None if hyper is None else hyper[i])
+             for i, entry in enumerate(batches)]  # fmt: skip
     labels = [f"batch {entry['batch']}" for entry in batches]
     done = run_stage(executor or SerialExecutor(), _fit_batch, tasks, "learn", labels, reporter)
     results = every_value(done, labels, "GP fitting")
+    order = [fid for fid, _ in flights]
+    for entry, result in zip(batches, results, strict=True):
+        later = flights[order.index(entry["flights"][-1]) + 1 :] if conformal_step else []
+        calibrate(system, out / f"batch_{result.index}", result.report, later, settings)
     write_json(
         out / "learn.json",
         {

@@ -26,7 +26,7 @@ from . import __version__
 from .core.cache import Cache, code_digest, copy_out, digest
 from .core.errors import InputError
 from .core.executors import Done, Executor, SerialExecutor, every_value, run_stage
-from .core.outputs import finite, sha256_file, write_json, write_parquet
+from .core.outputs import finite, npz_digest, sha256_file, write_json, write_parquet
 from .core.progress import Reporter
 from .kernels.grid import Grid
 from .kernels.safeset import SafeSet
@@ -38,6 +38,7 @@ from .pipeline.learn import (
     BatchHyper,
     LearnSettings,
     cached_hyper,
+    calibrate,
     hyperparameter_chain,
     learn_batches,
 )
@@ -50,6 +51,7 @@ from .replay.counterfactual import (
     learned_plant,
     logged_metrics,
 )
+from .replay.guarantee import flight_guarantee
 from .replay.severity import exit_tolerance, shallow_reason, within_tolerance
 from .replay.supervisors import SUPERVISORS, DisturbanceBound
 from .systems import System
@@ -70,6 +72,8 @@ class AuditSettings:
     threshold: float = 0.0
     max_samples: int = 4000
     warm_start: bool = True
+    coverage: float = 0.95
+    bound: str = "fixed"
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -85,7 +89,8 @@ class AuditSettings:
     def learn(self) -> LearnSettings:
         """The GP fits' settings."""
         return LearnSettings(m=self.m, seed=self.seed, restarts=self.restarts,
-                             warm_start=self.warm_start)  # fmt: skip
+                             warm_start=self.warm_start, coverage=self.coverage,
+                             bound=self.bound)  # fmt: skip
 
 
 @dataclass
@@ -164,6 +169,9 @@ class FlightAudit:
     tolerance: dict[str, float] | None = None
     #: The one sentence on this flight (reports/headlines.py).
     sentence: str = ""
+    #: What its data say about staying in K (replay/guarantee.py), once the audit has
+    #: its batch's calibration.
+    guarantee: dict[str, Any] | None = None
 
 
 @dataclass
@@ -359,6 +367,9 @@ def run_audit(
     )
     unaudited = [_unaudited(system, profile, f, grid) for f in ingested.flights
                  if f.residuals is None]  # fmt: skip
+    for f in flights:
+        batch = batch_reports[f.omega - 1] if f.omega >= 1 else None
+        f.guarantee = flight_guarantee(f.flight_id, f.traces.get("validated"), batch)
     timings["replay"] = time.perf_counter() - t
 
     doc = {
@@ -438,13 +449,11 @@ class _CachedTask:
 
 @dataclass(frozen=True)
 class LearnTask(_CachedTask):
-    """One batch's GP: its entry of ``ingest.json``, the ingest folder, the (id,
-    residuals) of the batch's last flight and the one that calibrates it, and its
+    """One batch's GP: its entry of ``ingest.json``, the ingest folder, and its
     hyperparameters where the warm-started chain found them."""
 
     entry: dict[str, Any]
     ingest_dir: Path
-    flights: list[tuple[str, pl.DataFrame]]
     settings: AuditSettings
     hyper: BatchHyper | None
 
@@ -454,8 +463,8 @@ def _learn_task(task: LearnTask) -> tuple[str, bool]:
     cache, t = Cache(task.cache_root), task
 
     def build(folder: Path) -> None:
-        learn_batches(t.system, [t.entry], t.ingest_dir, folder, t.flights, t.settings.learn,
-                      hyper=[t.hyper])  # fmt: skip
+        learn_batches(t.system, [t.entry], t.ingest_dir, folder, [], t.settings.learn,
+                      hyper=[t.hyper], conformal_step=False)  # fmt: skip
 
     folder = cache.get_or_build("learn", task.key, build)
     return str(folder), bool(cache.built)
@@ -470,24 +479,18 @@ def _learn(
     executor: Executor,
     reporter: Reporter,
 ) -> tuple[list[Path], list[dict[str, Any]]]:
-    """One GP per cumulative batch, each cached by its data (and the next flight's, which
-    calibrates it, and with warm starts the batch before's key: its hyperparameters
-    start the search); the table paths and the batch reports, in order."""
+    """One GP per cumulative batch, each cached by its data (and with warm starts the
+    batch before's key: its hyperparameters start the search), then calibrated here on
+    the flights after it (a flight added changes calibrations, never a fit); the table
+    paths and the batch reports, in order."""
     flights = ingested.residual_tables()
-    hashes = {
-        f.flight_id: sha256_file(f.folder / "residuals.parquet")
-        for f in ingested.flights
-        if f.residuals is not None
-    }
     order = [fid for fid, _ in flights]
     keys: list[str] = []
     for entry in ingested.batches:
-        last = order.index(entry["flights"][-1])
-        following = order[last + 1] if last + 1 < len(order) else None
         chain = keys[-1] if keys and settings.warm_start else None
         keys.append(digest("learn", system.digest, sha256_file(out / "ingest" / entry["file"]),
-                           hashes.get(following), following, settings.m, settings.seed,
-                           settings.restarts, settings.warm_start, chain))  # fmt: skip
+                           settings.m, settings.seed, settings.restarts, settings.warm_start,
+                           chain))  # fmt: skip
 
     def known(i: int) -> BatchHyper | None:
         folder = cache.find("learn", keys[i])
@@ -501,10 +504,8 @@ def _learn(
                                           settings.learn, reporter, known))  # fmt: skip
     tasks = []
     for i, entry in enumerate(ingested.batches):
-        # the batch's last flight and the one that calibrates it: all the fit needs
-        last = order.index(entry["flights"][-1])
-        tasks.append(LearnTask(system, cache.root, keys[i], entry, out / "ingest",
-                               flights[last : last + 2], settings, hyper[i]))  # fmt: skip
+        tasks.append(LearnTask(system, cache.root, keys[i], entry, out / "ingest", settings,
+                               hyper[i]))  # fmt: skip
     labels = [f"GP batch {t.entry['batch']}" for t in tasks]
     done = _run(executor, _learn_task, tasks, "learn", cache, reporter, labels)
     tables, reports = [], []
@@ -515,6 +516,8 @@ def _learn(
         tables.append(target / "disturbance.npz")
         with np.load(target / "disturbance.npz", allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
+        later = flights[order.index(task.entry["flights"][-1]) + 1 :]
+        meta = calibrate(system, target, meta, later, settings.learn)
         reports.append({"batch": k, "flights": task.entry["flights"], "table": str(target), **meta})
     return tables, reports
 
@@ -608,7 +611,7 @@ def _kernels(
     keys: list[str] = []
     for table, start in zip(sources, starts, strict=True):
         keys.append(digest("kernel", system.digest, list(grid.shape), settings.accuracy,
-                           None if table is None else sha256_file(table),
+                           None if table is None else npz_digest(table),
                            SampledSettings.for_system(system).as_dict(),
                            None if start is None else keys[start]))  # fmt: skip
     wave = [0] * len(sources)

@@ -381,6 +381,8 @@ def learn(
     seed: Annotated[int, typer.Option(help="Seed of thinning, k-means and restarts.")] = 0,
     fallback: opt.FallbackOpt = None,
     warm_start: opt.WarmStartOpt = True,
+    coverage: opt.CoverageOpt = 0.95,
+    bound: opt.MultiplierOpt = opt.Bound.fixed,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -391,30 +393,33 @@ def learn(
     Example: reachaudit learn data/sample/quadrotor/*.mcap --system quadrotor --out learned/
 
     Writes OUT/ingest/ (as reachaudit ingest), OUT/batch_<k>/gp.npz,
-    OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts and
-    the calibration of batch k on flight k + 1).
+    OUT/batch_<k>/disturbance.npz and OUT/learn.json (hyperparameters, sample counts, the
+    calibration of batch k on flight k + 1, and its conformal calibration on every flight
+    after it: multipliers, coverage with its interval, whole-flight probability).
     """
     from .jobs import named_system, run_learn, system_and_profile
     from .pipeline.batches import BatchSettings
     from .pipeline.learn import LearnSettings
+    from .reports.headlines import calibration_line
 
     def body() -> int:
         model, prof = system_and_profile(named_system(system, profile, logs), profile)
         batching = BatchSettings(batch_mode, batch_window, max_samples, seed)
-        settings = LearnSettings(m, seed, restarts, fallback, warm_start)
+        settings = LearnSettings(m, seed, restarts, fallback, warm_start, coverage, bound.value)
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             done = run_learn(logs, model, prof, out, batching, settings, workers, reporter)
         result = done.ingested
         for b in done.models:
-            cal = b.report.get("calibration")
-            text = ", ".join(
-                f"{c}: {v['inside_m_sigma']:.0%} of {cal['flight']} inside mu +/- {m:g} sigma"
-                for c, v in (cal or {}).get("channels", {}).items()
-            )
-            err.print(f"batch {b.index} ({len(b.report['flights'])} flights) {text}")
+            err.print(f"batch {b.index} ({len(b.report['flights'])} flights): "
+                      f"{escape(calibration_line(b.report))}")  # fmt: skip
         err.print(f"report: {out / 'learn.json'}")
         if as_json:
-            typer.echo(json.dumps({"learn": str(out / "learn.json"), "failures": result.failures}))
+            typer.echo(json.dumps({
+                "learn": str(out / "learn.json"), "failures": result.failures,
+                "batches": [{"batch": b.index, "bound": b.report.get("bound"),
+                             "multipliers": b.report.get("multipliers"),
+                             "conformal": b.report.get("conformal")} for b in done.models],
+            }, indent=2))  # fmt: skip
         return 2 if result.failures else 0
 
     raise typer.Exit(_run(body, out, "learn", logs))
@@ -632,7 +637,8 @@ def _audit(
 def _audit_json(result: Any, files: dict[str, Path]) -> dict[str, Any]:
     """What ``audit --json`` prints: the files, the headline, and per flight its verdicts
     and its sentence (as summary.json)."""
-    flights = {f.flight_id: {"name": f.name, "sentence": f.sentence, "verdicts": f.verdicts}
+    flights = {f.flight_id: {"name": f.name, "sentence": f.sentence, "verdicts": f.verdicts,
+                             "guarantee": f.guarantee}
                for f in result.flights}  # fmt: skip
     flights |= {u.flight_id: {"name": u.name, "sentence": u.sentence,
                               "verdicts": {"recorded": u.verdict}, "not_replayed": u.reason}
@@ -664,6 +670,8 @@ def audit(
     threshold: opt.ThresholdOpt = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of batching, GP fits and replay noise.")] = 0,
     warm_start: opt.WarmStartOpt = True,
+    coverage: opt.CoverageOpt = 0.95,
+    bound: opt.MultiplierOpt = opt.Bound.fixed,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -681,7 +689,8 @@ def audit(
     def body() -> int:
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
-                                 rule=rule, threshold=threshold, warm_start=warm_start)  # fmt: skip
+                                 rule=rule, threshold=threshold, warm_start=warm_start,
+                                 coverage=coverage, bound=bound.value)  # fmt: skip
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             name = named_system(system, profile, logs)
             result, files = _audit(logs, name, profile, out, settings, workers, reporter)

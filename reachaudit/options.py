@@ -26,6 +26,9 @@ Desired = StrEnum("Desired", [(v, v) for v in ("controller", "recorded")])
 Accuracy = StrEnum("Accuracy", [(v, v) for v in ("fast", "accurate")])
 Precision = StrEnum("Precision", [(v, v) for v in ("float64", "float32")])
 BatchMode = StrEnum("BatchMode", [(v, v) for v in ("cumulative", "sliding")])
+#: The multiplier of D(x) = mu +/- m sigma that each batch's table holds.
+_BOUNDS = ("fixed", "per-sample", "whole-flight")
+Bound = StrEnum("Bound", [(v.replace("-", "_"), v) for v in _BOUNDS])
 
 
 class GridShape(tuple[int, ...]):
@@ -168,6 +171,27 @@ FallbackOpt = Annotated[
     typer.Option(
         help="Use the prior D0 where the GP's latent sigma exceeds this fraction of sigma_f "
         "(it knows nothing there), e.g. 0.9; default: the paper's plain rule."
+    ),
+]
+
+CoverageOpt = Annotated[
+    float,
+    typer.Option(
+        min=0.0, max=1.0, clamp=False,
+        help="The level of the conformal calibration over whole flights that each batch "
+        "reports on the flights after it (at least 19 of them for 0.95).",
+    ),
+]  # fmt: skip
+
+
+MultiplierOpt = Annotated[
+    Bound,
+    typer.Option(
+        help="fixed: --m (the paper's); per-sample: each channel's calibrated multiplier "
+        "(a new flight's expected fraction of samples inside D(x) is at least --coverage); "
+        "whole-flight: one multiplier with which a new flight stays inside D(x) throughout "
+        "with probability at least --coverage. A batch with too few later flights keeps "
+        "--m and says so.",
     ),
 ]
 

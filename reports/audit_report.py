@@ -24,7 +24,7 @@ from ..systems.tables import DisturbanceTable
 from .figures import disturbance_figure, flight_figure, png_bytes, section_point, slices_figure
 from .flight_view import flight_figure as interactive_flight
 from .flight_view import flight_height
-from .headlines import EXIT_RULE
+from .headlines import EXIT_RULE, calibration_line
 from .interactive import Embedded, bokeh_js, embed
 from .overview import overview_figure, overview_height
 from .panels import FlightPanels, flight_panels
@@ -225,6 +225,7 @@ def _rows(result: Any) -> list[dict[str, Any]]:
                 "supervisors": per,
                 "notes": notes.get(f.flight_id, []),
                 "sentence": f.sentence,
+                "guarantee": (f.guarantee or {}).get("sentence", ""),
                 "events": event_rows(per, result.system.l_unit),
             }
         )
@@ -273,6 +274,12 @@ def _calibration(result: Any) -> list[dict[str, Any]]:
     return out
 
 
+def _conformal(result: Any) -> list[dict[str, Any]]:
+    """Each calibrated batch's line (:func:`~reachaudit.pipeline.learn.calibration_line`)."""
+    return [{"batch": b["batch"], "line": calibration_line(b)}
+            for b in result.batches if b.get("conformal")]  # fmt: skip
+
+
 TEMPLATE = "audit.html.j2"
 
 
@@ -293,6 +300,7 @@ def write_html(result: Any, figures: dict[str, Any], path: Path) -> Path:
         },
         kernels=result.kernels,
         calibration=_calibration(result),
+        conformal=_conformal(result),
         failures=result.failures,
         manifest=json.dumps(result.manifest, indent=2),
         plant=result.plant,
@@ -343,6 +351,8 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
         doc.heading(f"Flight {row['id']}", then=40.0)
         pdf.set_link(link, page=pdf.page_no(), y=pdf.get_y())
         doc.para(row["sentence"])
+        if row["guarantee"]:
+            doc.para(row["guarantee"])
         doc.para(f"Log {row['log']}; replayed under Omega_{row['omega']}.")
         for note in row["notes"]:
             doc.para(f"Ingest: {note}")
@@ -369,6 +379,8 @@ def write_pdf(result: Any, figures: dict[str, Any], path: Path) -> Path:
             f"batch {c['batch']} ({c['flights']}), channel {c['channel']}: {c['inside']} of "
             f"held-out flight {c['held_out']} inside mu +/- m sigma."
         )
+    for c in _conformal(result):
+        doc.para(f"Conformal calibration, batch {c['batch']}: {c['line']}")
     doc.heading("Provenance", then=30.0)
     pdf.set_font("Courier", "", 7)
     pdf.multi_cell(
@@ -406,7 +418,8 @@ def write_summary(result: Any, out: Path) -> tuple[Path, Path]:
     flights = {f.flight_id: {k: _summary(f, k) for k in f.verdicts} for f in result.flights}
     info = {
         f.flight_id: {"name": f.name, "log": f.log, "omega": f.omega, "audited": True,
-                      "sentence": f.sentence, "exit_tolerance": f.tolerance}
+                      "sentence": f.sentence, "exit_tolerance": f.tolerance,
+                      "guarantee": f.guarantee}
         for f in result.flights
     }  # fmt: skip
     for u in result.unaudited:

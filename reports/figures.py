@@ -285,7 +285,7 @@ def disturbance_figure(
         X[:, i] = s
         mu, sd = table.at_many(X)  # type: ignore[attr-defined]
         c = table.channels.index(channel)  # type: ignore[attr-defined]
-        m = table.m  # type: ignore[attr-defined]
+        m = float(table.m[c])  # type: ignore[attr-defined]
         ax.plot(s, mu[:, c], color=f"C{k}", lw=1.2, label=f"{label}: mean")
         ax.fill_between(
             s,

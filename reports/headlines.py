@@ -146,3 +146,29 @@ def audit_headline(
     if not_audited:
         line += f" {len(not_audited)} of {total} flight(s) not replayed: see below."
     return line
+
+
+def calibration_line(report: dict[str, Any]) -> str:
+    """One line of a batch's calibration (its report): per channel the held-out coverage
+    at the table's multiplier with its interval, and the whole-flight probability."""
+    doc = report.get("conformal")
+    if doc is None:
+        return "no later flight to calibrate it on"
+    J, parts = len(doc["flights"]), []
+    for channel, c in doc["channels"].items():
+        mult = report["multipliers"][channel]
+        cov = c["held_out"] if report["bound"] == "per-sample" else c["at_m"]
+        cal = "" if c["multiplier"] is None else f" (calibrated per sample: {c['multiplier']:.3g})"
+        held = ("no held-out coverage (one more later flight needed)" if cov is None else
+                f"{cov['fraction']:.1%} of samples inside [{cov['low']:.1%}, {cov['high']:.1%}]"
+                f" over {cov['effective_samples']:.0f} effective samples"
+                + (" (each later flight judged by the others' multiplier)"
+                   if report["bound"] == "per-sample" else ""))  # fmt: skip
+        parts.append(f"{channel}: m = {mult:.3g}{cal}, {held}")
+    if report["bound"] == "whole-flight":
+        whole = f"a new flight stays inside throughout with probability >= {doc['coverage']:g}"
+    else:
+        m = doc["m"]
+        k = sum(v <= m for v in doc["whole_flight_scores"])
+        whole = f"{k} of {J} stayed inside mu +/- {m:g} sigma throughout"
+    return f"{'; '.join(parts)}; {whole} ({J} later flights, bound {report['bound']})"

@@ -10,6 +10,7 @@ dimensions wrap; beyond a non-periodic face the state is clamped to it.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -136,7 +137,8 @@ class DisturbanceTable:
 
     ``fields`` (2 k, M): ``mu`` then ``sigma`` per channel of ``channels``, on the grid
     ``lo``, ``dx``, ``shape``, ``periodic`` over the states ``dims`` (indices into the
-    system's state vector); ``m`` the bound's width in sigmas.
+    system's state vector); ``m`` (k,) the bound's width in sigmas per channel: the
+    table's ``m_<c>`` where it has one (a calibrated multiplier), else its ``m``.
     """
 
     path: str
@@ -147,7 +149,7 @@ class DisturbanceTable:
     shape: np.ndarray
     periodic: np.ndarray
     fields: np.ndarray
-    m: float
+    m: np.ndarray
     meta: dict
 
     @classmethod
@@ -155,25 +157,33 @@ class DisturbanceTable:
         """Read a table; its dimensions must be states of ``system`` (by name), and take
         the system's periodicity."""
         with np.load(path, allow_pickle=False) as f:
-            names = [str(n) for n in f["dim_names"]]
-            unknown = [n for n in names if n not in system.state_names]
-            if unknown:
-                raise InputError(f"{path}: table dimensions {unknown} are not states")
-            dims = np.array([system.state_index(n) for n in names], dtype=np.int64)
-            shape = np.asarray(f["shape"], dtype=np.int64)
-            lo = np.asarray(f["grid_min"], dtype=np.float64)
-            hi = np.asarray(f["grid_max"], dtype=np.float64)
-            periodic = np.asarray(system.periodic, dtype=np.bool_)[dims]
-            dx = np.where(periodic, (hi - lo) / shape, (hi - lo) / np.maximum(shape - 1, 1))
-            channels = tuple(k[3:] for k in f.files if k.startswith("mu_"))
-            mus = [f[f"mu_{c}"].ravel() for c in channels]
-            fields = np.stack(mus + [f[f"sigma_{c}"].ravel() for c in channels])
-            meta = json.loads(str(f["meta"])) if "meta" in f.files else {}
-            m = float(f["m"])
+            return cls.from_arrays({k: f[k] for k in f.files}, system, str(path))
+
+    @classmethod
+    def from_arrays(
+        cls, f: Mapping[str, np.ndarray], system: System, path: str = "(in memory)"
+    ) -> DisturbanceTable:
+        """A table from its named arrays (the ``disturbance.npz`` layout), ``path`` naming
+        it in errors and reports."""
+        names = [str(n) for n in f["dim_names"]]
+        unknown = [n for n in names if n not in system.state_names]
+        if unknown:
+            raise InputError(f"{path}: table dimensions {unknown} are not states")
+        dims = np.array([system.state_index(n) for n in names], dtype=np.int64)
+        shape = np.asarray(f["shape"], dtype=np.int64)
+        lo = np.asarray(f["grid_min"], dtype=np.float64)
+        hi = np.asarray(f["grid_max"], dtype=np.float64)
+        periodic = np.asarray(system.periodic, dtype=np.bool_)[dims]
+        dx = np.where(periodic, (hi - lo) / shape, (hi - lo) / np.maximum(shape - 1, 1))
+        channels = tuple(k[3:] for k in f if k.startswith("mu_"))
+        mus = [np.ravel(f[f"mu_{c}"]) for c in channels]
+        fields = np.stack(mus + [np.ravel(f[f"sigma_{c}"]) for c in channels])
+        meta = json.loads(str(f["meta"])) if "meta" in f else {}
+        m = np.array([float(f[f"m_{c}"] if f"m_{c}" in f else f["m"]) for c in channels])
         if np.any(fields[len(channels) :] < 0):
             raise InputError(f"{path}: negative sigma")
         fields = fields.astype(np.float64)
-        return cls(str(path), channels, dims, lo, dx, shape, periodic, fields, m, meta)
+        return cls(path, channels, dims, lo, dx, shape, periodic, fields, m, meta)
 
     def channel_indices(self, system: System) -> np.ndarray:
         """Index of each table channel among the system's channels."""

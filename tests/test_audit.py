@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from browser import assert_linked_zoom, needs_chromium, rendered, report_page, zoom_time_axis
+from markupsafe import escape
 from typer.testing import CliRunner
 
 from reachaudit.cli import app
@@ -57,6 +58,22 @@ def test_audit_writes_every_output(audited: Path) -> None:
     assert suite.tag == "testsuite" and int(suite.get("tests")) == 6
 
 
+def test_each_flight_gets_its_calibrated_statement(audited: Path) -> None:
+    """Flight 1 (under the prior) has no probability; flight 2 (under batch 1, which
+    flight 2 alone calibrates) says whether it stayed inside D(x) as flown, and has no
+    other later flight to bound a probability with; the report shows both sentences and
+    the batch's conformal line."""
+    info = json.loads((audited / "summary.json").read_text())["flight_info"]
+    first, second = (info[k]["guarantee"] for k in sorted(info))
+    assert first["probability"] is None and "prior D0" in first["how"]
+    assert first["inside"]["samples"] > 100 and 0 <= first["inside"]["low"] <= 1
+    assert second["own_score"] is not None and second["probability"] is None
+    assert "no other later flight" in second["how"]
+    html = (audited / "report.html").read_text()
+    assert escape(first["sentence"]) in html and escape(second["sentence"].split(";")[0]) in html
+    assert "Conformal calibration over whole flights" in html and "1 later flights" in html
+
+
 def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: Path) -> None:
     doc = json.loads((audited / "replay.json").read_text())
     assert doc["plant"] == "learned"
@@ -83,10 +100,11 @@ def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
     more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out)])
     assert more.exit_code in (0, 1), more.output
     cache = json.loads((out / "manifest.json").read_text())["cache"]
-    # the new log is read; batch 2 is recalibrated on the new flight 3; batch 3, Omega_3
-    # and every replay (the learned plant is now the GP of all three flights) are new
-    assert cache["built"] == {"ingest": 1, "learn": 2, "kernel": 2, "replay": 3}, cache
-    assert cache["reused"] == {"ingest": 2, "learn": 1, "kernel": 2}, cache
+    # the new log is read; batches 1 and 2 are recalibrated on it outside the cache
+    # (their fits, tables and kernels stay); batch 3, Omega_3 and every replay (the
+    # learned plant is now the GP of all three flights) are new
+    assert cache["built"] == {"ingest": 1, "learn": 1, "kernel": 1, "replay": 3}, cache
+    assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3}, cache
 
 
 def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:

@@ -16,8 +16,13 @@ from reachaudit.pipeline.conformal import (
     coverage,
     flight_multiplier,
     least_flights,
+    probability_inside,
     scores,
+    serial_coverage,
+    whole_flight_multiplier,
+    whole_flight_scores,
 )
+from reachaudit.replay.guarantee import probability_in_k
 
 ALPHA = 0.05
 TRIALS = 400
@@ -103,3 +108,55 @@ def test_bad_arguments_are_refused() -> None:
         flight_multiplier([np.ones(3), np.array([])], 0.5)
     with pytest.raises(ValueError, match="positive"):
         scores(np.ones(2), np.zeros(2), np.array([1.0, 0.0]))
+
+
+def test_whole_flight_multiplier_and_probability_on_hand_cases() -> None:
+    S = whole_flight_scores([np.array([0.5, float(j)]) for j in range(1, 20)])
+    assert S.tolist() == list(range(1, 20))
+    # J = 19 at 0.95: q = ceil(0.95 * 20) = 19, the largest
+    assert whole_flight_multiplier(S, 0.95) == 19.0
+    assert whole_flight_multiplier(S, 0.5) == 10.0  # q = ceil(0.5 * 20) = 10
+    assert whole_flight_multiplier(S[:18], 0.95) == math.inf
+    assert probability_inside(S, 4.0) == 4 / 20  # 4 of 19 inside, one flight's doubt
+    batch = {"bound": "whole-flight", "conformal": {
+        "flights": [f"f{j}" for j in range(19)], "whole_flight_scores": S.tolist(),
+        "coverage": 0.95, "whole_flight_multiplier": 19.0, "m": 2.0}}  # fmt: skip
+    assert probability_in_k("f3", batch)[0] == 1.0  # q / J, this one among them
+    assert probability_in_k("new", batch)[0] == 19 / 20
+    fixed = batch | {"bound": "fixed"}
+    # the others of f0 (score 1): scores 2..19, of which 1 (the 2) is <= m = 2
+    assert probability_in_k("f0", fixed)[0] == 1 / 19
+    assert probability_in_k("f0", fixed | {"bound": "per-sample"})[0] is None
+    assert probability_in_k("f0", None)[0] is None
+
+
+def test_a_new_flight_stays_inside_throughout_as_often_as_stated() -> None:
+    """Whole-flight multiplier on 39 rough-or-calm flights; the next flight stays inside
+    throughout in at least 95% of trials, not with the per-sample multiplier of the same
+    flights, which covers samples, not whole flights."""
+    rng = np.random.default_rng(3)
+    whole = per_sample = 0
+    for _ in range(TRIALS):
+        calib = _campaign(rng, 39)
+        (new,) = _campaign(rng, 1)
+        whole += new.max() <= whole_flight_multiplier(whole_flight_scores(calib), 0.95)
+        per_sample += new.max() <= flight_multiplier(calib, 0.95)
+    tolerance = 3 * math.sqrt(0.95 * 0.05 / TRIALS)
+    # measured: 95.5% against 89.5% with the per-sample multiplier
+    assert whole / TRIALS >= 0.95 - tolerance, whole / TRIALS
+    assert per_sample / TRIALS < 0.95 - tolerance, per_sample / TRIALS
+
+
+def test_one_flight_s_interval_counts_runs_not_samples() -> None:
+    """An indicator of an AR(1) process (phi 0.98) over 2000 samples: the effective
+    samples are a few dozen (measured median 49), and the 95% interval holds the true
+    fraction in most trials (measured 91%), one on 2000 independent samples in few (23%)."""
+    rng = np.random.default_rng(5)
+    held = naive = 0
+    for _ in range(400):
+        e = lfilter([1.0], [1.0, -0.98], rng.normal(0, math.sqrt(1 - 0.98**2), 2000))
+        cov = serial_coverage(e <= 1.0)  # true fraction: Phi(1) = 0.841
+        held += cov.low <= 0.8413 <= cov.high
+        low, high = clopper_pearson(cov.fraction * 2000, 2000, 0.95)
+        naive += low <= 0.8413 <= high
+    assert held / 400 >= 0.86 and naive / 400 < 0.4, (held, naive)

@@ -248,6 +248,26 @@ def test_disturbance_table_is_interpolated_and_broadcast(tmp_path) -> None:
     )
 
 
+def test_a_table_s_own_channel_multiplier_sets_the_box(tmp_path) -> None:
+    """``m_<channel>`` (a calibrated multiplier) overrides the table's ``m``: the box is
+    mu +/- m_d sigma, in the kernel and in the supervisors' bound alike."""
+    from reachaudit.replay.supervisors import DisturbanceBound
+    from reachaudit.systems.tables import DisturbanceTable
+
+    grid = _di_grid(61)
+    path = _table(tmp_path / "t.npz", np.zeros(13), np.full(13, 0.1), m=2.0)
+    with np.load(path) as f:
+        np.savez(tmp_path / "c.npz", **dict(f), m_d=np.array(3.5))
+    box = DisturbanceBox.from_table(tmp_path / "c.npz", DI, grid)
+    np.testing.assert_allclose(box.hi, 0.35)
+    np.testing.assert_allclose(box.lo, -0.35)
+    assert "m = 3.5" in box.source
+    bound = DisturbanceBound(DI, DisturbanceTable.load(tmp_path / "c.npz", DI))
+    lo, hi = bound.at(np.array([0.3, 0.0]))
+    assert lo[0] == pytest.approx(-0.35) and hi[0] == pytest.approx(0.35)
+    assert DisturbanceBox.from_table(path, DI, grid).hi.max() == pytest.approx(0.2)
+
+
 def test_kernel_command_writes_the_safe_set_file(tmp_path) -> None:
     from typer.testing import CliRunner
 

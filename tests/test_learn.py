@@ -42,6 +42,34 @@ def test_learn_writes_gp_tables_and_calibration(learned: Path) -> None:
         assert "rotor" not in {k.split("_", 1)[1] for k in f.files if k.startswith("mu_")}
 
 
+def test_learn_calibrates_each_batch_on_the_flights_after_it(tmp_path: Path) -> None:
+    """Three flights: batch 1 is calibrated on flights 2 and 3, batch 2 on flight 3,
+    batch 3 on none; at coverage 0.5 (one flight suffices) the per-sample bound writes
+    each channel's multiplier into the table, the whole-flight one flight 2 and 3's
+    largest period score; the report and --json say which bound each batch holds."""
+    logs = [str(p) for p in sorted(SAMPLE.glob("*.mcap"))]
+    for bound in ("per-sample", "whole-flight"):
+        out = tmp_path / bound
+        args = ["--restarts", "1", "--coverage", "0.5", "--bound", bound, "--json"]
+        res = CliRunner().invoke(app, ["learn", *logs, "--out", str(out), *args])
+        assert res.exit_code == 0, res.output
+        said = json.loads(res.stdout[res.stdout.index("{") :])["batches"]
+        first, second, third = json.loads((out / "learn.json").read_text())["batches"]
+        doc = first["conformal"]
+        assert doc["flights"] == ["quadrotor_s7_f002", "quadrotor_s7_f003"]
+        assert second["conformal"]["flights"] == ["quadrotor_s7_f003"]
+        assert "conformal" not in third and third["bound"] == "fixed"
+        assert said[0]["bound"] == first["bound"] == bound
+        with np.load(out / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
+            m = float(f["m_accel"])
+        if bound == "per-sample":
+            assert m == doc["channels"]["accel"]["multiplier"]
+            assert doc["channels"]["accel"]["held_out"]["flights"] == 2
+        else:
+            assert m == doc["whole_flight_multiplier"] == max(doc["whole_flight_scores"])
+        assert m != 2.0 and "bound " + bound in res.output
+
+
 def test_saved_gp_predicts_what_the_fitted_one_did(learned: Path) -> None:
     with np.load(learned / "batch_1" / "gp.npz", allow_pickle=False) as f:
         arrays = dict(f)
@@ -80,7 +108,7 @@ def test_prior_fallback_where_the_gp_knows_nothing(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "learn.json").read_text())
     assert doc["settings"] == {"m": 2.0, "seed": 0, "restarts": 0, "fallback": 0.5,
-                               "warm_start": True}  # fmt: skip
+                               "warm_start": True, "coverage": 0.95, "bound": "fixed"}  # fmt: skip
     share = doc["batches"][0]["channels"]["accel"]["prior_fallback_fraction"]
     assert 0.0 < share < 0.2
     with np.load(out / "batch_1" / "gp.npz", allow_pickle=False) as f:

@@ -55,6 +55,18 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def npz_digest(path: Path, skip: tuple[str, ...] = ("meta",)) -> str:
+    """SHA-256 of an ``.npz`` file's arrays (names, dtypes, shapes, bytes) but ``skip``:
+    the content a computation reads, not its notes (a table's report)."""
+    h = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as f:
+        for name in sorted(k for k in f.files if k not in skip):
+            a = np.ascontiguousarray(f[name])
+            h.update(f"{name}:{a.dtype.str}:{a.shape}:".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def walk_tree(folder: Path) -> list[Path]:
     """Every entry below ``folder`` (files, folders, links and the rest), without
     following a symbolic link anywhere."""
