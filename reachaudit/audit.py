@@ -53,7 +53,7 @@ from .replay.counterfactual import (
 )
 from .replay.guarantee import flight_guarantee
 from .replay.severity import exit_tolerance, shallow_reason, within_tolerance
-from .replay.supervisors import SUPERVISORS, DisturbanceBound
+from .replay.supervisors import SUPERVISORS, Adaptation, DisturbanceBound
 from .systems import System
 from .systems.tables import DisturbanceTable
 
@@ -74,16 +74,18 @@ class AuditSettings:
     warm_start: bool = True
     coverage: float = 0.95
     bound: str = "fixed"
+    adapt: Adaptation | None = None  # the validated supervisor's adaptive validation
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        return {k: (list(v) if isinstance(v, tuple) else v.as_dict() if k == "adapt" and v
+                    else v) for k, v in self.__dict__.items()}  # fmt: skip
 
     @property
     def supervision(self) -> SupervisionSettings:
         """The replays' settings: both supervisors."""
         return SupervisionSettings(SUPERVISORS, self.desired, self.seed, self.rule,
-                                   self.threshold)  # fmt: skip
+                                   self.threshold, self.adapt)  # fmt: skip
 
     @property
     def learn(self) -> LearnSettings:
@@ -747,7 +749,8 @@ def _replays(
             continue
         key = digest("replay", system.digest, sha256_file(f.folder / "signals.parquet"),
                      sha256_file(info.path), plant.name, plant_key, settings.desired,
-                     settings.seed, settings.rule, settings.threshold)  # fmt: skip
+                     settings.seed, settings.rule, settings.threshold,
+                     None if settings.adapt is None else settings.adapt.as_dict())  # fmt: skip
         tasks.append(ReplayTask(system, cache.root, key, f.folder, str(f.log), info, plant,
                                 settings))  # fmt: skip
         infos.append(info)

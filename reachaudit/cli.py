@@ -132,6 +132,15 @@ def _terminate_as_interrupt() -> None:
         signal.signal(signal.SIGTERM, _interrupted)
 
 
+def _adaptation(validation: str, alpha: float) -> Any:
+    """The validated supervisor's adaptive validation (None: the paper's rule)."""
+    if validation == "paper":
+        return None
+    from .replay.supervisors import Adaptation
+
+    return Adaptation(alpha=alpha)
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"reachaudit {__version__}")
@@ -503,6 +512,8 @@ def replay(
     policy: opt.PolicyOpt = None,
     rule: opt.RuleOpt = opt.Rule.sampled,
     threshold: opt.ThresholdOpt = 0.0,
+    validation: opt.ValidationOpt = opt.Validation.paper,
+    alpha: opt.AlphaOpt = 0.05,
     profile: opt.ProfileOpt = None,
     seed: Annotated[int, typer.Option(help="Seed of the replay's noise.")] = 0,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
@@ -523,7 +534,8 @@ def replay(
     def body() -> int:
         _check_rule(rule, threshold)
         kinds = SUPERVISORS if supervisor == "both" else (str(supervisor),)
-        supervision = SupervisionSettings(kinds, str(desired), seed, str(rule), threshold)
+        supervision = SupervisionSettings(kinds, str(desired), seed, str(rule), threshold,
+                                          _adaptation(validation, alpha))  # fmt: skip
         settings = ReplaySettings(str(plant), supervision)
         inputs = ReplayInputs(safe_set, disturbance, plant_model, truth, policy)
         inputs.check(settings)
@@ -672,6 +684,8 @@ def audit(
     warm_start: opt.WarmStartOpt = True,
     coverage: opt.CoverageOpt = 0.95,
     bound: opt.MultiplierOpt = opt.Bound.fixed,
+    validation: opt.ValidationOpt = opt.Validation.paper,
+    alpha: opt.AlphaOpt = 0.05,
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
@@ -690,7 +704,8 @@ def audit(
         _check_rule(rule, threshold)
         settings = AuditSettings(accuracy=accuracy, grid=grid, seed=seed, desired=desired,
                                  rule=rule, threshold=threshold, warm_start=warm_start,
-                                 coverage=coverage, bound=bound.value)  # fmt: skip
+                                 coverage=coverage, bound=bound.value,
+                                 adapt=_adaptation(validation, alpha))  # fmt: skip
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             name = named_system(system, profile, logs)
             result, files = _audit(logs, name, profile, out, settings, workers, reporter)

@@ -111,6 +111,24 @@ RuleOpt = Annotated[
 ThresholdOpt = Annotated[
     float, typer.Option(help="--rule paper: apply u* once V - V_L <= threshold (0: as written).")
 ]
+Validation = StrEnum("Validation", [(v, v) for v in ("paper", "adaptive")])
+ValidationOpt = Annotated[
+    Validation,
+    typer.Option(
+        help="The validated supervisor's critical level: paper (raised when a measurement "
+        "comes within lambda_L of D(x)'s edge, never lowered) or adaptive (follows W up "
+        "while the measurements leave D(x) more often than --alpha, released when not: "
+        "adaptive conformal inference, docs/calibration.md)."
+    ),
+]
+AlphaOpt = Annotated[
+    float,
+    typer.Option(
+        min=0.0, max=1.0, clamp=False,
+        help="--validation adaptive: the long-run rate of measurements outside the "
+        "adapted D(x) it aims at.",
+    ),
+]  # fmt: skip
 DesiredOpt = Annotated[
     Desired, typer.Option(help="controller (re-run on the new state) or recorded (commands).")
 ]

@@ -23,7 +23,7 @@ from ..kernels.safeset import SafeSet
 from ..systems import System
 from .counterfactual import Plant, RecordedFlight, Replay, recorded_metrics, replay_flight
 from .pgsd import LinearPolicy
-from .supervisors import DisturbanceBound, Supervisor
+from .supervisors import Adaptation, DisturbanceBound, Supervisor
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,7 @@ class SupervisionSettings:
     seed: int = 0
     rule: str = "sampled"
     threshold: float = 0.0
+    adapt: Adaptation | None = None  # the validated supervisor's adaptive validation
 
 
 def replay_one(
@@ -54,7 +55,8 @@ def replay_one(
     metrics: dict[str, Any] = {"recorded": recorded_metrics(system, flight, safe_set)}
     replays: dict[str, Replay] = {}
     for kind in s.supervisors:
-        sup = Supervisor(kind, system, safe_set, bound, s.rule, s.threshold)
+        adapt = s.adapt if kind == "validated" else None
+        sup = Supervisor(kind, system, safe_set, bound, s.rule, s.threshold, adapt=adapt)
         r = replay_flight(system, flight, plant, sup, s.desired, s.seed, policy)
         metrics[kind] = r.metrics
         replays[kind] = r
@@ -119,6 +121,8 @@ def replay_flights(
         "settings": {"desired": s.desired, "seed": s.seed, "rule": s.rule,
                      "threshold": s.threshold, "lambda_L": system.lambda_L,
                      "supervisors": list(s.supervisors),
+                     "validation": "paper" if s.adapt is None else "adaptive",
+                     "adaptation": None if s.adapt is None else s.adapt.as_dict(),
                      "policy": None if policy is None else policy.to_dict()},
         "flights": {},
         "failures": [],

@@ -343,9 +343,9 @@ def tick_trace(
 ) -> pl.DataFrame:
     """Per control tick: the true state at the tick, the applied controls, the
     supervisor's ``decisions`` (``safe``, ``V``, ``V_L``, ``margin``, ``raised``,
-    ``predicted``) and, with ``observations``, what it was given: ``<u>_desired``,
-    ``d_meas_<c>`` (its causal estimate), ``D_lo_<c>`` and ``D_hi_<c>`` (the bound it
-    judged that estimate against)."""
+    ``predicted``, and ``scale`` under adaptive validation) and, with ``observations``,
+    what it was given: ``<u>_desired``, ``d_meas_<c>`` (its causal estimate),
+    ``D_lo_<c>`` and ``D_hi_<c>`` (the bound it judged that estimate against)."""
     per_tick = len(truth.t) // len(truth.cmd_t)
     X = truth.x[::per_tick][: len(truth.cmd_t)]
     cols: dict[str, Any] = {"t": truth.cmd_t}
@@ -360,6 +360,9 @@ def tick_trace(
         cols["margin"] = np.array([d.margin for d in decisions])
         cols["raised"] = np.array([d.raised for d in decisions])
         cols["predicted"] = np.array([d.predicted for d in decisions])
+        scale = np.array([d.scale for d in decisions])
+        if np.any(np.isfinite(scale)):
+            cols["scale"] = scale
     if observations:
         for i, n in enumerate(system.control_names):
             cols[f"{n}_desired"] = np.array([o.desired[i] for o in observations])
@@ -417,6 +420,9 @@ def metrics(
         "plant": plant,
         "events": events(system, truth, trace, supervisor),
     }
+    adaptive = None if supervisor is None else supervisor.adaptation_report()
+    if adaptive is not None:
+        out["adaptive"] = adaptive
     return out
 
 

@@ -42,6 +42,34 @@ and two rules for "could leave":
   the desired control otherwise. At a logged rate it acts a period late; kept for the
   paper's figures and as the contrast (the README gives its exits).
 
+**Adaptive validation** (an option of the validated supervisor, :class:`Adaptation`),
+in the manner of adaptive conformal inference (Gibbs and Candes, 2021): beside D(x) the
+supervisor keeps a scale ``s_t`` (1 at the start) of D(x)'s half-width about its
+centre, and after each measurement updates it as
+
+    s_{t+1} = max(0, s_t + eta (err_t - alpha)),    err_t = 1 if the estimate lies
+                                                    outside s_t D(x), else 0,
+
+with ``alpha`` the long-run rate of measurements outside the scaled box it aims at and
+``eta`` the step. While ``s_t > 1`` (D(x) would have to widen to hold the measurements
+at that rate: the model is too narrow here and now) the critical level follows ``W(x)``
+up, as the paper's rule raises it; once ``s_t <= 1`` again it is released to 0. Both
+keep the sampled supervisor's invariant (``W >= V_L >= 0``); releasing only gives back
+the set the kernel was computed for.
+
+*Long-run bound.* Since ``max(0, y) >= y``, summing the update gives
+``eta sum_{t <= T} (err_t - alpha) <= s_{T+1} - s_1``, so over any T measurements
+
+    (1 / T) sum_t err_t <= alpha + (s_{T+1} - 1) / (eta T).
+
+If the estimates stay within ``S >= 1`` half-widths of D(x)'s centre (after the noise
+tolerance), ``s_t`` never exceeds ``S + eta`` (at or above ``S`` no measurement is
+outside, and ``s`` falls), and the rate of measurements outside the scaled box is at
+most ``alpha + (S + eta - 1) / (eta T)``: it tends to ``alpha`` whatever the
+disturbance does. No distributional assumption; the
+bound is on the adapted box, not on D(x) itself. Each replay reports the rate, the final
+scale and the bound it attained.
+
 The reliability margin judges a :class:`Measurement`: the disturbance the supervisor
 estimated causally (:mod:`reachaudit.replay.estimation`: the mean over a trailing
 window) against the bound it should lie in, ``D`` averaged along the same window (if
@@ -57,7 +85,7 @@ not.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -191,12 +219,57 @@ class Measurement:
 
 
 @dataclass(frozen=True)
+class Adaptation:
+    """The adaptive validation of the module's docstring: ``alpha`` the long-run rate of
+    measurements outside the scaled D(x) it aims at, ``eta`` the step of the scale (in
+    half-widths per measurement)."""
+
+    alpha: float = 0.05
+    eta: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise InputError(f"alpha {self.alpha}: give a number between 0 and 1")
+        if not self.eta > 0.0:
+            raise InputError(f"eta {self.eta}: give a positive step")
+
+    def as_dict(self) -> dict[str, float]:
+        """JSON-able form."""
+        return {"alpha": self.alpha, "eta": self.eta}
+
+
+def needed_scale(measured: Measurement) -> float:
+    """The least scale of the box about its centre that holds ``measured`` (its widest
+    channel, after the tolerance; NaN while nothing is measured, 0 for a channel-free
+    box)."""
+    if not np.all(np.isfinite(measured.d)):
+        return float("nan")
+    centre, half = 0.5 * (measured.lo + measured.hi), 0.5 * (measured.hi - measured.lo)
+    tol = np.zeros_like(half) if measured.tolerance is None else measured.tolerance
+    wide = half > 0
+    if not np.any(wide):
+        return 0.0
+    return float(np.max(np.maximum(np.abs(measured.d - centre)[wide] - tol[wide], 0.0)
+                        / half[wide]))  # fmt: skip
+
+
+def scaled_margin(measured: Measurement, scale: float) -> float:
+    """The reliability margin of ``measured`` against its box scaled by ``scale`` about
+    its centre (NaN while nothing is measured)."""
+    if not np.all(np.isfinite(measured.d)):
+        return float("nan")
+    centre, half = 0.5 * (measured.lo + measured.hi), 0.5 * (measured.hi - measured.lo)
+    lo, hi = centre - scale * half, centre + scale * half
+    return reliability_margin(measured.d, lo, hi, measured.tolerance)
+
+
+@dataclass(frozen=True)
 class Decision:
     """What a supervisor did at one control tick: the control, whether it overrode the
     desired one, the value it decided with (``W`` for the sampled rule, ``V`` for the
     paper's) and its gradient (n,), the critical level, the margin, whether the level
-    rose, and the least value one period ahead under the applied control (sampled rule;
-    NaN for the paper's)."""
+    rose, the least value one period ahead under the applied control (sampled rule;
+    NaN for the paper's) and the adaptive validation's scale."""
 
     u: np.ndarray
     safe: bool
@@ -206,6 +279,7 @@ class Decision:
     margin: float
     raised: bool
     predicted: float = float("nan")
+    scale: float = float("nan")  # the adaptive validation's s_t (NaN without it)
 
 
 @dataclass
@@ -213,7 +287,8 @@ class Supervisor:
     """A supervisor in the loop: ``kind`` standard or validated, over ``safe_set`` with the
     bound ``bound``, deciding by ``rule`` (sampled or paper, see the module doc);
     ``threshold`` [units of V] makes the paper's rule switch slightly before the boundary
-    (0: as written; not used by the sampled rule)."""
+    (0: as written; not used by the sampled rule); ``adapt`` makes a validated
+    supervisor's level adaptive (see the module doc)."""
 
     kind: str
     system: System
@@ -222,6 +297,11 @@ class Supervisor:
     rule: str = "sampled"
     threshold: float = 0.0
     V_L: float = 0.0
+    adapt: Adaptation | None = None
+    scale: float = field(default=1.0, init=False)  # the adaptive validation's state
+    measured: int = field(default=0, init=False)
+    outside: int = field(default=0, init=False)
+    widest: float = field(default=0.0, init=False)  # S: the largest needed_scale seen
 
     def __post_init__(self) -> None:
         if self.kind not in SUPERVISORS:
@@ -252,8 +332,11 @@ class Supervisor:
         self.reset()
 
     def reset(self) -> None:
-        """A new disturbance model arrived (or a new flight): ``V_L`` back to 0."""
+        """A new disturbance model arrived (or a new flight): ``V_L`` back to 0 (and the
+        adaptive scale back to 1, its measurements to none)."""
         self.V_L = 0.0
+        self.scale, self.widest = 1.0, 0.0
+        self.measured = self.outside = 0
 
     def _corners(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """The distinct corners (q, k) of the box ``[lo, hi]``, the masks of each pattern
@@ -278,10 +361,44 @@ class Supervisor:
             return float("nan"), False
         margin = measured.margin
         level = V - self._defect
+        if self.adapt is not None:
+            return margin, self._adapt(measured, level)
         if not margin <= self.system.lambda_L or level <= self.V_L:
             return margin, False  # (NaN: nothing measured yet, nothing to validate)
         self.V_L = level
         return margin, True
+
+    def _adapt(self, measured: Measurement, level: float) -> bool:
+        """The adaptive validation's step: update the scale from this measurement, then
+        raise ``V_L`` to ``level`` while it exceeds 1 or release it to 0; whether it
+        rose."""
+        scaled = scaled_margin(measured, self.scale)
+        if np.isfinite(scaled):
+            err = float(scaled < 0.0)
+            self.measured += 1
+            self.outside += int(err)
+            self.widest = max(self.widest, needed_scale(measured))
+            self.scale = max(0.0, self.scale + self.adapt.eta * (err - self.adapt.alpha))
+        if self.scale <= 1.0:
+            self.V_L = 0.0
+            return False
+        if level > self.V_L:
+            self.V_L = level
+            return True
+        return False
+
+    def adaptation_report(self) -> dict[str, float | int] | None:
+        """The adaptive validation's record of a flight: its settings, the measurements
+        T, the rate outside the scaled box, the final scale, the widest measurement S (in
+        half-widths) and the module doc's long-run bound ``alpha + (max(S, 1) + eta - 1)
+        / (eta T)`` for estimates within S (None without adaptation)."""
+        if self.adapt is None or self.kind != "validated":
+            return None
+        T, a = self.measured, self.adapt
+        rate = self.outside / T if T else None
+        bound = a.alpha + (max(self.widest, 1.0) + a.eta - 1.0) / (a.eta * T) if T else None
+        return a.as_dict() | {"measurements": T, "outside_rate": rate, "final_scale": self.scale,
+                              "widest": self.widest, "rate_bound": bound}  # fmt: skip
 
     def decide(
         self, x: np.ndarray, u_desired: np.ndarray, measured: Measurement | None = None
@@ -295,14 +412,19 @@ class Supervisor:
             margin, raised = self._validate(V, measured)
             safe = standard_rule(V - self.V_L, self.threshold)
             u = self.safe_control(x, dV) if safe else u_desired
-            return Decision(u, safe, V, dV, self.V_L, margin, raised)
+            return Decision(u, safe, V, dV, self.V_L, margin, raised, scale=self._scale())
         W, dW = self.safe_set.sampled_at(x)
         margin, raised = self._validate(W, measured)
         corners = self._corners(lo, hi)
         worst = float(self.safe_set.worst_after(self.system, x, u_desired[None, :], corners)[0][0])
         if worst >= self.V_L:
-            return Decision(u_desired, False, W, dW, self.V_L, margin, raised, worst)
+            return Decision(u_desired, False, W, dW, self.V_L, margin, raised, worst,
+                            self._scale())  # fmt: skip
         values, least = self.safe_set.worst_after(self.system, x, self._U, corners)
         best = int(np.lexsort((least, values))[-1])  # the best value, then the highest l
         return Decision(self._U[best].copy(), True, W, dW, self.V_L, margin, raised,
-                        float(values[best]))  # fmt: skip
+                        float(values[best]), self._scale())  # fmt: skip
+
+    def _scale(self) -> float:
+        """The adaptive scale for the trace (NaN without adaptation)."""
+        return self.scale if self.adapt is not None and self.kind == "validated" else np.nan

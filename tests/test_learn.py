@@ -45,29 +45,26 @@ def test_learn_writes_gp_tables_and_calibration(learned: Path) -> None:
 def test_learn_calibrates_each_batch_on_the_flights_after_it(tmp_path: Path) -> None:
     """Three flights: batch 1 is calibrated on flights 2 and 3, batch 2 on flight 3,
     batch 3 on none; at coverage 0.5 (one flight suffices) the per-sample bound writes
-    each channel's multiplier into the table, the whole-flight one flight 2 and 3's
-    largest period score; the report and --json say which bound each batch holds."""
+    each channel's multiplier into the table (the whole-flight one is written by
+    tests/test_calibrated_campaign.py); the report and --json say which bound each batch
+    holds, and the whole-flight multiplier of two flights at 0.5 is the larger score."""
     logs = [str(p) for p in sorted(SAMPLE.glob("*.mcap"))]
-    for bound in ("per-sample", "whole-flight"):
-        out = tmp_path / bound
-        args = ["--restarts", "1", "--coverage", "0.5", "--bound", bound, "--json"]
-        res = CliRunner().invoke(app, ["learn", *logs, "--out", str(out), *args])
-        assert res.exit_code == 0, res.output
-        said = json.loads(res.stdout[res.stdout.index("{") :])["batches"]
-        first, second, third = json.loads((out / "learn.json").read_text())["batches"]
-        doc = first["conformal"]
-        assert doc["flights"] == ["quadrotor_s7_f002", "quadrotor_s7_f003"]
-        assert second["conformal"]["flights"] == ["quadrotor_s7_f003"]
-        assert "conformal" not in third and third["bound"] == "fixed"
-        assert said[0]["bound"] == first["bound"] == bound
-        with np.load(out / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
-            m = float(f["m_accel"])
-        if bound == "per-sample":
-            assert m == doc["channels"]["accel"]["multiplier"]
-            assert doc["channels"]["accel"]["held_out"]["flights"] == 2
-        else:
-            assert m == doc["whole_flight_multiplier"] == max(doc["whole_flight_scores"])
-        assert m != 2.0 and "bound " + bound in res.output
+    args = ["--restarts", "1", "--coverage", "0.5", "--bound", "per-sample", "--json"]
+    res = CliRunner().invoke(app, ["learn", *logs, "--out", str(tmp_path), *args])
+    assert res.exit_code == 0, res.output
+    said = json.loads(res.stdout[res.stdout.index("{") :])["batches"]
+    first, second, third = json.loads((tmp_path / "learn.json").read_text())["batches"]
+    doc = first["conformal"]
+    assert doc["flights"] == ["quadrotor_s7_f002", "quadrotor_s7_f003"]
+    assert second["conformal"]["flights"] == ["quadrotor_s7_f003"]
+    assert "conformal" not in third and third["bound"] == "fixed"
+    assert said[0]["bound"] == first["bound"] == "per-sample"
+    with np.load(tmp_path / "batch_1" / "disturbance.npz", allow_pickle=False) as f:
+        m = float(f["m_accel"])
+    assert m == doc["channels"]["accel"]["multiplier"] != 2.0
+    assert doc["channels"]["accel"]["held_out"]["flights"] == 2
+    assert doc["whole_flight_multiplier"] == max(doc["whole_flight_scores"])
+    assert "bound per-sample" in res.output
 
 
 def test_saved_gp_predicts_what_the_fitted_one_did(learned: Path) -> None:

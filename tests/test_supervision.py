@@ -14,7 +14,13 @@ from reachaudit.replay.counterfactual import metrics, tick_trace
 from reachaudit.replay.estimation import CausalEstimate
 from reachaudit.replay.loop import SupervisedLoop, state_noise
 from reachaudit.replay.simulator import simulate_flight
-from reachaudit.replay.supervisors import DisturbanceBound, Supervisor, reliability_margin
+from reachaudit.replay.supervisors import (
+    Adaptation,
+    DisturbanceBound,
+    Measurement,
+    Supervisor,
+    reliability_margin,
+)
 from reachaudit.systems import load_system
 
 QUAD = load_system("quadrotor")
@@ -150,3 +156,42 @@ def test_every_exit_and_collision_names_its_cause(omega0: SafeSet) -> None:
         assert kinds.count("exit") == m["violations"]
         assert kinds.count("collision") == m["collisions"]
         assert all(e["t"] >= 0 and e["depth"] >= 0 and e["detail"] for e in m["events"])
+
+
+def test_the_adaptive_level_keeps_its_long_run_bound_against_the_worst_measurements(
+    omega0: SafeSet,
+) -> None:
+    """An adversary puts every measurement just outside the adapted box while it can
+    (up to S = 3 half-widths: the most misses the update allows), then near the centre.
+    The rate outside the adapted box stays within alpha + (S + eta - 1) / (eta T) at
+    every T; the level follows W up while the scale exceeds 1 and is released once it
+    is back, where the paper's rule keeps it. A scale that did not adapt (eta ~ 0) lets
+    the adversary miss every time, far beyond the bound."""
+    x = np.array([1.0, 0.0, QUAD.u_max[0] * 0.6])  # hovering mid-range, inside the kernel
+    u = np.array([QUAD.u_max[0] * 0.6])
+    lo, hi = np.array([-2.0, 0.0]), np.array([2.0, 0.0])  # the prior D0: accel +/- 2
+    adapt = Adaptation(alpha=0.05, eta=0.05)
+    sup = Supervisor("validated", QUAD, omega0, DisturbanceBound(QUAD), adapt=adapt)
+    paper = Supervisor("validated", QUAD, omega0, DisturbanceBound(QUAD))
+    S, levels = 3.0, []
+    for t in range(2000):
+        scale = sup.scale
+        d = min(1.01 * scale, S) * 2.0 if t < 1000 else 0.1
+        measured = Measurement(np.array([d, 0.0]), lo, hi)
+        sup.decide(x, u, measured)
+        paper.decide(x, u, measured)
+        levels.append(sup.V_L)
+        report = sup.adaptation_report()
+        bound = adapt.alpha + (S + adapt.eta - 1.0) / (adapt.eta * report["measurements"])
+        assert report["outside_rate"] <= bound + 1e-12, (t, report)
+        if t == 999:  # the bound is nearly attained: 0.090 of 0.091 (measured)
+            assert sup.scale > 1.0 and sup.V_L > 0.0 and report["outside_rate"] > 0.08
+    assert sup.scale <= 1.0 and sup.V_L == 0.0 and max(levels) > 0.0  # released
+    assert paper.V_L > 0.0  # the paper's rule never lowers it
+    assert report["rate_bound"] == pytest.approx(bound) and report["widest"] <= S + 1e-12
+    stuck = Supervisor("validated", QUAD, omega0, DisturbanceBound(QUAD),
+                       adapt=Adaptation(alpha=0.05, eta=1e-9))  # fmt: skip
+    for _ in range(1000):
+        stuck.decide(x, u, Measurement(np.array([min(1.01 * stuck.scale, S) * 2.0, 0.0]), lo, hi))
+    T = stuck.adaptation_report()["measurements"]
+    assert stuck.adaptation_report()["outside_rate"] > 0.05 + (S + 0.05 - 1.0) / (0.05 * T)
