@@ -171,4 +171,5 @@ def calibration_line(report: dict[str, Any]) -> str:
         m = doc["m"]
         k = sum(v <= m for v in doc["whole_flight_scores"])
         whole = f"{k} of {J} stayed inside mu +/- {m:g} sigma throughout"
-    return f"{'; '.join(parts)}; {whole} ({J} later flights, bound {report['bound']})"
+    later = f"{J} later flight{'s' * (J != 1)}"
+    return f"{'; '.join(parts)}; {whole} ({later}, bound {report['bound']})"

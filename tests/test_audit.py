@@ -71,7 +71,7 @@ def test_each_flight_gets_its_calibrated_statement(audited: Path) -> None:
     assert "no other later flight" in second["how"]
     html = (audited / "report.html").read_text()
     assert escape(first["sentence"]) in html and escape(second["sentence"].split(";")[0]) in html
-    assert "Conformal calibration over whole flights" in html and "1 later flights" in html
+    assert "Conformal calibration over whole flights" in html and "(1 later flight," in html
 
 
 def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: Path) -> None:
