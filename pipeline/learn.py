@@ -137,8 +137,9 @@ def calibration_scores(
     period; averaging also takes out most of the differentiation noise)."""
     out: dict[str, list[np.ndarray]] = {c: [] for c in table.channels}
     columns = [*system.gp_inputs, *(f"d_{c}" for c in table.channels)]
+    finite = pl.all_horizontal(pl.col(columns).is_finite())
     for _, residuals in flights:
-        valid = residuals.filter(pl.col("valid"))
+        valid = residuals.filter(pl.col("valid") & finite)
         if period is not None and len(valid):
             tick = ((pl.col("t") - pl.col("t").min().over("segment")) / period).floor()
             valid = (valid.with_columns(tick.alias("_tick"))
@@ -408,7 +409,8 @@ def calibrate(
     multipliers (``m_<c>``) the settings' bound asks for; rewritten atomically. The first
     later flight also gives the plain ``calibration`` at the table's m. A step
     of its own after the fit, so that a cached fit is not refitted when a flight is
-    added: only its calibration changes."""
+    added: only its calibration changes. A later flight without one finite valid
+    residual is left out and named (``calibration_left_out``)."""
     path = folder / "disturbance.npz"
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files if not k.startswith("m_")}
@@ -416,6 +418,13 @@ def calibrate(
     m = float(arrays["m"])
     table = DisturbanceTable.from_arrays(arrays, system, str(path))
     report["bound"], report["multipliers"] = "fixed", dict.fromkeys(table.channels, m)
+    # a flight without one finite valid residual says nothing: left out of the J
+    columns = [*system.gp_inputs, *(f"d_{c}" for c in table.channels)]
+    usable = pl.col("valid") & pl.all_horizontal(pl.col(columns).is_finite())
+    left_out = [fid for fid, r in later if not r.filter(usable).height]
+    later = [(fid, r) for fid, r in later if fid not in left_out]
+    if left_out:
+        report["calibration_left_out"] = left_out
     if later and table.channels:
         report["calibration"] = {"flight": later[0][0], "m": m,
                                  "channels": calibration(system, table, later[0][1])}  # fmt: skip
@@ -427,7 +436,7 @@ def calibrate(
         report["conformal"], report["multipliers"] = doc, multipliers
         if settings.bound != "fixed":
             arrays |= {f"m_{c}": np.asarray(v) for c, v in multipliers.items()}
-    keys = ("calibration", "conformal", "bound", "multipliers")
+    keys = ("calibration", "conformal", "bound", "multipliers", "calibration_left_out")
     meta |= {k: report[k] for k in keys if k in report}
     write_npz(path, arrays | {"meta": np.asarray(json.dumps(meta))})
     return report

@@ -67,6 +67,25 @@ def test_learn_calibrates_each_batch_on_the_flights_after_it(tmp_path: Path) -> 
     assert "bound per-sample" in res.output
 
 
+def test_a_later_flight_without_a_finite_residual_is_left_out_and_named(
+    learned: Path, tmp_path: Path
+) -> None:
+    import polars as pl
+
+    from reachaudit.pipeline.learn import LearnSettings, learn_batches
+
+    doc = json.loads((learned / "ingest" / "ingest.json").read_text())
+    ids = [f["flight_id"] for f in doc["flights"]]
+    flights = [(i, pl.read_parquet(learned / "ingest" / i / "residuals.parquet")) for i in ids]
+    broken = flights[1][1].with_columns(pl.lit(float("nan")).alias("d_accel"))
+    settings = LearnSettings(restarts=0, coverage=0.5, bound="per-sample")
+    (model,) = learn_batches(load_system("quadrotor"), doc["batches"]["list"][:1],
+                             learned / "ingest", tmp_path, [flights[0], (ids[1], broken)],
+                             settings)  # fmt: skip
+    assert model.report["calibration_left_out"] == [ids[1]]
+    assert "conformal" not in model.report and model.report["bound"] == "fixed"
+
+
 def test_saved_gp_predicts_what_the_fitted_one_did(learned: Path) -> None:
     with np.load(learned / "batch_1" / "gp.npz", allow_pickle=False) as f:
         arrays = dict(f)
