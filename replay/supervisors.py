@@ -45,7 +45,8 @@ and two rules for "could leave":
 **Adaptive validation** (an option of the validated supervisor, :class:`Adaptation`),
 in the manner of adaptive conformal inference (Gibbs and Candes, 2021): beside D(x) the
 supervisor keeps a scale ``s_t`` (1 at the start) of D(x)'s half-width about its
-centre, and after each measurement updates it as
+centre (widened, as the margin is, by the estimate's noise tolerance: a channel of no
+width is scaled by its tolerance), and after each measurement updates it as
 
     s_{t+1} = max(0, s_t + eta (err_t - alpha)),    err_t = 1 if the estimate lies
                                                     outside s_t D(x), else 0,
@@ -238,29 +239,34 @@ class Adaptation:
         return {"alpha": self.alpha, "eta": self.eta}
 
 
-def needed_scale(measured: Measurement) -> float:
-    """The least scale of the box about its centre that holds ``measured`` (its widest
-    channel, after the tolerance; NaN while nothing is measured, 0 for a channel-free
-    box)."""
-    if not np.all(np.isfinite(measured.d)):
-        return float("nan")
+def _scalable(measured: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    """The box's centre and its half-widths widened by the tolerance (k,): what the
+    adaptive scale multiplies (a channel of no width is scaled by its tolerance)."""
     centre, half = 0.5 * (measured.lo + measured.hi), 0.5 * (measured.hi - measured.lo)
     tol = np.zeros_like(half) if measured.tolerance is None else measured.tolerance
+    return centre, half + tol
+
+
+def needed_scale(measured: Measurement) -> float:
+    """The least scale of the widened box about its centre that holds ``measured`` (its
+    widest channel; NaN while nothing is measured, 0 with no channel to judge)."""
+    if not np.all(np.isfinite(measured.d)):
+        return float("nan")
+    centre, half = _scalable(measured)
     wide = half > 0
     if not np.any(wide):
         return 0.0
-    return float(np.max(np.maximum(np.abs(measured.d - centre)[wide] - tol[wide], 0.0)
-                        / half[wide]))  # fmt: skip
+    return float(np.max(np.abs(measured.d - centre)[wide] / half[wide]))
 
 
 def scaled_margin(measured: Measurement, scale: float) -> float:
-    """The reliability margin of ``measured`` against its box scaled by ``scale`` about
-    its centre (NaN while nothing is measured)."""
+    """The reliability margin of ``measured`` against its widened box scaled by ``scale``
+    about its centre (at scale 1, :attr:`Measurement.margin`; NaN while nothing is
+    measured)."""
     if not np.all(np.isfinite(measured.d)):
         return float("nan")
-    centre, half = 0.5 * (measured.lo + measured.hi), 0.5 * (measured.hi - measured.lo)
-    lo, hi = centre - scale * half, centre + scale * half
-    return reliability_margin(measured.d, lo, hi, measured.tolerance)
+    centre, half = _scalable(measured)
+    return reliability_margin(measured.d, centre - scale * half, centre + scale * half)
 
 
 @dataclass(frozen=True)

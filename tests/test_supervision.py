@@ -162,7 +162,9 @@ def test_the_adaptive_level_keeps_its_long_run_bound_against_the_worst_measureme
     omega0: SafeSet,
 ) -> None:
     """An adversary puts every measurement just outside the adapted box while it can
-    (up to S = 3 half-widths: the most misses the update allows), then near the centre.
+    (up to S = 3 half-widths: the most misses the update allows), in the accel channel
+    and in the rotor channel of no width (judged by its noise tolerance), then near the
+    centre.
     The rate outside the adapted box stays within alpha + (S + eta - 1) / (eta T) at
     every T; the level follows W up while the scale exceeds 1 and is released once it
     is back, where the paper's rule keeps it. A scale that did not adapt (eta ~ 0) lets
@@ -170,14 +172,15 @@ def test_the_adaptive_level_keeps_its_long_run_bound_against_the_worst_measureme
     x = np.array([1.0, 0.0, QUAD.u_max[0] * 0.6])  # hovering mid-range, inside the kernel
     u = np.array([QUAD.u_max[0] * 0.6])
     lo, hi = np.array([-2.0, 0.0]), np.array([2.0, 0.0])  # the prior D0: accel +/- 2
+    tol = np.array([0.0, 0.1])  # the rotor channel, of no width, judged by its tolerance
     adapt = Adaptation(alpha=0.05, eta=0.05)
     sup = Supervisor("validated", QUAD, omega0, DisturbanceBound(QUAD), adapt=adapt)
     paper = Supervisor("validated", QUAD, omega0, DisturbanceBound(QUAD))
     S, levels = 3.0, []
     for t in range(2000):
         scale = sup.scale
-        d = min(1.01 * scale, S) * 2.0 if t < 1000 else 0.1
-        measured = Measurement(np.array([d, 0.0]), lo, hi)
+        k = min(1.01 * scale, S) if t < 1000 else 0.05  # half-widths from the centre
+        measured = Measurement(np.array([2.0 * k, 0.1 * k]), lo, hi, tol)
         sup.decide(x, u, measured)
         paper.decide(x, u, measured)
         levels.append(sup.V_L)
