@@ -34,10 +34,10 @@ CliRunner.invoke = _invoke_stopping_on_ctrl_c
 
 @pytest.fixture(scope="session")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """README command 1, ``reachaudit demo``, run once for every test that reads the
-    bundled cases (the quadrotor audit and gap, the cart-pole audit and gap, experiment
-    2's audit), and once for all pytest-xdist processes (the first to ask runs it, under a
-    lock the others wait on): its output folder and its ``--json`` summary."""
+    """README command 1, ``reachaudit demo``, run once for the tests that read the
+    bundled cases (``tests/test_demo.py``: one module, so one test process runs it and
+    no other waits for it); under a lock that pytest-xdist processes share, in case
+    another module asks for it too: its output folder and its ``--json`` summary."""
     from reachaudit.cli import app
 
     root = tmp_path_factory.getbasetemp()

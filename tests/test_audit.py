@@ -280,26 +280,6 @@ def test_figures_of_a_campaign_draw_a_spread_of_its_sets() -> None:
     assert _spread(41) == [0, 8, 16, 24, 32, 40]
 
 
-def test_experiment2_audit_fails_the_standard_supervisor_with_its_cause(demo) -> None:
-    """The bundled flights of the paper's experiment 2 (a prior ten times too small, a
-    bias of -2 m/s^2), audited by the demo: under Omega_0 the standard supervisor trusts
-    the prior and hits the floor, FAIL with the cause named in summary.json, junit.xml and
-    the report; the validated one sees the disturbance outside D0, contracts and stays in
-    K; once the GP has learned the bias (Omega_1) neither leaves K."""
-    out = demo[0] / "quadrotor_experiment2"
-    assert demo[1]["quadrotor_experiment2"]["supervised_unsafe"]  # audit's exit code 1
-    summary = json.loads((out / "summary.json").read_text())
-    first, second = summary["flights"].values()
-    assert first["standard"]["verdict"] == "FAIL"
-    assert "disturbance_outside_D" in first["standard"]["reason"]
-    assert {e["cause"] for e in first["standard"]["events"]} == {"disturbance_outside_D"}
-    assert first["validated"]["verdict"] != "FAIL" and "contraction" in first["validated"]["reason"]
-    assert second["standard"]["verdict"] != "FAIL" and second["validated"]["verdict"] != "FAIL"
-    failures = [f.get("message") for f in ET.parse(out / "junit.xml").getroot().iter("failure")]
-    assert any("disturbance_outside_D" in message for message in failures)
-    assert "accel: up to" in (out / "report.html").read_text()
-
-
 def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
     logs, audited: Path, tmp_path: Path
 ) -> None:

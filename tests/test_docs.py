@@ -66,30 +66,3 @@ def test_the_site_builds_without_warnings(tmp_path: Path) -> None:
                           timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     assert (tmp_path / "site" / "concepts" / "index.html").exists()
-
-
-def test_the_readme_and_the_demo_page_quote_the_demo_as_it_runs(demo) -> None:
-    """README command 1's quoted headline and sentence, and the demo's verdict table in
-    the audit reference (verdicts and contraction counts, flight by flight), are what
-    ``demo --json`` gives now."""
-    _, summary = demo
-    readme = " ".join((ROOT / "README.md").read_text().split())
-    quad = summary["quadrotor"]
-    assert quad["headline"] in readme
-    assert f"quadrotor_s7_f002: {quad['flights']['quadrotor_s7_f002']['sentence']}" in readme
-    page = (DOCS / "reference" / "audit.md").read_text()
-    table = page[page.index("What the demo finds") :]
-    rows = re.findall(r"^\|\s*(.*?)\s*\| (\d) \(Omega_\d[^|]*\| (.*?) \| (.*?) \| (.*?) \|$",
-                      table, flags=re.M)  # fmt: skip
-    cases, case = iter(summary), ""
-    got = []
-    for label, flight, *cells in rows:
-        case = next(cases) if label else case  # a blank label: the case above
-        got.append((case, int(flight)))
-        doc = list(summary[case]["flights"].values())[int(flight) - 1]
-        for kind, cell in zip(("recorded", "standard", "validated"), cells, strict=True):
-            assert cell.split(":")[0] == doc["verdicts"][kind], (case, flight, kind, cell)
-        said = re.search(r"(\d+) contractions", cells[2])
-        if said:
-            assert f"contracting {said.group(1)} times" in doc["sentence"], (case, flight)
-    assert got == [(c, i + 1) for c in summary for i in range(len(summary[c]["flights"]))]
