@@ -189,31 +189,42 @@ def coverage(inside_by_flight: Sequence[np.ndarray], confidence: float = 0.95) -
     return Coverage(fraction, len(groups), N, icc, effective, low, high, confidence)
 
 
+def integrated_time(x: np.ndarray) -> float:
+    """``1 + 2 sum_k rho_k`` of a series (n,): its autocorrelations summed over the lags
+    before the first at or below 0 (Geyer's initial positive sequence, in its simplest
+    form), up to n / 2; 1 for a constant or a short series. A mean over n correlated
+    samples has the variance of one over ``n / integrated_time`` independent ones."""
+    r = np.asarray(x, dtype=float)
+    r = r - r.mean()
+    if len(r) < 4 or not np.any(r):
+        return 1.0
+    n = len(r)
+    f = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf /= acf[0]
+    total = 1.0
+    for k in range(1, n // 2):
+        if acf[k] <= 0:
+            break
+        total += 2.0 * acf[k]
+    return total
+
+
 def serial_coverage(inside: np.ndarray, confidence: float = 0.95) -> Coverage:
     """The fraction of one flight's samples inside D(x) (booleans in time order) with its
-    interval on the effective samples ``n / tau``, ``tau = 1 + 2 sum_k r_k`` the
-    integrated autocorrelation time of the indicator, summed over the lags before its
-    autocorrelation ``r_k`` first drops to 0 or below (Geyer's initial positive sequence,
-    in its simplest form): runs of samples inside or outside count as the fewer
-    independent draws they are. ``correlation`` holds ``r_1``. With every sample inside
-    (or outside) no correlation can be estimated and the samples count as independent:
-    the interval is then optimistic."""
+    interval on the effective samples ``n / tau``, ``tau`` the indicator's
+    :func:`integrated_time`: runs of samples inside or outside count as the fewer
+    independent draws they are. ``correlation`` holds the lag-1 autocorrelation. With
+    every sample inside (or outside) no correlation can be estimated and the samples
+    count as independent: the interval is then optimistic."""
     x = np.asarray(inside, dtype=float)
     n = len(x)
     if n == 0:
         raise ValueError("no samples")
     fraction = float(x.mean())
-    tau, r1 = 1.0, 0.0
-    if n > 2 and 0.0 < fraction < 1.0:
-        c = x - fraction
-        size = 1 << (2 * n - 1).bit_length()
-        spectrum = np.fft.rfft(c, size)
-        acf = np.fft.irfft(spectrum * np.conj(spectrum), size)[:n]
-        r = acf / acf[0]
-        stop = int(np.argmax(r[1:] <= 0.0)) + 1 if np.any(r[1:] <= 0.0) else n
-        r1 = float(r[1])
-        tau = max(1.0, 1.0 + 2.0 * float(np.sum(r[1:stop])))
-    effective = n / tau
+    c = x - fraction
+    r1 = float(np.dot(c[1:], c[:-1]) / np.dot(c, c)) if n > 2 and np.any(c) else 0.0
+    effective = n / max(1.0, integrated_time(x))
     low, high = clopper_pearson(fraction * effective, effective, confidence)
     return Coverage(fraction, 1, n, r1, effective, low, high, confidence)
 

@@ -46,6 +46,7 @@ from ..systems import System
 from ..systems.expr import vectorised
 from ..systems.model import resolve_constants
 from . import align
+from .conformal import integrated_time
 from .profiles import Profile
 
 #: Two-sided 95% normal quantile.
@@ -183,23 +184,6 @@ class _Data:
         return cls(pieces)
 
 
-def _integrated_time(r: np.ndarray) -> float:
-    """``1 + 2 sum rho_k`` over the initial positive sequence of ``r``'s autocorrelation."""
-    r = r - r.mean()
-    if len(r) < 4 or not np.any(r):
-        return 1.0
-    n = len(r)
-    f = np.fft.rfft(r, 2 * n)
-    acf = np.fft.irfft(f * np.conj(f))[:n]
-    acf /= acf[0]
-    total = 1.0
-    for k in range(1, n // 2):
-        if acf[k] <= 0:
-            break
-        total += 2.0 * acf[k]
-    return total
-
-
 def fit_parameters(
     system: System,
     profile: Profile,
@@ -268,7 +252,7 @@ def fit_parameters(
         theta = theta0.copy()
         theta[free] = sol.x
         per_piece = [e / scale for e in errors(theta)]
-        t_int = float(np.mean([_integrated_time(e[:, k]) for e in per_piece if len(e) > 8
+        t_int = float(np.mean([integrated_time(e[:, k]) for e in per_piece if len(e) > 8
                                for k in range(e.shape[1])] or [1.0]))  # fmt: skip
         rows = sum(len(e) for e in per_piece)
         if logged_samples:
