@@ -243,6 +243,32 @@ def test_replay_cli_writes_metrics_and_traces(flights, quad_kernel, tmp_path: Pa
     assert paper.exit_code == 2 and "--rule paper" in paper.output
 
 
+def test_replay_with_adaptive_validation_records_its_rate_and_bound(
+    flights, quad_kernel, tmp_path: Path
+) -> None:
+    """``--validation adaptive``: replay.json says so in its settings, the validated
+    replay reports its measurements, its rate outside the adapted box within the bound,
+    and its trace the scale; the standard replay has no such block."""
+    root, _ = flights
+    kernel = tmp_path / "omega0.npz"
+    quad_kernel.save(kernel)
+    logs = [str(p) for p in sorted((root / "logs").glob("*.mcap"))[:1]]
+    res = CliRunner().invoke(app, ["replay", *logs, "--safe-set", str(kernel), "--plant", "truth",
+                                   "--validation", "adaptive", "--alpha", "0.1",
+                                   "--out", str(tmp_path / "r")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "r" / "replay.json").read_text())
+    assert doc["settings"]["validation"] == "adaptive"
+    assert doc["settings"]["adaptation"] == {"alpha": 0.1, "eta": 0.05}
+    (per,) = doc["flights"].values()
+    adaptive = per["validated"]["adaptive"]
+    assert adaptive["measurements"] > 100 and adaptive["outside_rate"] <= adaptive["rate_bound"]
+    assert "adaptive" not in per["standard"]
+    (fid,) = doc["flights"]
+    trace = pl.read_parquet(tmp_path / "r" / fid / "validated.parquet")
+    assert trace["scale"].drop_nans().len() > 100
+
+
 def test_a_biased_flight_replayed_on_its_true_plant_stays_in_K(tmp_path: Path) -> None:
     """``simulate --effect bias=-1.6 --no-noise`` (80% of D0), the prior kernel, ``replay
     --plant truth``: neither supervisor leaves K at the logged 30 Hz; the paper's
