@@ -124,6 +124,13 @@ def _states(system: System, rows: pl.DataFrame) -> np.ndarray:
     return X
 
 
+def _usable(system: System, channels: tuple[str, ...]) -> pl.Expr:
+    """The residual rows a calibration scores: valid, with finite GP inputs and
+    residuals on ``channels``."""
+    columns = [*system.gp_inputs, *(f"d_{c}" for c in channels)]
+    return pl.col("valid") & pl.all_horizontal(pl.col(columns).is_finite())
+
+
 def calibration_scores(
     system: System,
     table: DisturbanceTable,
@@ -137,9 +144,9 @@ def calibration_scores(
     period; averaging also takes out most of the differentiation noise)."""
     out: dict[str, list[np.ndarray]] = {c: [] for c in table.channels}
     columns = [*system.gp_inputs, *(f"d_{c}" for c in table.channels)]
-    finite = pl.all_horizontal(pl.col(columns).is_finite())
+    usable = _usable(system, table.channels)
     for _, residuals in flights:
-        valid = residuals.filter(pl.col("valid") & finite)
+        valid = residuals.filter(usable)
         if period is not None and len(valid):
             tick = ((pl.col("t") - pl.col("t").min().over("segment")) / period).floor()
             valid = (valid.with_columns(tick.alias("_tick"))
@@ -165,29 +172,27 @@ def conformal_report(
     with fewer than :func:`~reachaudit.pipeline.conformal.least_flights`), its held-out
     coverage (each flight judged by the multiplier of the others) and the coverage at the
     fixed ``m``, each with its interval; over all channels and control periods, the
-    whole-flight scores, multiplier and the probability that a new flight stays inside
-    at ``m`` throughout."""
+    whole-flight scores (in the order of ``ids``), multiplier and the probability that a
+    new flight stays inside at ``m`` throughout. Every flight needs at least one score
+    (:func:`calibrate` leaves out those without)."""
     J, need = len(ids), conformal.least_flights(coverage)
     channels: dict[str, Any] = {}
     for channel, by_flight in by_channel.items():
-        kept = [z for z in by_flight if len(z)]
-        if not kept:
-            continue
-        mult = conformal.flight_multiplier(kept, coverage)
+        mult = conformal.flight_multiplier(by_flight, coverage)
         held = None
-        if len(kept) - 1 >= need:
-            inside = [z <= conformal.flight_multiplier(kept[:i] + kept[i + 1 :], coverage)
-                      for i, z in enumerate(kept)]  # fmt: skip
+        if need < J:  # each flight judged by the J - 1 others
+            inside = [z <= conformal.flight_multiplier(by_flight[:i] + by_flight[i + 1 :],
+                                                       coverage)
+                      for i, z in enumerate(by_flight)]  # fmt: skip
             held = conformal.coverage(inside).as_dict()
         channels[channel] = {
             "multiplier": None if math.isinf(mult) else round(mult, 4),
             "held_out": held,
-            "at_m": conformal.coverage([z <= m for z in kept]).as_dict(),
+            "at_m": conformal.coverage([z <= m for z in by_flight]).as_dict(),
         }
-    joint = [np.max(np.stack([by_period[c][j] for c in by_period]), axis=0)
-             for j in range(J) if all(len(by_period[c][j]) for c in by_period)]  # fmt: skip
-    whole = conformal.whole_flight_scores(joint) if joint else np.zeros(0)
-    wmult = conformal.whole_flight_multiplier(whole, coverage) if len(whole) else math.inf
+    joint = [np.max(np.stack([by_period[c][j] for c in by_period]), axis=0) for j in range(J)]
+    whole = conformal.whole_flight_scores(joint)
+    wmult = conformal.whole_flight_multiplier(whole, coverage)
     return {
         "coverage": coverage,
         "m": m,
@@ -410,7 +415,8 @@ def calibrate(
     later flight also gives the plain ``calibration`` at the table's m. A step
     of its own after the fit, so that a cached fit is not refitted when a flight is
     added: only its calibration changes. A later flight without one finite valid
-    residual is left out and named (``calibration_left_out``)."""
+    residual is left out and named (``calibration_left_out``). Returns the table's notes
+    (its ``meta``) as rewritten."""
     path = folder / "disturbance.npz"
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files if not k.startswith("m_")}
@@ -419,8 +425,7 @@ def calibrate(
     table = DisturbanceTable.from_arrays(arrays, system, str(path))
     report["bound"], report["multipliers"] = "fixed", dict.fromkeys(table.channels, m)
     # a flight without one finite valid residual says nothing: left out of the J
-    columns = [*system.gp_inputs, *(f"d_{c}" for c in table.channels)]
-    usable = pl.col("valid") & pl.all_horizontal(pl.col(columns).is_finite())
+    usable = _usable(system, table.channels)
     left_out = [fid for fid, r in later if not r.filter(usable).height]
     later = [(fid, r) for fid, r in later if fid not in left_out]
     if left_out:
@@ -439,7 +444,7 @@ def calibrate(
     keys = ("calibration", "conformal", "bound", "multipliers", "calibration_left_out")
     meta |= {k: report[k] for k in keys if k in report}
     write_npz(path, arrays | {"meta": np.asarray(json.dumps(meta))})
-    return report
+    return meta
 
 
 def learn_batches(

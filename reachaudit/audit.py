@@ -516,10 +516,8 @@ def _learn(
         target = out / "learn" / f"batch_{k}"
         copy_out(Path(folder) / f"batch_{k}", target)
         tables.append(target / "disturbance.npz")
-        with np.load(target / "disturbance.npz", allow_pickle=False) as f:
-            meta = json.loads(str(f["meta"]))
         later = flights[order.index(task.entry["flights"][-1]) + 1 :]
-        meta = calibrate(system, target, meta, later, settings.learn)
+        meta = calibrate(system, target, {}, later, settings.learn)
         reports.append({"batch": k, "flights": task.entry["flights"], "table": str(target), **meta})
     return tables, reports
 

@@ -398,7 +398,7 @@ class Supervisor:
         T, the rate outside the scaled box, the final scale, the widest measurement S (in
         half-widths) and the module doc's long-run bound ``alpha + (max(S, 1) + eta - 1)
         / (eta T)`` for estimates within S (None without adaptation)."""
-        if self.adapt is None or self.kind != "validated":
+        if self.adapt is None or not self.adaptive:
             return None
         T, a = self.measured, self.adapt
         rate = self.outside / T if T else None
@@ -431,6 +431,11 @@ class Supervisor:
         return Decision(self._U[best].copy(), True, W, dW, self.V_L, margin, raised,
                         float(values[best]), self._scale())  # fmt: skip
 
+    @property
+    def adaptive(self) -> bool:
+        """Whether this supervisor validates adaptively (a validated one with ``adapt``)."""
+        return self.adapt is not None and self.kind == "validated"
+
     def _scale(self) -> float:
         """The adaptive scale for the trace (NaN without adaptation)."""
-        return self.scale if self.adapt is not None and self.kind == "validated" else np.nan
+        return self.scale if self.adaptive else np.nan
