@@ -215,10 +215,17 @@ def best_worst(
     L: np.ndarray,
     q: int,
     offsets: np.ndarray,
+    first: np.ndarray,
 ) -> np.ndarray:
     """Per start state (M,): ``max_u min_d min(W(y), L)`` over its :class:`Successors`
     (``base``, ``frac``, ``L``, control-major in groups of ``q``), with ``Wp`` W on the
-    padded grid and ``offsets`` its :func:`corner_offsets`."""
+    padded grid and ``offsets`` its :func:`corner_offsets`.
+
+    Each state tries the control ``first`` (M,) names (updated in place to its best),
+    then the others; a control's remaining corners are skipped once its worst so far is
+    no better than the best control's. Neither changes the result, the full max-min's
+    bit for bit; on a fixed-point iteration, where the best control rarely changes, they
+    skip about half the interpolations."""
     cq, M = base.shape
     n = frac.shape[2]
     c = cq // q
@@ -227,10 +234,15 @@ def best_worst(
         vals = np.empty(offsets.shape[0])
         for i in range(block * BLOCK, min(M, (block + 1) * BLOCK)):
             best = -np.inf
-            for a in range(c):
+            arg = first[i]
+            for k in range(c):
+                a = (first[i] + k) % c
                 worst = np.inf
                 for b in range(q):
                     j = a * q + b
+                    if L[j, i] <= best:  # this control cannot beat the best one
+                        worst = np.float64(L[j, i])
+                        break
                     at = base[j, i]
                     for corner in range(offsets.shape[0]):
                         vals[corner] = Wp[at + offsets[corner]]
@@ -240,7 +252,11 @@ def best_worst(
                         for corner in range(half):
                             vals[corner] += f * (vals[corner + half] - vals[corner])
                     worst = min(worst, vals[0], np.float64(L[j, i]))
-                best = max(best, worst)
+                    if worst <= best:
+                        break
+                if worst > best:
+                    best, arg = worst, a
+            first[i] = arg
             out[i] = best
     return out
 
@@ -397,6 +413,7 @@ def sampled_kernel(
     lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
     succ = _successors(system, X, lo, hi, settings, grid)
     offsets = corner_offsets(grid)
+    first = np.zeros(X.shape[0], np.int16)
     low = float(system.l_batch(X).min())
     floor = low if low < 0 else -np.inf
     W0 = np.ascontiguousarray((V - eps).ravel(), dtype=np.float64)
@@ -409,7 +426,7 @@ def sampled_kernel(
     while periods < settings.max_periods:
         before = W
         for _ in range(per_window):
-            game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, offsets)
+            game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, offsets, first)
             W = np.maximum(floor, np.minimum(W, game))
         inside = int(np.count_nonzero(W >= 0))
         if not history or periods + per_window >= 2 * history[-1][0]:
@@ -490,5 +507,6 @@ def _defect(
     lo_x = np.ascontiguousarray(at[keep, 1 : 1 + k]) if per_node else lo
     hi_x = np.ascontiguousarray(at[keep, 1 + k :]) if per_node else hi
     succ = _successors(system, X, lo_x, hi_x, settings, grid)
-    game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q, corner_offsets(grid))
+    game = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, succ.q,
+                      corner_offsets(grid), np.zeros(len(X), np.int16))  # fmt: skip
     return float(max(0.0, np.max(value[keep] - game)))

@@ -18,6 +18,7 @@ import polars as pl
 
 from ..systems import Effect, System
 from . import derivatives
+from .residuals import projection
 
 
 def signal_matrix(system: System, table: pl.DataFrame, absent: float = np.nan) -> np.ndarray:
@@ -220,10 +221,11 @@ class TimingShift:
         return np.zeros(1)
 
     def gain(self, data: FlightData) -> np.ndarray:
-        """``pinv(G_d) g`` (N, m) on this channel: how the command enters it."""
+        """``pinv(G_d) g`` (N, m) on this channel: how the command enters it (the
+        pseudo-inverse by :func:`~reachaudit.pipeline.residuals.projection`, unweighted)."""
         _, g, gd = self.system.dynamics_batch(data.X)
         c = self.system.channel_index(self.channel)
-        return np.einsum("nj,njm->nm", np.linalg.pinv(gd)[:, c, :], g)
+        return np.einsum("nj,njm->nm", projection(gd, np.ones(self.system.nx))[:, c, :], g)
 
     def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
         """The mistimed command's residual, smoothed like the residual."""

@@ -157,11 +157,15 @@ def test_the_one_tick_game_on_cells_equals_interpolation_at_the_states() -> None
     Y[0, :40, 1] = grid.lo[1] + grid.dx[1] * 11.5  # in the cell that wraps
     L = rng.normal(size=(c * q, M))
     succ = Successors.locate(Y, L, q, grid)
-    got = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, q, corner_offsets(grid))
+    first = rng.integers(0, c, M).astype(np.int16)  # any order of the controls
+    got = best_worst(padded(W, grid), succ.base, succ.frac, succ.L, q, corner_offsets(grid), first)
     args = (grid.lo, grid.dx, np.asarray(grid.shape, np.int64), grid.periodic)
-    want = np.array([
-        worst_per_control(W, *args, np.ascontiguousarray(Y[:, i]), L[:, i], q)[0].max()
+    per_control = np.array([
+        worst_per_control(W, *args, np.ascontiguousarray(Y[:, i]), L[:, i], q)[0]
         for i in range(M)
     ])  # fmt: skip
+    want = per_control.max(axis=1)
     assert np.abs(got - want).max() < 1e-6 * np.abs(W).max()
+    # each state's first control is now one of its best
+    assert np.abs(per_control[np.arange(M), first] - want).max() < 1e-6 * np.abs(W).max()
     assert np.all(succ.L <= L)  # the least l is rounded down, never up
