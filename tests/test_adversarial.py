@@ -5,8 +5,9 @@ under a kernel learned from simulated flights, with the plant's disturbance chos
 an adversary inside the kernel's own D(x) (so the truth lies in the learned bound): a
 bias at 80% of the bound either way, the worst case ``d* = argmin dW/dx . G_d d``
 updated eight times a period, and bang-bang switching every 0.5 s (off the tick grid).
-Ten seeds each (the seed draws the task: its dives, dashes and set-points), both
-supervisors: no exit from K and no collision under the sampled-data rule. The paper's
+Five seeds each in the default run, five more with ``-m slow`` (the seed draws the task:
+its dives, dashes and set-points), both supervisors: no exit from K and no collision
+under the sampled-data rule. The paper's
 continuous-time rule on the same cases leaves K (the README gives the numbers).
 """
 
@@ -19,7 +20,9 @@ from reachaudit.kernels.safeset import SafeSet
 from reachaudit.replay.adversaries import adversaries, stress, stress_kernels
 from reachaudit.systems import System, load_system
 
-SEEDS = range(10)
+#: The seeds of the default run and the opt-in rest (``benchmarks/adversarial.py`` flies
+#: all ten for the reference table).
+SEEDS = [range(5), pytest.param(range(5, 10), marks=pytest.mark.slow, id="range(5, 10)")]
 DURATION = 20.0  # s: each seed's task has two to four dives and dashes (or set-points)
 
 
@@ -31,15 +34,16 @@ def kernels(request, tmp_path_factory) -> tuple[System, dict[str, tuple[SafeSet,
     return system, stress_kernels(system, tmp_path_factory.mktemp(request.param))
 
 
+@pytest.mark.parametrize("seeds", SEEDS)
 @pytest.mark.parametrize("which", ["prior", "learned"])
 def test_sampled_supervisors_never_leave_K_under_the_worst_disturbances_inside_D(
-    kernels, which: str
+    kernels, which: str, seeds: range
 ) -> None:
     system, sets = kernels
     safe, bound = sets[which]
     failures, overrides = [], []
     for name, adversary in adversaries(system, safe, bound).items():
-        for seed in SEEDS:
+        for seed in seeds:
             for kind in ("standard", "validated"):
                 m = stress(system, safe, bound, kind, "sampled", adversary, seed, DURATION)
                 overrides.append(m["safe_control_fraction"])
