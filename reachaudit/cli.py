@@ -816,6 +816,8 @@ def demo(
                 with _engine(executor, jobs, None, as_json) as (workers, reporter):
                     summary[case.folder] = _demo_case(case, out, workers, reporter)
                 headline(case.folder, summary[case.folder], "")
+        # in the cases' order, whichever finished first: the same inputs, the same output
+        summary = {case.folder: summary[case.folder] for case in cases if case.folder in summary}
         for line in failed:
             err.print(f"[red]failed[/] {escape(line)}")
         reports = ", ".join(str(out / case.folder / "report.html") for case in cases)

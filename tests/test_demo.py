@@ -115,6 +115,8 @@ def test_the_readme_and_the_demo_page_quote_the_demo_as_it_runs(demo) -> None:
     the audit reference (verdicts and contraction counts, flight by flight), are what
     ``demo --json`` gives now."""
     _, summary = demo
+    # the cases in their order, not in the order their processes finished
+    assert list(summary) == ["quadrotor", "cartpole", "quadrotor_experiment2"]
     readme = " ".join((ROOT / "README.md").read_text().split())
     quad = summary["quadrotor"]
     assert quad["headline"] in readme
