@@ -37,11 +37,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """README command 1, ``reachaudit demo``, run once for the tests that read the
     bundled cases (``tests/test_demo.py``: one module, so one test process runs it and
     no other waits for it); under a lock that pytest-xdist processes share, in case
-    another module asks for it too: its output folder and its ``--json`` summary.
-
-    With ``--jobs 1``: the cases one after another in this test process, which the
-    other test process keeps busy beside it, instead of two more processes that would
-    each compile the same kernels again (the outputs are the same either way)."""
+    another module asks for it too: its output folder and its ``--json`` summary."""
     from reachaudit.cli import app
 
     root = tmp_path_factory.getbasetemp()
@@ -51,7 +47,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     with open(root / "demo.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not summary.exists():
-            res = CliRunner().invoke(app, ["demo", "--out", str(out), "--json", "--jobs", "1"])
+            res = CliRunner().invoke(app, ["demo", "--out", str(out), "--json"])
             assert res.exit_code == 0, res.output
             summary.write_text(res.stdout[res.stdout.index("{") :])
     return out, json.loads(summary.read_text())
