@@ -51,3 +51,22 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
             assert res.exit_code == 0, res.output
             summary.write_text(res.stdout[res.stdout.index("{") :])
     return out, json.loads(summary.read_text())
+
+
+#: The longest modules (seconds of one test process each, measured with everything
+#: compiled, 2026-12-21: 82, 70, 53, 48, 45, 34), longest first. pytest-xdist hands out
+#: whole modules in collection order (``--no-loadscope-reorder`` in pyproject.toml: by
+#: default it puts the modules with the most tests first, which sent the demo's five
+#: tests, its longest, near the end); one of these reached last keeps one core busy alone
+#: for a minute or more at the end of the run, so they go first, and the shorter modules
+#: fill in around them. The order within each module and among the others stays
+#: pytest-randomly's.
+LONGEST = ("test_demo.py", "test_adversarial.py", "test_audit.py", "test_gap.py",
+           "test_executors.py", "test_real_cases.py")  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The :data:`LONGEST` modules first, in that order (after pytest-randomly's shuffle,
+    which runs before this hook)."""
+    rank = {name: i for i, name in enumerate(LONGEST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST)))
