@@ -11,7 +11,7 @@ to the system file; nothing here names an effect.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import polars as pl
@@ -207,6 +207,11 @@ class TimingShift:
     system: System
     channel: str
     limit: float = 0.03
+    # each flight's gain (it depends on the states only), with the flight kept alive so
+    # that its id is not reused: the fit evaluates the feature hundreds of times
+    _gains: dict[int, tuple[FlightData, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     name = "timing_shift"
     param_names = ("shift",)
@@ -222,10 +227,17 @@ class TimingShift:
 
     def gain(self, data: FlightData) -> np.ndarray:
         """``pinv(G_d) g`` (N, m) on this channel: how the command enters it (the
-        pseudo-inverse by :func:`~reachaudit.pipeline.residuals.projection`, unweighted)."""
-        _, g, gd = self.system.dynamics_batch(data.X)
-        c = self.system.channel_index(self.channel)
-        return np.einsum("nj,njm->nm", projection(gd, np.ones(self.system.nx))[:, c, :], g)
+        pseudo-inverse by :func:`~reachaudit.pipeline.residuals.projection`, unweighted);
+        computed once per flight."""
+        hit = self._gains.get(id(data))
+        if hit is None or hit[0] is not data:
+            _, g, gd = self.system.dynamics_batch(data.X)
+            c = self.system.channel_index(self.channel)
+            P = projection(gd, np.ones(self.system.nx))
+            gain = np.einsum("nj,njm->nm", P[:, c, :], g)
+            gain.flags.writeable = False  # shared by every evaluation
+            hit = self._gains[id(data)] = (data, gain)
+        return hit[1]
 
     def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
         """The mistimed command's residual, smoothed like the residual."""
