@@ -27,6 +27,7 @@ from .pipeline.gp import DisturbanceGP
 from .replay.counterfactual import Plant, RecordedFlight, replay_flight
 from .replay.supervisors import Supervisor
 from .systems import System
+from .systems.tables import DisturbanceTable
 
 MAX_SAMPLES = 800  # per GP: enough for a smooth D(x), seconds to fit
 
@@ -47,18 +48,21 @@ def _samples(flights: list[FlightData], values: list[np.ndarray], dims: list[int
 
 class _GPBound:
     """D(x) for the validated supervisor: ``E(x) + mu(x) +/- m sigma(x)`` on one channel,
-    the prior on the others (duck-types :class:`DisturbanceBound`)."""
+    the prior on the others (duck-types :class:`DisturbanceBound`). ``mu`` and ``sigma``
+    are read from the GP's table on the grid's section over the GP inputs, interpolated as
+    the audit's supervisor reads its ``disturbance.npz``; ``E`` is evaluated at the state."""
 
     def __init__(
         self,
         system: System,
         channel: int,
-        gp: DisturbanceGP,
+        table: DisturbanceTable,
         m: float,
         effects: list[tuple[Candidate, np.ndarray]],
     ) -> None:
-        self.system, self.channel, self.gp, self.m, self.effects = system, channel, gp, m, effects
-        self.dims = [system.state_index(n) for n in system.gp_inputs]
+        self.system, self.channel, self.table, self.m, self.effects = (
+            system, channel, table, m, effects,
+        )  # fmt: skip
         self.source = "gap GP bound"
 
     def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,16 +70,16 @@ class _GPBound:
         return lo[0], hi[0]
 
     def at_many(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        mu, sd = self.gp.predict(X[:, self.dims])
-        centre = np.asarray(mu, dtype=np.float64).copy()
+        mu, sd = self.table.at_many(X)
+        centre = mu[:, 0].copy()
         zeros = np.zeros((len(X), self.system.nu))
         sig = np.zeros((len(X), len(self.system.signal_names)))
         for cand, p in self.effects:
             centre += cand.effect.batch(X, zeros, zeros, sig, p)
         lo = np.repeat(self.system.d_prior_lo[None, :], len(X), axis=0)
         hi = np.repeat(self.system.d_prior_hi[None, :], len(X), axis=0)
-        lo[:, self.channel] = centre - self.m * np.asarray(sd)
-        hi[:, self.channel] = centre + self.m * np.asarray(sd)
+        lo[:, self.channel] = centre - self.m * sd[:, 0]
+        hi[:, self.channel] = centre + self.m * sd[:, 0]
         return lo, hi
 
 
@@ -145,7 +149,15 @@ def _side_task(task: SideTask) -> dict[str, Any]:
         out[f"kernel_problem_{side}"] = problem
         if problem is not None:  # no contraction count from a W nobody could switch on
             return out
-        bound = _GPBound(system, c, gp, m, chosen)
+        section = grid.section(system.gp_inputs)
+        name = system.channel_names[c]
+        table = DisturbanceTable.from_arrays(
+            {"grid_min": section.lo, "grid_max": section.hi, "shape": np.asarray(section.shape),
+             "dim_names": np.asarray(section.names), "m": np.asarray(m),
+             f"mu_{name}": mu_table, f"sigma_{name}": sd_table},
+            system, f"gap GP table ({side})",
+        )  # fmt: skip
+        bound = _GPBound(system, c, table, m, chosen)
         count = 0
         for flight in recorded:
             sup = Supervisor("validated", system, safe, bound)  # type: ignore[arg-type]
