@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..core.compiling import compile_once
+
 JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"contract"}}
 
 
@@ -69,6 +71,7 @@ def _column(table: np.ndarray, r: int, c: int, lo: int, hi: int, out: np.ndarray
             out[t] = table[r, c, lo + t]
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def lax_friedrichs(
     Dm: np.ndarray,
@@ -178,6 +181,7 @@ def lax_friedrichs(
     return out
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def optimal_control(P: np.ndarray, g: np.ndarray, um: np.ndarray, uh: np.ndarray) -> np.ndarray:
     """The maximising control ``u* = um + uh sign(g'p)`` (N, m) for gradients P (n, N)."""

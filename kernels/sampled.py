@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 
+from ..core.compiling import compile_once
 from ..core.errors import InputError
 from ..systems import System
 from ..systems.tables import interpolate_many, value_at
@@ -207,6 +208,7 @@ def corner_offsets(grid: Grid) -> np.ndarray:
 BLOCK = 2048  # states per task
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def best_worst(
     Wp: np.ndarray,
@@ -260,6 +262,7 @@ def best_worst(
     return out
 
 
+@compile_once
 @njit(**JIT)
 def worst_per_control(
     W: np.ndarray,

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..core.compiling import compile_once
+
 # contract: a product and a sum may fuse into one FMA (one rounding instead of two)
 JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"contract"}}
 
@@ -159,6 +161,7 @@ def _weno5_rows(S: np.ndarray, inv: float, dm: np.ndarray, dp: np.ndarray) -> No
 CHUNK = 8192  # flat nodes per task
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def eno2(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
     """Second-order ENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""
@@ -183,6 +186,7 @@ def eno2(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarra
         _eno2_rows(S, inv, Dm[a, j], Dp[a, j])
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def weno5(V: np.ndarray, dx: float, periodic: bool, Dm: np.ndarray, Dp: np.ndarray) -> None:
     """Fifth-order WENO left and right derivatives of V (outer, n, inner) into Dm, Dp."""

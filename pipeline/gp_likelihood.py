@@ -17,6 +17,8 @@ import numpy as np
 from numba import njit, prange
 from scipy.linalg import lapack
 
+from ..core.compiling import compile_once
+
 JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
@@ -27,6 +29,7 @@ def _column(c: int, n: int) -> int:
     return c // 2 if c % 2 == 0 else n - 1 - c // 2
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def _covariance(a: np.ndarray, sf2: float, diag: float, R: np.ndarray, K: np.ndarray) -> None:
     """Lower triangles of R = sf2 exp(-|a_i - a_k|^2 / 2) and K = R + diag I (n, n,
@@ -45,6 +48,7 @@ def _covariance(a: np.ndarray, sf2: float, diag: float, R: np.ndarray, K: np.nda
         K[k, k] += diag
 
 
+@compile_once
 @njit(parallel=True, **JIT)
 def _gradient_terms(
     a: np.ndarray, R: np.ndarray, Kinv: np.ndarray, alpha: np.ndarray

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from ..core.compiling import compile_once
 from ..systems import System
 
 #: Finite-difference step of the sensitivities: a disturbance of this size [channel
@@ -36,6 +37,7 @@ from ..systems import System
 STEP = 1e-3
 
 
+@compile_once
 @njit(cache=True, nogil=True, error_model="numpy")
 def one_period(Y: np.ndarray, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The one-period estimate ``e`` (k,) and its weighted pseudo-inverse ``P`` (k, n),
