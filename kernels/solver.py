@@ -305,9 +305,9 @@ def solve(
 ) -> Solution:
     """Compute the discriminating kernel of ``system``'s K under ``disturbance``.
 
-    ``progress(tau, residual, iterations)`` is called after every convergence check; tau
-    is the pseudo-time of the nodes that step slowest, the residual each node's change
-    over ``window`` of its own pseudo-time.
+    ``progress(tau, residual, iterations)`` is called once as the iteration begins (0,
+    inf, 0) and after every convergence check; tau is the pseudo-time of the nodes that
+    step slowest, the residual each node's change over ``window`` of its own pseudo-time.
     ``start`` (grid shape): iterate from ``min(start, l)`` instead of ``l``; sound only
     where it is at least the solution (see the module's docstring on warm starts).
     """
@@ -328,6 +328,8 @@ def solve(
                              "or with NaN: start from l")  # fmt: skip
         V = np.minimum(V, start.ravel().astype(V.dtype))
     tau, iterations, residual, converged = 0.0, 0, np.inf, False
+    if progress is not None:
+        progress(tau, residual, iterations)
     while tau < settings.t_max - 1e-12:
         before = V
         for _ in range(per_window):

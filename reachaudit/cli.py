@@ -454,7 +454,7 @@ def kernel(
             "look: replay and audit refuse it) instead of exiting 2."
         ),
     ] = False,
-    as_json: opt.SummaryOpt = False,
+    as_json: opt.JsonOpt = False,
 ) -> None:
     """Compute a discriminating kernel (HJI safe set) and write the safe-set file, with the
     sampled-data kernel for the system's control period. Exits 2, writing nothing, when V
@@ -462,14 +462,16 @@ def kernel(
 
     Example: reachaudit kernel --system quadrotor --grid 41,41,31 --out omega0.npz
     """
-    from .core.progress import solver_bar
+    from .core.progress import solver_bar, solver_lines
     from .jobs import KernelSettings, run_kernel
 
     def body() -> None:
         settings = KernelSettings(
             grid, accuracy, tol, dtype, period, disturbance, prior_scale, keep_unusable
         )
-        with solver_bar(f"kernel {system}", tol, err) as progress:
+        bar = solver_lines(f"kernel {system}") if as_json else solver_bar(f"kernel {system}",
+                                                                           tol, err)  # fmt: skip
+        with bar as progress:
             done = run_kernel(system, out, settings, progress, err.status)
         sol, safe = done.solution, done.safe
         state = "converged" if sol.converged else "[yellow]NOT converged[/]"

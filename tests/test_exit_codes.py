@@ -6,11 +6,9 @@ SIGTERM is an interruption (130)."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from importlib import resources
 from pathlib import Path
 
@@ -142,24 +140,30 @@ def test_a_bug_inside_a_task_is_exit_3_the_other_logs_kept(tmp_path: Path, monke
 
 
 def test_sigterm_is_an_interruption(tmp_path: Path) -> None:
-    """A kernel long enough to be stopped: SIGTERM during the solve ends it with 130, as
-    Ctrl-C does. A small kernel first compiles what the large one runs: on a machine with
-    nothing compiled yet, a SIGTERM during Numba's first compilation was not acted on
-    (a known gap, in the issue's note)."""
+    """A kernel long enough to be stopped: SIGTERM during the solve (once its first
+    ``progress`` line says the iteration began) ends it with 130, as Ctrl-C does. A
+    small kernel first compiles what the large one runs: on a machine with nothing
+    compiled yet, a SIGTERM during Numba's first compilation was not acted on (a known
+    gap, in the issue's note)."""
     warm = subprocess.run([sys.executable, "-m", "reachaudit", "kernel", "--grid", "11,11,11",
                            "--out", str(tmp_path / "warm.npz"), "--keep-unusable"],
                           capture_output=True, text=True, timeout=900)  # fmt: skip
     assert warm.returncode == 0, warm.stderr
     proc = subprocess.Popen(
         [sys.executable, "-m", "reachaudit", "kernel", "--grid", "101,101,81", "--out",
-         str(tmp_path / "k.npz")], stderr=subprocess.PIPE, text=True,
-        env=os.environ | {"COLUMNS": "200"},
+         str(tmp_path / "k.npz"), "--json"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True,
     )  # fmt: skip
-    time.sleep(8.0)
-    assert proc.poll() is None, "the kernel finished before it could be stopped"
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if line.startswith("{") and json.loads(line)["event"] == "progress":
+            break
+    assert proc.poll() is None, "the kernel finished before it could be stopped: " + "".join(seen)
     proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "interrupted" in stderr, stderr
+    _, rest = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "interrupted" in rest, "".join(seen) + rest
     assert not (tmp_path / "k.npz").exists()
 
 

@@ -160,6 +160,29 @@ def solver_bar(label: str, tol: float, console: Console | None = None) -> Iterat
         yield progress
 
 
+@contextmanager
+def solver_lines(label: str, stream: IO[str] | None = None) -> Iterator[Any]:
+    """The solver's progress as JSON lines on ``stream`` (stderr by default), for
+    ``--json``: ``start``, a ``progress`` event as the iteration begins and after each
+    convergence check (``tau`` [s], ``residual``: null before the first check,
+    ``steps``), ``finish`` with ``seconds``; yields the callback."""
+    out = stream or sys.stderr
+    t0 = time.monotonic()
+
+    def emit(doc: dict[str, Any]) -> None:
+        out.write(json.dumps(doc) + "\n")
+        out.flush()
+
+    def progress(tau: float, residual: float, steps: int) -> None:
+        emit({"event": "progress", "stage": label, "tau": tau,
+              "residual": residual if math.isfinite(residual) else None,
+              "steps": steps})  # fmt: skip
+
+    emit({"event": "start", "stage": label})
+    yield progress
+    emit({"event": "finish", "stage": label, "seconds": round(time.monotonic() - t0, 3)})
+
+
 class _ConsoleWarnings(logging.Handler):
     """The library's warnings (a damaged cache entry rebuilt, ...) as one line each."""
 
