@@ -95,7 +95,7 @@ from ..core.errors import InputError
 from ..kernels.safeset import SafeSet
 from ..kernels.sampled import control_candidates, corner_masks
 from ..systems import System
-from ..systems.tables import DisturbanceTable
+from ..systems.tables import DisturbanceTable, box_at
 
 SUPERVISORS = ("standard", "validated")
 RULES = ("sampled", "paper")
@@ -179,11 +179,12 @@ class DisturbanceBound:
 
     def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``lo``, ``hi`` (k,) at the state ``x``."""
-        lo, hi = self.system.d_prior_lo.copy(), self.system.d_prior_hi.copy()
-        if self.table is not None:
-            mu, sigma = self.table.at(x)
-            lo[self._idx], hi[self._idx] = mu - self.table.m * sigma, mu + self.table.m * sigma
-        return lo, hi
+        if self.table is None:
+            return self.system.d_prior_lo.copy(), self.system.d_prior_hi.copy()
+        t = self.table
+        return box_at(t.fields, t.lo, t.dx, t.shape, t.periodic, t.dims, self._idx, t.m,
+                      self.system.d_prior_lo, self.system.d_prior_hi,
+                      np.asarray(x, dtype=np.float64))  # fmt: skip
 
     def at_many(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``lo``, ``hi`` (M, k) at the states ``X`` (M, n)."""

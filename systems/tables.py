@@ -113,6 +113,32 @@ def value_at(
     return out
 
 
+@njit(**JIT)
+def box_at(
+    fields: np.ndarray,
+    lo: np.ndarray,
+    dx: np.ndarray,
+    shape: np.ndarray,
+    periodic: np.ndarray,
+    dims: np.ndarray,
+    channels: np.ndarray,
+    m: np.ndarray,
+    prior_lo: np.ndarray,
+    prior_hi: np.ndarray,
+    x: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The box ``lo``, ``hi`` (k,) at the state ``x`` (n,): ``prior_lo``, ``prior_hi``
+    (k,) with ``mu -/+ m sigma`` of ``fields`` (2 c, N: mu then sigma per table channel,
+    read at ``x[dims]``) on the system channels ``channels`` (c,), ``m`` (c,)."""
+    v = interpolate(fields, lo, dx, shape, periodic, x[dims])
+    out_lo, out_hi = prior_lo.copy(), prior_hi.copy()
+    c = channels.shape[0]
+    for j in range(c):
+        out_lo[channels[j]] = v[j] - m[j] * v[c + j]
+        out_hi[channels[j]] = v[j] + m[j] * v[c + j]
+    return out_lo, out_hi
+
+
 @njit(parallel=True, **JIT)
 def interpolate_many(
     fields: np.ndarray,

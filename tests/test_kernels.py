@@ -268,6 +268,26 @@ def test_a_table_s_own_channel_multiplier_sets_the_box(tmp_path) -> None:
     assert DisturbanceBox.from_table(path, DI, grid).hi.max() == pytest.approx(0.2)
 
 
+def test_the_supervisors_bound_is_the_table_interpolated_between_its_nodes(tmp_path) -> None:
+    """DisturbanceBound.at off the nodes: mu +/- m sigma of a table whose mu and sigma
+    vary, against numpy's linear interpolation of the nodes; the prior where x leaves
+    the table (clamped to its face)."""
+    from reachaudit.replay.supervisors import DisturbanceBound
+    from reachaudit.systems.tables import DisturbanceTable
+
+    xs = np.linspace(-1.2, 1.2, 13)
+    mu, sigma = 0.1 * xs + 0.05 * np.sin(3 * xs), 0.05 + 0.02 * xs**2
+    path = _table(tmp_path / "t.npz", mu, sigma, m=2.0)
+    bound = DisturbanceBound(DI, DisturbanceTable.load(path, DI))
+    for x in (-1.7, -0.93, -0.2, 0.0, 0.31, 1.07, 1.2, 2.5):
+        lo, hi = bound.at(np.array([x, 0.4]))
+        m_x, s_x = np.interp(x, xs, mu), np.interp(x, xs, sigma)
+        assert lo[0] == pytest.approx(m_x - 2 * s_x, abs=1e-12)
+        assert hi[0] == pytest.approx(m_x + 2 * s_x, abs=1e-12)
+        many = bound.at_many(np.array([[x, 0.4]]))
+        assert many[0][0, 0] == pytest.approx(lo[0]) and many[1][0, 0] == pytest.approx(hi[0])
+
+
 def test_kernel_command_writes_the_safe_set_file(tmp_path) -> None:
     from typer.testing import CliRunner
 
