@@ -9,6 +9,7 @@ leaves out get the ROS default (0, "", empty array).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
@@ -68,43 +69,62 @@ def _time(ns: int) -> dict[str, int]:
     return {"sec": int(ns // 1_000_000_000), "nanosec": int(ns % 1_000_000_000)}
 
 
-def _default(ts: Typestore, spec: tuple[Any, Any]) -> Any:
+def _default(ros_version: int, spec: tuple[Any, Any]) -> Any:
+    """The ROS default of a field that a message leaves out (a new object each call)."""
     kind, detail = spec
     if kind == _BASE:
         name = detail[0]
         return "" if name == "string" else _NUMPY[name](0).item()
     if kind == _NAME:
-        return _build(ts, detail, {})
+        return _builder(ros_version, detail)({})
     if kind == _ARRAY:
         (sub, count) = detail
         if sub[0] == _BASE and sub[1][0] != "string":
             return np.zeros(count, dtype=_NUMPY[sub[1][0]])
-        return [_default(ts, sub) for _ in range(count)]
+        return [_default(ros_version, sub) for _ in range(count)]
     sub = detail[0]
     if sub[0] == _BASE and sub[1][0] != "string":
         return np.zeros(0, dtype=_NUMPY[sub[1][0]])
     return []
 
 
-def _convert(ts: Typestore, spec: tuple[Any, Any], value: Any) -> Any:
+def _converter(ros_version: int, spec: tuple[Any, Any]) -> Callable[[Any], Any]:
+    """The function that turns a value given for a field of type ``spec`` into what the
+    rosbags message class takes (a range error raises, as numpy's scalar types do)."""
     kind, detail = spec
     if kind == _BASE:
         name = detail[0]
-        return str(value) if name == "string" else _NUMPY[name](value).item()
+        if name == "string":
+            return str
+        if name == "float64":
+            return float
+        scalar = _NUMPY[name]
+        return lambda value: scalar(value).item()
     if kind == _NAME:
-        return _build(ts, detail, value)
+        return _builder(ros_version, detail)
     sub = detail[0]
     if sub[0] == _BASE and sub[1][0] != "string":
-        return np.asarray(value, dtype=_NUMPY[sub[1][0]])
-    return [_convert(ts, sub, v) for v in value]
+        dtype = _NUMPY[sub[1][0]]
+        return lambda value: np.asarray(value, dtype=dtype)
+    item = _converter(ros_version, sub)
+    return lambda value: [item(v) for v in value]
 
 
-def _build(ts: Typestore, msgtype: str, values: dict[str, Any]) -> Any:
+@cache
+def _builder(ros_version: int, msgtype: str) -> Callable[[dict[str, Any]], Any]:
+    """A function from a message's field values (nested dicts) to its rosbags object,
+    the type's fields walked once: the simulator writes hundreds of thousands."""
+    ts = typestore(ros_version)
     cls = ts.types[msgtype]
-    kwargs = {}
-    for name, spec in ts.fielddefs[msgtype][1]:
-        kwargs[name] = _convert(ts, spec, values[name]) if name in values else _default(ts, spec)
-    return cls(**kwargs)
+    plan = [(name, _converter(ros_version, spec), spec) for name, spec in ts.fielddefs[msgtype][1]]
+
+    def build(values: dict[str, Any]) -> Any:
+        return cls(**{
+            name: convert(values[name]) if name in values else _default(ros_version, spec)
+            for name, convert, spec in plan
+        })  # fmt: skip
+
+    return build
 
 
 def _with_header(msg: Message, seq: int) -> dict[str, Any]:
@@ -116,11 +136,10 @@ def _with_header(msg: Message, seq: int) -> dict[str, Any]:
 
 def to_ros(msg: Message, ros_version: int, seq: int = 0) -> Any:
     """The rosbags message object of ``msg`` for ROS 1 or ROS 2."""
-    ts = typestore(ros_version)
     values = _with_header(msg, seq)
     if ros_version == 2 and "header" in values:
         values["header"].pop("seq")
-    return _build(ts, msg.msgtype, values)
+    return _builder(ros_version, msg.msgtype)(values)
 
 
 def serialize(msg: Message, ros_version: int, seq: int = 0) -> bytes:
