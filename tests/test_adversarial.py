@@ -5,7 +5,7 @@ under a kernel learned from simulated flights, with the plant's disturbance chos
 an adversary inside the kernel's own D(x) (so the truth lies in the learned bound): a
 bias at 80% of the bound either way, the worst case ``d* = argmin dW/dx . G_d d``
 updated eight times a period, and bang-bang switching every 0.5 s (off the tick grid).
-Five seeds each in the default run, five more with ``-m slow`` (the seed draws the task:
+Three seeds each in the default run, seven more with ``-m slow`` (the seed draws the task:
 its dives, dashes and set-points), both supervisors: no exit from K and no collision
 under the sampled-data rule. The paper's
 continuous-time rule on the same cases leaves K (the README gives the numbers).
@@ -22,7 +22,7 @@ from reachaudit.systems import System, load_system
 
 #: The seeds of the default run and the opt-in rest (``benchmarks/adversarial.py`` flies
 #: all ten for the reference table).
-SEEDS = [range(5), pytest.param(range(5, 10), marks=pytest.mark.slow, id="range(5, 10)")]
+SEEDS = [range(3), pytest.param(range(3, 10), marks=pytest.mark.slow, id="range(3, 10)")]
 DURATION = 20.0  # s: each seed's task has two to four dives and dashes (or set-points)
 
 
