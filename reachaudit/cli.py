@@ -622,16 +622,21 @@ def _audit(
     settings: Any,
     executor: Any,
     reporter: Any,
+    reports: bool = True,
 ) -> tuple[Any, dict[str, Path]]:
-    """Run one audit on ``executor``, each stage heard by ``reporter``; write its reports."""
+    """Run one audit on ``executor``, each stage heard by ``reporter``; write its reports
+    (``reports`` False: summary.json and junit.xml only)."""
     from .audit import run_audit
     from .jobs import system_and_profile
-    from .reports.audit_report import write_reports
+    from .reports.audit_report import write_reports, write_summary
 
     sys_model, prof = system_and_profile(system, profile)
     start = time.perf_counter()
     result = run_audit(logs, sys_model, prof, out, settings, reporter, executor)
-    files = write_reports(result, executor, reporter)
+    if reports:
+        files = write_reports(result, executor, reporter)
+    else:
+        files = dict(zip(("summary", "junit"), write_summary(result, out), strict=True))
     for fail in result.failures:
         where = str(fail.get("log", fail.get("flight")))
         err.print(f"[red]failed[/] {escape(where)}: {escape(fail['error'])}")
@@ -643,8 +648,10 @@ def _audit(
         err.print(f"[yellow]not audited[/] {escape(u.flight_id)}: {escape(u.reason)}; "
                   f"as logged: {u.verdict} ({escape(u.verdict_reason)})")  # fmt: skip
     built, reused = result.manifest["cache"]["built"], result.manifest["cache"]["reused"]
+    written = (f"report: {files['html']}, {files['pdf']}" if reports
+               else f"no reports (--no-reports): {files['summary']}, {files['junit']}")  # fmt: skip
     err.print(f"audit in {time.perf_counter() - start:.0f} s (computed {built}, reused {reused}); "
-              f"report: {files['html']}, {files['pdf']}")  # fmt: skip
+              f"{written}")  # fmt: skip
     return result, files
 
 
@@ -691,6 +698,14 @@ def audit(
     executor: opt.ExecutorOpt = opt.ExecutorKind.processes,
     jobs: opt.JobsOpt = None,
     scheduler: opt.SchedulerOpt = None,
+    reports: Annotated[
+        bool,
+        typer.Option(
+            help="The HTML and PDF reports (--no-reports: summary.json, junit.xml and "
+            "replay.json only, for a CI gate over many logs; a later audit into the same "
+            "folder draws them from the cache)."
+        ),
+    ] = True,
     as_json: opt.JsonOpt = False,
 ) -> None:
     """The main job: ingest, learn, kernels and counterfactual replays, then the reports.
@@ -710,7 +725,8 @@ def audit(
                                  adapt=_adaptation(validation, alpha))  # fmt: skip
         with _engine(executor, jobs, scheduler, as_json) as (workers, reporter):
             name = named_system(system, profile, logs)
-            result, files = _audit(logs, name, profile, out, settings, workers, reporter)
+            result, files = _audit(logs, name, profile, out, settings, workers, reporter,
+                                   reports)  # fmt: skip
         if as_json:
             typer.echo(json.dumps(_audit_json(result, files), indent=2))
         colour = "red" if result.unsafe or result.flights_audited == 0 else "green"

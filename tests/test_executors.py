@@ -221,7 +221,7 @@ def _executor_args(kind: str) -> list[str]:
 def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("serial")
     done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
-                *_executor_args("serial"))  # fmt: skip
+                *_executor_args("serial"), "--no-reports")  # fmt: skip
     assert done.returncode in (0, 1), done.stderr
     return out
 
@@ -274,13 +274,16 @@ def test_campaign_gives_the_same_replay_and_gap_on_every_executor(
         pytest.importorskip("distributed")
     out = tmp_path / kind
     done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
-                *_executor_args(kind))  # fmt: skip
+                *_executor_args(kind), "--no-reports")  # fmt: skip
     assert done.returncode in (0, 1), done.stderr
     assert _sha(out / "replay.json") == _sha(serial_audit / "replay.json")
     for name in ("omega_1.npz", "omega_2.npz"):  # the GPs and kernels, to the bit
         assert _arrays(out / "kernels" / name) == _arrays(serial_audit / "kernels" / name)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["executor"] == {"kind": kind, "workers": 2}
+    # --no-reports: the verdicts for a CI gate, no HTML or PDF drawn
+    assert (out / "summary.json").is_file() and (out / "junit.xml").is_file()
+    assert not (out / "report.html").exists() and not (out / "report.pdf").exists()
     if not gap:
         return
     done = _cli("gap", *map(str, campaign), "--out", str(tmp_path / "gap"),

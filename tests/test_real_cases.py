@@ -150,7 +150,7 @@ def test_cognipilot_cub_fixed_wing_is_fitted_poorly_and_said_to_be(tmp_path) -> 
     doc = _json(tmp_path / "id" / "identify.json")
     assert doc["quality"]["rows"]["xdot_vz"]["r2_identified"] < 0.5
     code = _run("audit", str(CUB), "--system", str(tmp_path / "id" / "quadrotor_thrust.toml"),
-                "--profile", "cognipilot-cub", "--grid", THRUST_GRID,
+                "--profile", "cognipilot-cub", "--grid", THRUST_GRID, "--no-reports",
                 "--out", str(tmp_path / "audit"))  # fmt: skip
     summary = _json(tmp_path / "audit" / "summary.json")
     assert summary["flights_audited"] >= 1 and code in (0, 1, 2)
