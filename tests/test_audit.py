@@ -91,13 +91,18 @@ def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
 
     out = tmp_path / "a"
     shutil.copytree(audited, out)  # the audit of the first two logs, run again
-    again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
+    # the reports are not what is cached: left out here (the fixture draws them)
+    again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out),
+                                     "--no-reports"])  # fmt: skip
     first = json.loads((audited / "summary.json").read_text())
     assert again.exit_code == int(first["recorded_unsafe"] or first["supervised_unsafe"])
     cache = json.loads((out / "manifest.json").read_text())["cache"]
     assert cache["built"] == {}
     assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3, "replay": 2}
-    more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out)])
+    # the earlier run's report is gone (set aside, then dropped as the run completed), not
+    # left beside the new verdicts
+    assert not (out / "report.html").exists() and not (out / ".previous").exists()
+    more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out), "--no-reports"])
     assert more.exit_code in (0, 1), more.output
     cache = json.loads((out / "manifest.json").read_text())["cache"]
     # the new log is read; batches 1 and 2 are recalibrated on it outside the cache
@@ -295,7 +300,8 @@ def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
         for per in doc.values():
             per.update(violations=0, collisions=0, time_outside_K=0.0, events=[])
         metrics.write_text(json.dumps(doc))
-    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out)])
+    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out),
+                                   "--no-reports"])  # fmt: skip
     assert res.exit_code in (0, 1), res.output
     assert "damaged" in " ".join(res.output.split())
     cache = json.loads((out / "manifest.json").read_text())["cache"]
