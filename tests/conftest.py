@@ -54,7 +54,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 
 
 #: The longest modules (seconds of one test process each, measured with everything
-#: compiled, 2026-12-21: 88, 67, 48, 55, 43, 36), longest first. pytest-xdist hands out
+#: compiled, 2026-12-21: 88, 67, 48, 55, 43, 36; the audit and the gap about even),
+#: longest first. pytest-xdist hands out
 #: whole modules in collection order (``--no-loadscope-reorder`` in pyproject.toml: by
 #: default it puts the modules with the most tests first, which sent the demo's five
 #: tests, its longest, near the end); one of these reached last keeps one core busy alone
