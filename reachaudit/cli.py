@@ -469,9 +469,8 @@ def kernel(
         settings = KernelSettings(
             grid, accuracy, tol, dtype, period, disturbance, prior_scale, keep_unusable
         )
-        bar = solver_lines(f"kernel {system}") if as_json else solver_bar(f"kernel {system}",
-                                                                           tol, err)  # fmt: skip
-        with bar as progress:
+        label = f"kernel {system}"
+        with solver_lines(label) if as_json else solver_bar(label, tol, err) as progress:
             done = run_kernel(system, out, settings, progress, err.status)
         sol, safe = done.solution, done.safe
         state = "converged" if sol.converged else "[yellow]NOT converged[/]"

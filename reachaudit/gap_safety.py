@@ -48,21 +48,19 @@ def _samples(flights: list[FlightData], values: list[np.ndarray], dims: list[int
 
 class _GPBound:
     """D(x) for the validated supervisor: ``E(x) + mu(x) +/- m sigma(x)`` on one channel,
-    the prior on the others (duck-types :class:`DisturbanceBound`). ``mu`` and ``sigma``
-    are read from the GP's table on the grid's section over the GP inputs, interpolated as
-    the audit's supervisor reads its ``disturbance.npz``; ``E`` is evaluated at the state."""
+    the prior on the others (duck-types :class:`DisturbanceBound`). ``mu``, ``sigma`` and
+    ``m`` are the GP's one-channel table on the grid's section over the GP inputs, read
+    as the audit's supervisor reads its ``disturbance.npz``; ``E`` is evaluated at the
+    state."""
 
     def __init__(
         self,
         system: System,
         channel: int,
         table: DisturbanceTable,
-        m: float,
         effects: list[tuple[Candidate, np.ndarray]],
     ) -> None:
-        self.system, self.channel, self.table, self.m, self.effects = (
-            system, channel, table, m, effects,
-        )  # fmt: skip
+        self.system, self.channel, self.table, self.effects = system, channel, table, effects
         self.source = "gap GP bound"
 
     def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,8 +76,9 @@ class _GPBound:
             centre += cand.effect.batch(X, zeros, zeros, sig, p)
         lo = np.repeat(self.system.d_prior_lo[None, :], len(X), axis=0)
         hi = np.repeat(self.system.d_prior_hi[None, :], len(X), axis=0)
-        lo[:, self.channel] = centre - self.m * sd[:, 0]
-        hi[:, self.channel] = centre + self.m * sd[:, 0]
+        m = self.table.m[0]
+        lo[:, self.channel] = centre - m * sd[:, 0]
+        hi[:, self.channel] = centre + m * sd[:, 0]
         return lo, hi
 
 
@@ -157,7 +156,7 @@ def _side_task(task: SideTask) -> dict[str, Any]:
              f"mu_{name}": mu_table, f"sigma_{name}": sd_table},
             system, f"gap GP table ({side})",
         )  # fmt: skip
-        bound = _GPBound(system, c, table, m, chosen)
+        bound = _GPBound(system, c, table, chosen)
         count = 0
         for flight in recorded:
             sup = Supervisor("validated", system, safe, bound)  # type: ignore[arg-type]

@@ -25,10 +25,11 @@ WAIT = 300.0
 
 @contextlib.contextmanager
 def _locked(path: str) -> Iterator[None]:
-    """Hold an exclusive lock on ``path`` (created if needed) for the block, or go on
-    without it where it cannot be opened or after :data:`WAIT` seconds."""
+    """Hold an exclusive lock on ``path`` (created if needed, never through a link) for
+    the block, or go on without it where it cannot be opened or after :data:`WAIT`
+    seconds."""
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
     except OSError:
         yield
         return
