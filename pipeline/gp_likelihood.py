@@ -71,7 +71,13 @@ def _gradient_terms(
             for j in range(p):
                 d = a[i, j] - a[k, j]
                 cols[c, 1 + j] += w * d * d
-    return cols.sum(axis=0)
+    # summed in a loop: ``cols.sum(axis=0)`` compiles numba's axis check and its
+    # message formatting (about 3 s of a fresh compilation), to the same sums
+    out = np.zeros(p + 2)
+    for c in range(n):
+        for j in range(p + 2):
+            out[j] += cols[c, j]
+    return out
 
 
 class MarginalLikelihood:

@@ -45,8 +45,9 @@ def one_period(Y: np.ndarray, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray,
     channel, the state ``x`` (n,) reached and the row weights ``w`` (n,)."""
     k = Y.shape[0] - 1
     S = np.empty((Y.shape[1], k))
-    for j in range(k):
-        S[:, j] = (Y[j + 1] - Y[0]) / STEP
+    for j in range(k):  # element by element: a column assignment compiles numpy's
+        for r in range(Y.shape[1]):  # shape-error path and its formatting (about 3 s)
+            S[r, j] = (Y[j + 1, r] - Y[0, r]) / STEP
     SW = S.T * w
     P = np.linalg.pinv(SW @ S) @ SW
     return P @ (x - Y[0]), P

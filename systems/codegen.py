@@ -411,32 +411,33 @@ def plant_segment(
     contact = np.zeros(steps, np.bool_)
     x = x0.copy()
     dn = np.zeros(ND)
-    k1, k2, k3, k4, xt = np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX)
+    K, xt = np.empty((4, NX)), np.empty(NX)
     nt = tab_channels.shape[0]
     for i in range(steps):
         dn[:] = 0.0
         if ou_channel >= 0:
             dn[ou_channel] = turbulence_std(x) * ou[i]
         if extra.shape[0] > 0:
-            dn += extra[i]
+            for c in range(ND):
+                dn[c] += extra[i, c]
         if nt > 0:
             v = interpolate(table, tab_lo, tab_dx, tab_shape, tab_periodic, x[tab_dims])
             for c in range(nt):
                 dn[tab_channels[c]] += v[c]
-        d = plant_rhs(x, u, ulag[i], sig, P, active, dn, k1)
+        # element by element: a row assignment compiles numpy's shape-error path (3 s)
         for j in range(NX):
-            xt[j] = x[j] + 0.5 * dt * k1[j]
-        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k2)
+            X[i, j] = x[j]
+        # the four RK4 stages through one call site: the vector field is inlined once
+        for s in range(4):
+            a = 0.0 if s == 0 else (1.0 if s == 3 else 0.5)
+            for j in range(NX):
+                xt[j] = x[j] if s == 0 else x[j] + a * dt * K[s - 1, j]
+            e = plant_rhs(xt, u, ulag[i], sig, P, active, dn, K[s])
+            if s == 0:
+                for c in range(ND):
+                    D[i, c] = e[c]
         for j in range(NX):
-            xt[j] = x[j] + 0.5 * dt * k2[j]
-        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k3)
-        for j in range(NX):
-            xt[j] = x[j] + dt * k3[j]
-        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k4)
-        X[i] = x
-        D[i] = d
-        for j in range(NX):
-            x[j] = x[j] + (dt / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            x[j] = x[j] + (dt / 6.0) * (K[0, j] + 2.0 * K[1, j] + 2.0 * K[2, j] + K[3, j])
         if ci >= 0 and (x[ci] < lower or x[ci] > upper):
             into = x[vi] < 0.0 if x[ci] < lower else x[vi] > 0.0
             if into:
