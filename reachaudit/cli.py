@@ -730,29 +730,40 @@ def audit(
             typer.echo(json.dumps(_audit_json(result, files), indent=2))
         colour = "red" if result.unsafe or result.flights_audited == 0 else "green"
         err.print(f"[{colour}]{escape(result.headline)}[/]")
-        if result.flights_audited == 0:
-            return 2
-        if result.unsafe:
-            return 1
-        return 2 if result.failures or result.unaudited else 0
+        return _audit_exit_code(result)
 
     raise typer.Exit(_run(body, out, "audit", logs))
 
 
+def _audit_exit_code(result: Any) -> int:
+    """The audit's exit code (its ``--help``): 1 when a recorded flight or a supervised
+    replay FAILs, 2 when no flight was audited, or a log could not be read or a flight not
+    replayed and nothing FAILed, 0 otherwise."""
+    if result.flights_audited == 0:
+        return 2
+    if result.unsafe:
+        return 1
+    return 2 if result.failures or result.unaudited else 0
+
+
 def _demo_case(case: Any, out: Path, executor: Any, reporter: Any) -> dict[str, Any]:
-    """One case of the demo: its audit, then its gap diagnosis where it has one; its
-    summary (as ``--json``)."""
+    """One case of the demo: its audit, then its gap diagnosis where it has one, in its
+    own output folder (a later ``audit --out`` there reuses its cache); its summary (as
+    ``--json``)."""
     from .audit import AuditSettings
+    from .core.runs import run_folder
     from .diagnosis import GapSettings, run_gap
 
     where = out / case.folder
-    result, files = _audit(case.logs, case.system, None, where, AuditSettings(), executor,
-                           reporter)  # fmt: skip
-    summary = _audit_json(result, files)
-    if case.gap:
-        diag = run_gap(result.system, result.ingested, where, GapSettings(case.safety),
-                       executor, reporter)  # fmt: skip
-        summary["gap"] = diag.doc["verdict"]
+    with run_folder(where, "demo", case.logs, nested=True) as outcome:
+        result, files = _audit(case.logs, case.system, None, where, AuditSettings(), executor,
+                               reporter)  # fmt: skip
+        summary = _audit_json(result, files)
+        if case.gap:
+            diag = run_gap(result.system, result.ingested, where, GapSettings(case.safety),
+                           executor, reporter)  # fmt: skip
+            summary["gap"] = diag.doc["verdict"]
+        outcome["exit_code"] = _audit_exit_code(result)
     return summary
 
 
@@ -812,7 +823,7 @@ def demo(
             err.print(f"gap: {escape(summary['gap'])}")
 
     def body() -> int:
-        cases = demo_cases(out)
+        cases = demo_cases()
         summary: dict[str, Any] = {}
         failed: list[str] = []
         cores = len(os.sched_getaffinity(0))

@@ -355,11 +355,10 @@ class DemoCase:
     safety: bool = True
 
 
-def demo_cases(out: Path) -> list[DemoCase]:
+def demo_cases() -> list[DemoCase]:
     """The demo's audits of the bundled sample logs (3 quadrotor flights, 3 cart-pole
-    runs, the paper's experiment 2); earlier results in ``out`` are set aside."""
+    runs, the paper's experiment 2)."""
     from . import data
-    from .core.runs import set_aside
 
     sample = Path(data.__file__).parent / "sample"
     cases = []
@@ -374,7 +373,4 @@ def demo_cases(out: Path) -> list[DemoCase]:
         if not logs:
             raise UsageError(f"no sample logs in {sample / folder}: reinstall reachaudit")
         cases.append(DemoCase(system, folder, logs, gap, safety))
-    for case in cases:
-        if (out / case.folder).is_dir():
-            set_aside(out / case.folder)
     return cases

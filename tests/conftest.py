@@ -35,9 +35,10 @@ CliRunner.invoke = _invoke_stopping_on_ctrl_c
 @pytest.fixture(scope="session")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """README command 1, ``reachaudit demo``, run once for the tests that read the
-    bundled cases (``tests/test_demo.py``: one module, so one test process runs it and
-    no other waits for it); under a lock that pytest-xdist processes share, in case
-    another module asks for it too: its output folder and its ``--json`` summary."""
+    bundled cases (``tests/test_demo.py``) and its quadrotor audit
+    (``tests/test_audit.py``), under a lock that pytest-xdist processes share: the first
+    to ask runs it, the other waits for it; its output folder and its ``--json``
+    summary. The tests read it and copy what they change."""
     from reachaudit.cli import app
 
     root = tmp_path_factory.getbasetemp()
@@ -54,7 +55,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 
 
 #: The longest modules (seconds of one test process each, measured with everything
-#: compiled, 2026-12-21: 88, 67, 48, 55, 43, 36; the audit and the gap about even),
+#: compiled, 2026-12-21: 88, 67, 55, 43, 36; the audit's 48 s before it read the demo's
+#: audit, and it goes after the gap so that the demo has finished when it starts),
 #: longest first. pytest-xdist hands out
 #: whole modules in collection order (``--no-loadscope-reorder`` in pyproject.toml: by
 #: default it puts the modules with the most tests first, which sent the demo's five
@@ -62,7 +64,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 #: for a minute or more at the end of the run, so they go first, and the shorter modules
 #: fill in around them. The order within each module and among the others stays
 #: pytest-randomly's.
-LONGEST = ("test_demo.py", "test_adversarial.py", "test_audit.py", "test_gap.py",
+LONGEST = ("test_demo.py", "test_adversarial.py", "test_gap.py", "test_audit.py",
            "test_executors.py", "test_real_cases.py")  # fmt: skip
 
 

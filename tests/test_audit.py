@@ -23,31 +23,40 @@ QUAD = load_system("quadrotor")
 NASTY = '<script>alert("x")</script>&amp'
 
 
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "quadrotor"
+
+
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory) -> list[Path]:
-    """Three 20 s flights; the third renamed so that its flight id is hostile HTML."""
-    root = tmp_path_factory.mktemp("logs")
-    simulate_campaign(QUAD, root, flights=3, duration=20.0, seed=21,
+def logs() -> list[Path]:
+    """The three bundled quadrotor flights (ground effect and linear drag), as the demo
+    audits them."""
+    return sorted(SAMPLE.glob("*.mcap"))
+
+
+@pytest.fixture(scope="module")
+def audited(demo: tuple[Path, dict]) -> Path:
+    """The demo's audit of :func:`logs`, with its reports (README command 1, run once for
+    the test run; read here, copied by the tests that change it)."""
+    return demo[0] / "quadrotor"
+
+
+@pytest.fixture(scope="module")
+def another(tmp_path_factory) -> Path:
+    """A fourth flight, simulated with the bundled flights' effects."""
+    root = tmp_path_factory.mktemp("another")
+    simulate_campaign(QUAD, root, flights=1, duration=20.0, seed=21,
                       effects={"ground_effect": 0.4, "linear_drag": 0.3})  # fmt: skip
-    paths = sorted(root.glob("*.mcap"))
-    return paths
-
-
-@pytest.fixture(scope="module")
-def audited(logs, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("audit")
-    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out), "--json"])
-    assert res.exit_code in (0, 1), res.output
-    return out
+    (path,) = root.glob("*.mcap")
+    return path
 
 
 def test_audit_writes_every_output(audited: Path) -> None:
     for name in ("report.html", "report.pdf", "manifest.json", "summary.json", "junit.xml",
-                 "replay.json", "kernels/omega_0.npz", "kernels/omega_2.npz",
+                 "replay.json", "kernels/omega_0.npz", "kernels/omega_3.npz",
                  "learn/batch_1/disturbance.npz"):  # fmt: skip
         assert (audited / name).exists(), name
     summary = json.loads((audited / "summary.json").read_text())
-    assert len(summary["flights"]) == 2
+    assert len(summary["flights"]) == 3
     for per in summary["flights"].values():
         assert set(per) == {"recorded", "standard", "validated"}
         assert all(v["verdict"] in ("PASS", "WARN", "FAIL") for v in per.values())
@@ -55,23 +64,27 @@ def test_audit_writes_every_output(audited: Path) -> None:
     assert {"versions", "settings", "inputs", "timings_s", "cache"} <= set(manifest)
     assert all(len(i["sha256"]) == 64 for i in manifest["inputs"])
     suite = ET.parse(audited / "junit.xml").getroot()
-    assert suite.tag == "testsuite" and int(suite.get("tests")) == 6
+    assert suite.tag == "testsuite" and int(suite.get("tests")) == 9
 
 
 def test_each_flight_gets_its_calibrated_statement(audited: Path) -> None:
     """Flight 1 (under the prior) has no probability; flight 2 (under batch 1, which
-    flight 2 alone calibrates) says whether it stayed inside D(x) as flown, and has no
-    other later flight to bound a probability with; the report shows both sentences and
-    the batch's conformal line."""
+    flights 2 and 3 calibrate) says whether it stayed inside D(x) as flown and bounds its
+    probability with flight 3; flight 3 (under batch 2, which it alone calibrates) has
+    no other later flight to bound one with; the report shows the sentences and each
+    batch's conformal line."""
     info = json.loads((audited / "summary.json").read_text())["flight_info"]
-    first, second = (info[k]["guarantee"] for k in sorted(info))
+    first, second, third = (info[k]["guarantee"] for k in sorted(info))
     assert first["probability"] is None and "prior D0" in first["how"]
     assert first["inside"]["samples"] > 100 and 0 <= first["inside"]["low"] <= 1
-    assert second["own_score"] is not None and second["probability"] is None
-    assert "no other later flight" in second["how"]
+    assert second["own_score"] is not None and 0 <= second["probability"] <= 1
+    assert "of the 1 other later flights" in second["how"]
+    assert third["own_score"] is not None and third["probability"] is None
+    assert "no other later flight" in third["how"]
     html = (audited / "report.html").read_text()
-    assert escape(first["sentence"]) in html and escape(second["sentence"].split(";")[0]) in html
-    assert "Conformal calibration over whole flights" in html and "(1 later flight," in html
+    assert escape(first["sentence"]) in html and escape(third["sentence"].split(";")[0]) in html
+    assert "Conformal calibration over whole flights" in html
+    assert "(2 later flights," in html and "(1 later flight," in html
 
 
 def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: Path) -> None:
@@ -85,31 +98,32 @@ def test_flight_k_is_replayed_under_the_safe_set_of_the_flights_before(audited: 
 
 
 def test_rerun_reuses_the_cache_and_one_more_log_computes_only_what_is_new(
-    logs, audited: Path, tmp_path: Path
+    logs, another: Path, audited: Path, tmp_path: Path
 ) -> None:
     import shutil
 
     out = tmp_path / "a"
-    shutil.copytree(audited, out)  # the audit of the first two logs, run again
-    # the reports are not what is cached: left out here (the fixture draws them)
-    again = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out),
+    shutil.copytree(audited, out)  # the demo's audit of the three logs, run again
+    # the reports are not what is cached: left out here (the demo drew them)
+    again = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out),
                                      "--no-reports"])  # fmt: skip
     first = json.loads((audited / "summary.json").read_text())
     assert again.exit_code == int(first["recorded_unsafe"] or first["supervised_unsafe"])
     cache = json.loads((out / "manifest.json").read_text())["cache"]
     assert cache["built"] == {}
-    assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3, "replay": 2}
+    assert cache["reused"] == {"ingest": 3, "learn": 3, "kernel": 4, "replay": 3}
     # the earlier run's report is gone (set aside, then dropped as the run completed), not
     # left beside the new verdicts
     assert not (out / "report.html").exists() and not (out / ".previous").exists()
-    more = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out), "--no-reports"])
+    more = CliRunner().invoke(app, ["audit", *map(str, logs), str(another), "--out", str(out),
+                                    "--no-reports"])  # fmt: skip
     assert more.exit_code in (0, 1), more.output
     cache = json.loads((out / "manifest.json").read_text())["cache"]
-    # the new log is read; batches 1 and 2 are recalibrated on it outside the cache
-    # (their fits, tables and kernels stay); batch 3, Omega_3 and every replay (the
-    # learned plant is now the GP of all three flights) are new
-    assert cache["built"] == {"ingest": 1, "learn": 1, "kernel": 1, "replay": 3}, cache
-    assert cache["reused"] == {"ingest": 2, "learn": 2, "kernel": 3}, cache
+    # the new log is read; batches 1 to 3 are recalibrated on it outside the cache
+    # (their fits, tables and kernels stay); batch 4, Omega_4 and every replay (the
+    # learned plant is now the GP of all four flights) are new
+    assert cache["built"] == {"ingest": 1, "learn": 1, "kernel": 1, "replay": 4}, cache
+    assert cache["reused"] == {"ingest": 3, "learn": 3, "kernel": 4}, cache
 
 
 def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:
@@ -118,7 +132,7 @@ def test_pdf_has_sections_as_bookmarks_and_renders(audited: Path) -> None:
     titles = [o.title for o in reader.outline if not isinstance(o, list)]
     assert titles[0] == "Verdicts"
     assert {"Safe sets", "GP disturbance models", "Provenance"} <= set(titles)
-    assert sum(t.startswith("Flight ") for t in titles) == 2
+    assert sum(t.startswith("Flight ") for t in titles) == 3
     assert len(reader.pages) >= 5
     assert "Verdicts" in reader.pages[0].extract_text()
 
@@ -300,12 +314,11 @@ def test_a_tampered_or_truncated_cache_entry_is_rebuilt_to_the_clean_result(
         for per in doc.values():
             per.update(violations=0, collisions=0, time_outside_K=0.0, events=[])
         metrics.write_text(json.dumps(doc))
-    res = CliRunner().invoke(app, ["audit", *map(str, logs[:2]), "--out", str(out),
-                                   "--no-reports"])  # fmt: skip
+    res = CliRunner().invoke(app, ["audit", *map(str, logs), "--out", str(out), "--no-reports"])
     assert res.exit_code in (0, 1), res.output
     assert "damaged" in " ".join(res.output.split())
     cache = json.loads((out / "manifest.json").read_text())["cache"]
-    assert cache["built"] == {"kernel": 1, "replay": 2}, cache
+    assert cache["built"] == {"kernel": 1, "replay": 3}, cache
     clean = json.loads((audited / "replay.json").read_text())
     assert json.loads((out / "replay.json").read_text()) == clean
     assert not list((out / "replay").rglob(".index.json"))  # the cache's, not an output

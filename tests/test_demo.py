@@ -1,8 +1,7 @@
 """README command 1, ``reachaudit demo``, run once (the ``demo`` fixture) and read by
 every test of what its bundled cases show: the quadrotor's and the cart-pole's gap
 diagnoses, experiment 2's audit, and the README and reference quoting it as it runs.
-They live in one module so that one test process runs the demo and reads it, and no
-other waits for it."""
+(``tests/test_audit.py`` reads its quadrotor audit too.)"""
 
 from __future__ import annotations
 

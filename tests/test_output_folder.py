@@ -77,6 +77,26 @@ def test_a_folder_reachaudit_wrote_is_reused_run_after_run(tmp_path: Path) -> No
         assert code == 0, said
 
 
+def test_a_demo_case_folder_without_a_lock_of_its_own_is_the_demos(tmp_path: Path) -> None:
+    """A case folder of a demo whose cases had no lock (an older reachaudit's): the
+    demo, which owns the folder above it, runs there again; a command given that folder
+    as ``--out`` refuses it; once the demo has run there, it is an output folder like any
+    other, and its verdicts are set aside and replaced."""
+    case = tmp_path / "demo" / "quadrotor"
+    case.mkdir(parents=True)
+    (case / "summary.json").write_text("{}")
+    (case / "ingest").mkdir()
+    with pytest.raises(OutputError, match="no reachaudit run wrote"), run_folder(case, "audit"):
+        pass
+    with run_folder(case, "demo", nested=True) as outcome:
+        assert not (case / "summary.json").exists()  # the earlier verdict, set aside
+        (case / "summary.json").write_text('{"new": true}')
+        outcome["exit_code"] = 1
+    assert '"exit_code": 1' in (case / "complete.json").read_text()
+    with run_folder(case, "audit"):
+        assert (case / "ingest").is_dir() and not (case / "summary.json").exists()
+
+
 def test_out_inside_a_bag_folder_is_refused(tmp_path: Path) -> None:
     bag = tmp_path / "bag"
     shutil.copytree(BAG2, bag)

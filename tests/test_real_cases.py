@@ -127,7 +127,7 @@ def test_hydra_audits_and_its_millimetre_exits_are_warnings_not_failures(tmp_pat
     """The Hydra joints as a cart-pole: audited, gap diagnosed; exits of a few mm are
     within the grid's resolution and make no FAIL (exit code 1 only for a FAIL)."""
     code = _run("audit", str(HYDRA), "--system", "cartpole", "--profile", "jsk-hydra",
-                "--grid", CART_GRID, "--out", str(tmp_path / "audit"))  # fmt: skip
+                "--grid", CART_GRID, "--no-reports", "--out", str(tmp_path / "audit"))  # fmt: skip
     summary = _json(tmp_path / "audit" / "summary.json")
     assert summary["flights_audited"] == 1
     (per,) = summary["flights"].values()

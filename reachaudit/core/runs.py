@@ -100,12 +100,16 @@ def _record(fd: int, note: str, out: Path) -> None:
 
 
 @contextmanager
-def run_folder(out: Path, command: str, inputs: Iterable[Path] = ()) -> Iterator[dict[str, int]]:
+def run_folder(
+    out: Path, command: str, inputs: Iterable[Path] = (), nested: bool = False
+) -> Iterator[dict[str, int]]:
     """Own ``out`` for one run of ``command`` on ``inputs``: lock it, move the previous
     run's verdict files aside and, when the body finishes, write :data:`COMPLETE` with the
     exit code the body stores in the yielded dict (``outcome["exit_code"]``). Raises
     :class:`OutputError` if ``out`` is a file, holds entries no run wrote, lies inside an
-    input, or another run holds it."""
+    input, or another run holds it. ``nested``: ``out`` is a folder of an output folder
+    this run already owns (a demo's case), so what it holds without a lock of its own
+    was written by an earlier run (a demo of a reachaudit that did not lock its cases)."""
     out = Path(out)
     if out.is_symlink() and not out.is_dir():
         raise OutputError(f"--out {out} is a link to no folder: choose a folder")
@@ -132,7 +136,8 @@ def run_folder(out: Path, command: str, inputs: Iterable[Path] = ()) -> Iterator
                 f"{out} is in use by another reachaudit run ({holder[0] if holder else '?'}): "
                 "wait for it to finish or choose another --out"
             ) from None
-        foreign = _foreign(out, owned if had_lock else set()) if existed else []
+        foreign = _foreign(out, owned if had_lock else set()) if existed and not (
+            nested and not had_lock) else []  # fmt: skip
         if foreign:
             if not had_lock:
                 os.close(fd)
