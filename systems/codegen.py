@@ -201,28 +201,37 @@ def _scalar_function(src: ModelSource, fname: str, text: str, key: str) -> str:
     return f"\n\n@njit(**JIT)\ndef {fname}(x):\n" + "\n".join(body) + "\n"
 
 
-def _effect_function(src: ModelSource, index: int, eff: EffectSource) -> str:
+def _effect_code(
+    src: ModelSource, eff: EffectSource, local: str, param: str, lag: str
+) -> tuple[list[str], str]:
+    """The statements (unindented) and the expression of one effect, after the prologue:
+    its parameters bound as ``p{local}_<name> = <param>[k]``, its definitions as
+    ``e{local}_<name>``, ``delayed(u, tau)`` read as ``<lag>[j]``."""
     symbols = _symbols(src)
     symbols |= {n: f"c_{n}" for n in src.controls}
     symbols |= {n: f"g_{n}" for n in src.signals}
-    symbols |= {n: f"p_{n}" for n in eff.params}
+    symbols |= {n: f"p{local}_{n}" for n in eff.params}
     controls = {n: i for i, n in enumerate(src.controls)}
 
-    def delayed(control: str, param: str) -> str:
+    def delayed(control: str, name: str) -> str:
         where = f"{src.where}: effects.{eff.name}.expr"
-        if control not in controls or param != eff.delay_param:
+        if control not in controls or name != eff.delay_param:
             raise SystemFileError(f"{where}: delayed() needs a control and a parameter")
-        return f"ulag[{controls[control]}]"
+        return f"{lag}{controls[control]}]"
 
-    body = _prologue(src, controls=True, signals=True)
-    body += [f"    p_{n} = p[{i}]" for i, n in enumerate(eff.params)]
+    body = [f"p{local}_{n} = {param}{i}]" for i, n in enumerate(eff.params)]
     for name, text in eff.definitions:
         where = f"{src.where}: effects.{eff.name}.definitions.{name}"
-        body.append(f"    e_{name} = {expr.translate(expr.parse(text, where), symbols, where)}")
-        symbols[name] = f"e_{name}"
+        body.append(f"e{local}_{name} = {expr.translate(expr.parse(text, where), symbols, where)}")
+        symbols[name] = f"e{local}_{name}"
     where = f"{src.where}: effects.{eff.name}.expr"
-    code = expr.translate(expr.parse(eff.expr, where), symbols, where, delayed)
-    body.append(f"    return {code}")
+    return body, expr.translate(expr.parse(eff.expr, where), symbols, where, delayed)
+
+
+def _effect_function(src: ModelSource, index: int, eff: EffectSource) -> str:
+    body, code = _effect_code(src, eff, "", "p[", "ulag[")
+    lines = _prologue(src, controls=True, signals=True) + [f"    {b}" for b in body]
+    lines.append(f"    return {code}")
     head = f"\n\n@njit(**JIT)\ndef effect_{index}(x, u, ulag, sig, p):\n"
     batch = (
         f"\n\n@njit(**JIT)\ndef effect_{index}_batch(X, U, ULAG, SIG, p):\n"
@@ -231,17 +240,23 @@ def _effect_function(src: ModelSource, index: int, eff: EffectSource) -> str:
         f"        out[i] = effect_{index}(X[i], U[i], ULAG[i], SIG[i], p)\n"
         f"    return out\n"
     )
-    return head + "\n".join(body) + "\n" + batch
+    return head + "\n".join(lines) + "\n" + batch
 
 
 def _effects_total(src: ModelSource) -> str:
+    """``effects_total``: the active effects' sum per channel, each effect's code written
+    out in it (not a call of ``effect_<i>``: one function to compile instead of one per
+    effect, the same arithmetic)."""
     lines = [
         "\n\n@njit(**JIT)\ndef effects_total(x, u, ulag, sig, P, active):",
+        *_prologue(src, controls=True, signals=True),
         f"    out = np.zeros({len(src.channels)})",
     ]
     for i, eff in enumerate(src.effects):
+        body, code = _effect_code(src, eff, str(i), f"P[{i}, ", f"ulag[{i}, ")
         lines.append(f"    if active[{i}]:")
-        lines.append(f"        out[{eff.channel}] += effect_{i}(x, u, ulag[{i}], sig, P[{i}])")
+        lines += [f"        {b}" for b in body]
+        lines.append(f"        out[{eff.channel}] += {code}")
     lines.append("    return out")
     return "\n".join(lines) + "\n"
 
