@@ -396,11 +396,15 @@ def test_export_writes_an_mcap_per_flight_that_the_mcap_library_reads_back(
         for f in json.loads((audited / "ingest" / "ingest.json").read_text())["flights"]
     }
     assert set(written) == set(replay)
+    checked = ["/standard/state/z", "/validated/state/z", "/standard/events",
+               "/validated/events", "/audit/summary"]  # fmt: skip
     for fid, doc in written.items():
         seen: dict[str, list[tuple[int, object]]] = {}
         with open(doc["mcap"], "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, channel, message, decoded in reader.iter_decoded_messages():
+            topics = {c.topic for c in reader.get_summary().channels.values()}
+            # only the topics checked below are decoded (a flight has some 70,000 messages)
+            for _, channel, message, decoded in reader.iter_decoded_messages(topics=checked):
                 seen.setdefault(channel.topic, []).append((message.log_time, decoded))
         assert {
             "/recorded/state/z",
@@ -410,7 +414,7 @@ def test_export_writes_an_mcap_per_flight_that_the_mcap_library_reads_back(
             "/validated/D_hi/accel",
             "/standard/control/u",
             "/audit/summary",
-        } <= set(seen)
+        } <= topics
         for run in ("standard", "validated"):
             trace = pl.read_parquet(audited / "replay" / fid / f"{run}.parquet")
             got = seen[f"/{run}/state/z"]
