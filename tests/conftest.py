@@ -54,18 +54,18 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     return out, json.loads(summary.read_text())
 
 
-#: The longest modules (seconds of one test process each, measured with everything
-#: compiled, 2026-12-21: 88, 67, 55, 43, 36; the audit's 48 s before it read the demo's
-#: audit, and it goes after the gap so that the demo has finished when it starts),
-#: longest first. pytest-xdist hands out
+#: The longest modules, first (seconds of one test process each, measured with everything
+#: compiled, 2026-12-21: the demo 109, the gap 62, the executors 41; the adversarial and
+#: audit modules read the demo's output, so they come after the gap and the executors,
+#: which take about as long as the demo on the other core). pytest-xdist hands out
 #: whole modules in collection order (``--no-loadscope-reorder`` in pyproject.toml: by
 #: default it puts the modules with the most tests first, which sent the demo's five
 #: tests, its longest, near the end); one of these reached last keeps one core busy alone
 #: for a minute or more at the end of the run, so they go first, and the shorter modules
 #: fill in around them. The order within each module and among the others stays
 #: pytest-randomly's.
-LONGEST = ("test_demo.py", "test_adversarial.py", "test_gap.py", "test_audit.py",
-           "test_executors.py", "test_real_cases.py")  # fmt: skip
+LONGEST = ("test_demo.py", "test_gap.py", "test_executors.py", "test_adversarial.py",
+           "test_audit.py", "test_real_cases.py")  # fmt: skip
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

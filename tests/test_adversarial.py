@@ -1,7 +1,8 @@
 """The supervisors against the disturbances that hurt most inside their bound.
 
 Both systems at their logged control rates (30 Hz, 50 Hz), under the prior kernel and
-under a kernel learned from simulated flights, with the plant's disturbance chosen by
+under a kernel learned from two flights (the demo's audit of the bundled samples, which
+the ``demo`` fixture runs once for the test run), with the plant's disturbance chosen by
 an adversary inside the kernel's own D(x) (so the truth lies in the learned bound): a
 bias at 80% of the bound either way, the worst case ``d* = argmin dW/dx . G_d d``
 updated eight times a period, and bang-bang switching every 0.5 s (off the tick grid).
@@ -13,12 +14,19 @@ continuous-time rule on the same cases leaves K (the README gives the numbers).
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from reachaudit.kernels.safeset import SafeSet
-from reachaudit.replay.adversaries import adversaries, stress, stress_kernels
+from reachaudit.replay.adversaries import LEARNED_FROM, adversaries, stress
+from reachaudit.replay.supervisors import DisturbanceBound
 from reachaudit.systems import System, load_system
+from reachaudit.systems.tables import DisturbanceTable
+
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 
 #: The seeds of the default run and the opt-in rest (``benchmarks/adversarial.py`` flies
 #: all ten for the reference table).
@@ -27,11 +35,26 @@ DURATION = 20.0  # s: each seed's task has two to four dives and dashes (or set-
 
 
 @pytest.fixture(scope="module", params=["quadrotor", "cartpole"])
-def kernels(request, tmp_path_factory) -> tuple[System, dict[str, tuple[SafeSet, object]]]:
-    """A system with its prior kernel and a kernel learned from two simulated flights,
-    each with its D(x)."""
+def kernels(request, demo) -> tuple[System, dict[str, tuple[SafeSet, DisturbanceBound]]]:
+    """A system with its prior kernel and a kernel learned from two flights, each with
+    its D(x): the demo's audit of the bundled samples, Omega_0 and Omega_2 with batch 2's
+    table (its first two flights, flown with the effects of ``LEARNED_FROM``, as
+    ``stress_kernels`` simulates them for the benchmark), each checked as that
+    function checks its own."""
     system = load_system(request.param)
-    return system, stress_kernels(system, tmp_path_factory.mktemp(request.param))
+    audit = demo[0] / request.param
+    truth = json.loads((SAMPLE / request.param / "truth.json").read_text())
+    for flight in truth["flights"][:2]:  # the effects the benchmark's kernel learns
+        flown = {name: next(iter(p.values())) for name, p in flight["effects"].items()}
+        assert flown == LEARNED_FROM[system.name][0], flown
+    sets = {}
+    for which, k in (("prior", 0), ("learned", 2)):
+        safe = SafeSet.load(audit / "kernels" / f"omega_{k}.npz")
+        assert safe.converged and safe.problem(system) is None, (which, safe.problem(system))
+        path = audit / "learn" / f"batch_{k}" / "disturbance.npz"
+        table = DisturbanceTable.load(path, system) if k else None
+        sets[which] = safe, DisturbanceBound(system, table)
+    return system, sets
 
 
 @pytest.mark.parametrize("seeds", SEEDS)
