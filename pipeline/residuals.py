@@ -20,6 +20,7 @@ import polars as pl
 import scipy.interpolate
 from numba import njit
 
+from ..core.compiling import compile_once
 from ..core.errors import LimitError
 from ..systems import System
 from . import align, derivatives
@@ -78,6 +79,7 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+@compile_once  # the ingest of a batch's first logs, on several workers at once
 @njit(cache=True, nogil=True)
 def _normal_equations(GD: np.ndarray, weight: np.ndarray, out: np.ndarray) -> np.ndarray:
     """:func:`projection` by the normal equations, sample by sample: Gaussian elimination
