@@ -205,8 +205,9 @@ def _effect_code(
     src: ModelSource, eff: EffectSource, local: str, param: str, lag: str
 ) -> tuple[list[str], str]:
     """The statements (unindented) and the expression of one effect, after the prologue:
-    its parameters bound as ``p{local}_<name> = <param>[k]``, its definitions as
-    ``e{local}_<name>``, ``delayed(u, tau)`` read as ``<lag>[j]``."""
+    its k-th parameter bound as ``p{local}_<name> = param.format(k)``, its definitions as
+    ``e{local}_<name>``, ``delayed(u, tau)`` of the j-th control read as
+    ``lag.format(j)``."""
     symbols = _symbols(src)
     symbols |= {n: f"c_{n}" for n in src.controls}
     symbols |= {n: f"g_{n}" for n in src.signals}
@@ -217,9 +218,9 @@ def _effect_code(
         where = f"{src.where}: effects.{eff.name}.expr"
         if control not in controls or name != eff.delay_param:
             raise SystemFileError(f"{where}: delayed() needs a control and a parameter")
-        return f"{lag}{controls[control]}]"
+        return lag.format(controls[control])
 
-    body = [f"p{local}_{n} = {param}{i}]" for i, n in enumerate(eff.params)]
+    body = [f"p{local}_{n} = {param.format(i)}" for i, n in enumerate(eff.params)]
     for name, text in eff.definitions:
         where = f"{src.where}: effects.{eff.name}.definitions.{name}"
         body.append(f"e{local}_{name} = {expr.translate(expr.parse(text, where), symbols, where)}")
@@ -229,7 +230,7 @@ def _effect_code(
 
 
 def _effect_function(src: ModelSource, index: int, eff: EffectSource) -> str:
-    body, code = _effect_code(src, eff, "", "p[", "ulag[")
+    body, code = _effect_code(src, eff, "", "p[{}]", "ulag[{}]")
     lines = _prologue(src, controls=True, signals=True) + [f"    {b}" for b in body]
     lines.append(f"    return {code}")
     head = f"\n\n@njit(**JIT)\ndef effect_{index}(x, u, ulag, sig, p):\n"
@@ -253,7 +254,7 @@ def _effects_total(src: ModelSource) -> str:
         f"    out = np.zeros({len(src.channels)})",
     ]
     for i, eff in enumerate(src.effects):
-        body, code = _effect_code(src, eff, str(i), f"P[{i}, ", f"ulag[{i}, ")
+        body, code = _effect_code(src, eff, str(i), f"P[{i}, {{}}]", f"ulag[{i}, {{}}]")
         lines.append(f"    if active[{i}]:")
         lines += [f"        {b}" for b in body]
         lines.append(f"        out[{eff.channel}] += {code}")
@@ -426,12 +427,14 @@ def plant_segment(
     contact = np.zeros(steps, np.bool_)
     x = x0.copy()
     dn = np.zeros(ND)
-    K, xt = np.empty((4, NX)), np.empty(NX)
+    k1, k2, k3, k4, xt = np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX), np.empty(NX)
     nt = tab_channels.shape[0]
     for i in range(steps):
         dn[:] = 0.0
         if ou_channel >= 0:
             dn[ou_channel] = turbulence_std(x) * ou[i]
+        # element by element here and below: a row assignment compiles numpy's shape-error
+        # path with its message formatting (about 3 s of a fresh compilation)
         if extra.shape[0] > 0:
             for c in range(ND):
                 dn[c] += extra[i, c]
@@ -439,20 +442,22 @@ def plant_segment(
             v = interpolate(table, tab_lo, tab_dx, tab_shape, tab_periodic, x[tab_dims])
             for c in range(nt):
                 dn[tab_channels[c]] += v[c]
-        # element by element: a row assignment compiles numpy's shape-error path (3 s)
+        d = plant_rhs(x, u, ulag[i], sig, P, active, dn, k1)
+        for j in range(NX):
+            xt[j] = x[j] + 0.5 * dt * k1[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k2)
+        for j in range(NX):
+            xt[j] = x[j] + 0.5 * dt * k2[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k3)
+        for j in range(NX):
+            xt[j] = x[j] + dt * k3[j]
+        plant_rhs(xt, u, ulag[i], sig, P, active, dn, k4)
         for j in range(NX):
             X[i, j] = x[j]
-        # the four RK4 stages through one call site: the vector field is inlined once
-        for s in range(4):
-            a = 0.0 if s == 0 else (1.0 if s == 3 else 0.5)
-            for j in range(NX):
-                xt[j] = x[j] if s == 0 else x[j] + a * dt * K[s - 1, j]
-            e = plant_rhs(xt, u, ulag[i], sig, P, active, dn, K[s])
-            if s == 0:
-                for c in range(ND):
-                    D[i, c] = e[c]
+        for c in range(ND):
+            D[i, c] = d[c]
         for j in range(NX):
-            x[j] = x[j] + (dt / 6.0) * (K[0, j] + 2.0 * K[1, j] + 2.0 * K[2, j] + K[3, j])
+            x[j] = x[j] + (dt / 6.0) * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         if ci >= 0 and (x[ci] < lower or x[ci] > upper):
             into = x[vi] < 0.0 if x[ci] < lower else x[vi] > 0.0
             if into:
