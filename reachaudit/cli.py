@@ -809,8 +809,9 @@ def demo(
     2 (2 quadrotor flights under a prior ten times too small: the standard supervisor
     collides, the validated one does not). The sample
     flights are made to leave K: their FAILs are the demo's findings, printed as each
-    audit's headline. Exit code 0 when every case ran (not 1 for those FAILs), 2 when one
-    could not.
+    audit's headline. Each case's folder is an audit's output folder: its complete.json
+    holds the exit code `audit` would give it, and an `audit --out` there reuses its
+    cache. Exit code 0 when every case ran (not 1 for those FAILs), 2 when one could not.
 
     Example: reachaudit demo --out reachaudit-demo
     """

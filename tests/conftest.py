@@ -35,10 +35,10 @@ CliRunner.invoke = _invoke_stopping_on_ctrl_c
 @pytest.fixture(scope="session")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """README command 1, ``reachaudit demo``, run once for the tests that read the
-    bundled cases (``tests/test_demo.py``) and its quadrotor audit
-    (``tests/test_audit.py``), under a lock that pytest-xdist processes share: the first
-    to ask runs it, the other waits for it; its output folder and its ``--json``
-    summary. The tests read it and copy what they change."""
+    bundled cases (``tests/test_demo.py``), its quadrotor audit (``tests/test_audit.py``)
+    and its kernels (``tests/test_adversarial.py``), under a lock that pytest-xdist
+    processes share: the first to ask runs it, the other waits for it; its output folder
+    and its ``--json`` summary. The tests read it and copy what they change."""
     from reachaudit.cli import app
 
     root = tmp_path_factory.getbasetemp()
