@@ -168,6 +168,19 @@ def floor(flights: list[FlightData], residual: list[np.ndarray]) -> float:
     return float(np.sqrt(sq / n)) if n else 0.0
 
 
+def _places(flights: list[FlightData], window: int) -> np.ndarray:
+    """Each valid sample's position in time, pooled over ``flights`` (distinct integers):
+    neighbours in one flight and segment are 1 apart, samples of different segments or
+    flights more than ``window`` apart (each segment of each flight has a block of its
+    own)."""
+    span = max(len(f.t) for f in flights) + window + 1
+    first = np.cumsum([0] + [int(f.segment.max(initial=0)) + 2 for f in flights])
+    return np.concatenate(
+        [(first[i] + f.segment[f.valid]) * span + np.flatnonzero(f.valid)
+         for i, f in enumerate(flights)]
+    )  # fmt: skip
+
+
 def _local_error(r: np.ndarray, place: np.ndarray, window: int) -> float:
     """Standard error of the mean of one bin's residuals ``r`` from their own correlation:
     the Bartlett-weighted sum of products of pairs ``k <= window`` samples apart that are
@@ -179,10 +192,13 @@ def _local_error(r: np.ndarray, place: np.ndarray, window: int) -> float:
     p = place[order]
     n = len(e)
     v = float(e @ e)
+    # j: the first sample at or after p + k. The places are distinct integers, so from
+    # lag k - 1 to k it moves on by one exactly where it sat at p + k - 1
+    ahead = np.append(p, p[-1] + window + 1)  # past the end: no sample there
+    j = np.arange(n)
     for k in range(1, window + 1):
-        j = np.searchsorted(p, p + k)
-        ok = j < n
-        ok[ok] = p[j[ok]] == p[ok] + k
+        j += ahead[j] == p + (k - 1)
+        ok = ahead[j] == p + k
         v += 2.0 * (1.0 - k / (window + 1)) * float(e[ok] @ e[j[ok]])
     return float(np.sqrt(max(v, 0.0))) / n
 
@@ -335,14 +351,7 @@ def judge(
     who = np.concatenate([np.full(int(f.valid.sum()), i) for i, f in enumerate(flights)])
     lag = lag_of(flights, residual)
     window = local_lags * lag
-    span = max(len(f.t) for f in flights) + window + 1
-    place = np.concatenate(  # in time: neighbours in one flight and segment are 1 apart
-        [
-            (i * (int(f.segment.max(initial=0)) + 2) + f.segment[f.valid]) * span
-            + np.flatnonzero(f.valid)
-            for i, f in enumerate(flights)
-        ]
-    )
+    place = _places(flights, window)
     smallest = max(0.1 * float(np.sqrt(np.mean(r**2))) if smallest is None else smallest, 1e-9)
     gp, more = axes(system, flights, library)
     regions = _regions(gp, more, cells, marginal)

@@ -13,7 +13,7 @@ import pytest
 
 from reachaudit.gap_validate import CaseTask, _as_logged, _case_task, _outside_system
 from reachaudit.pipeline import significance
-from reachaudit.pipeline.effects import candidates
+from reachaudit.pipeline.effects import FlightData, candidates
 from reachaudit.pipeline.gap import SelectionSettings, alarm, diagnose, load_flights
 from reachaudit.pipeline.ingest import ingest_logs
 from reachaudit.pipeline.profiles import load_profile
@@ -232,3 +232,23 @@ def test_a_15_ms_delay_is_diagnosed_or_read_both_ways_on_20_seeds(tmp_path: Path
         named = force["selected"] == ["actuator_delay"] or any(
             x["effect"] == "actuator_delay" for x in read.get("delays", []))  # fmt: skip
         assert named and not any(alarm(c) for c in d["channels"].values()), d["verdict"]
+
+
+def test_samples_of_different_flights_are_never_neighbours_in_time() -> None:
+    """A bin's error sums products of samples up to a window apart in time; flights with
+    different counts of segments once shared blocks of places (flight 1's one segment
+    sat where flight 0's third did, at the same sample numbers), which paired samples of
+    different flights and put two samples at one place."""
+
+    def flight(lengths: list[int]) -> FlightData:
+        seg = np.repeat(np.arange(len(lengths)), lengths)
+        n, z = len(seg), np.zeros((len(seg), 1))
+        return FlightData("f", np.arange(n) * 0.01, z, z, z, z, np.ones(n, bool), seg, {}, 0.01)
+
+    shapes = [[40, 40, 40, 40], [160], [50, 30]]
+    place = significance._places([flight(s) for s in shapes], window=8)
+    assert len(np.unique(place)) == len(place)
+    owner = np.concatenate([np.repeat(10 * i + np.arange(len(s)), s) for i, s in enumerate(shapes)])
+    order = np.argsort(place, kind="stable")
+    gaps, same = np.diff(place[order]), owner[order][1:] == owner[order][:-1]
+    assert np.all(gaps[same] == 1) and np.all(gaps[~same] > 8)
