@@ -12,6 +12,7 @@ to the system file; nothing here names an effect.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import polars as pl
@@ -124,12 +125,22 @@ class FlightData:
             "header" if clocks == {"header"} else "log",
         )
 
+    @cached_property
+    def segments(self) -> tuple[tuple[int, slice | np.ndarray], ...]:
+        """(id, rows) of each segment in id order: a slice where its samples are
+        contiguous, else their indices (found once: the fit smooths hundreds of times)."""
+        out = []
+        for s in np.unique(self.segment):
+            rows = np.flatnonzero(self.segment == s)
+            contiguous = rows[-1] - rows[0] + 1 == len(rows)
+            out.append((int(s), slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows))
+        return tuple(out)
+
     def smooth(self, value: np.ndarray) -> np.ndarray:
         """``value`` (N,) through the residual's kernel ``L``, segment by segment."""
         out = np.empty_like(value)
-        for s in np.unique(self.segment):
-            rows = self.segment == s
-            sigma = self.sigma.get(int(s))
+        for s, rows in self.segments:
+            sigma = self.sigma.get(s)
             out[rows] = (
                 value[rows] if not sigma else derivatives.filt(value[rows], sigma, self.dt, 0)
             )
@@ -173,8 +184,7 @@ class Candidate:
         if self.effect.delay_param is not None:
             tau = float(p[self.param_names.index(self.effect.delay_param)])
             ulag = np.empty_like(data.U)
-            for s in np.unique(data.segment):
-                rows = data.segment == s
+            for _, rows in data.segments:
                 for j in range(data.U.shape[1]):
                     # the command held over each sample (ZOH), looked up tau earlier
                     ulag[rows, j] = np.interp(data.t[rows] - tau, data.t[rows], data.U[rows, j])
@@ -243,8 +253,7 @@ class TimingShift:
         """The mistimed command's residual, smoothed like the residual."""
         shift = float(p[0])
         du = np.zeros_like(data.U)
-        for s in np.unique(data.segment):
-            rows = data.segment == s
+        for _, rows in data.segments:
             for j in range(data.U.shape[1]):
                 du[rows, j] = np.interp(data.t[rows] - shift, data.t[rows], data.U[rows, j])
         return data.smooth(np.einsum("nm,nm->n", self.gain(data), du - data.U))

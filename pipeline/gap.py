@@ -109,12 +109,31 @@ def fit(
     def split(x: np.ndarray) -> list[np.ndarray]:
         return np.split(x, np.cumsum(sizes)[:-1])
 
+    # A finite-difference column moves one candidate's parameters: the others' features
+    # are the ones just computed, kept here by their parameters' bytes (a few per pair)
+    kept: dict[tuple[int, int], dict[bytes, np.ndarray]] = {}
+
+    def feature(c: int, i: int, p: np.ndarray) -> np.ndarray:
+        mine = kept.setdefault((c, i), {})
+        key = p.tobytes()
+        if key not in mine:
+            if len(mine) >= 4:
+                del mine[next(iter(mine))]
+            mine[key] = model[c].feature(flights[i], p)
+        return mine[key]
+
+    def predicted(ps: list[np.ndarray], i: int) -> np.ndarray:
+        out = np.zeros(len(flights[i].t))  # summed in the model's order, as prediction()
+        for c, p in enumerate(ps):
+            out += feature(c, i, p)
+        return out
+
     def residual(x: np.ndarray) -> np.ndarray:
         ps = split(x)
         return np.concatenate(
             [
-                (f.D[:, channel] - prediction(model, ps, f))[r]
-                for f, r in zip(flights, rows, strict=True)
+                (f.D[:, channel] - predicted(ps, i))[r]
+                for i, (f, r) in enumerate(zip(flights, rows, strict=True))
             ]
         )
 
