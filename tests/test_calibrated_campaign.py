@@ -13,8 +13,8 @@ nor the calibration saw:
   under both supervisors on the calibrated safe set, stayed in K, nor above the
   frequency with which they stayed inside D(x) throughout (one-sided binomial test at 1%).
 
-A 20-flight campaign runs by default; the 100-flight one is opt-in (``-m slow``, about
-two minutes)."""
+A 20-flight campaign of 30 s flights runs by default; the 100-flight one of 60 s flights
+is opt-in (``-m slow``, about two minutes)."""
 
 from __future__ import annotations
 
@@ -43,12 +43,12 @@ def _ok(args: list[str]) -> None:
     assert res.exit_code in (0, 1), res.output  # 1: a recorded flight left K, as meant
 
 
-def _campaign(root: Path, flights: int, calibrating: int, coverage: float) -> dict:
-    """Simulate, ingest, fit batch 1 and calibrate it on the next ``calibrating`` flights
-    with both calibrated bounds; judge it on the rest."""
+def _campaign(root: Path, flights: int, calibrating: int, coverage: float, duration: float) -> dict:
+    """Simulate ``flights`` of ``duration`` s, ingest, fit batch 1 and calibrate it on the
+    next ``calibrating`` flights with both calibrated bounds; judge it on the rest."""
     logs, ingest = root / "logs", root / "ingest"
     _ok(["simulate", "--system", "quadrotor", "--flights", str(flights), *EFFECTS,
-         "--seed", "3", "--out", str(logs)])  # fmt: skip
+         "--duration", str(duration), "--seed", "3", "--out", str(logs)])  # fmt: skip
     files = sorted(logs.glob("*.mcap"))
     _ok(["ingest", *map(str, files), "--system", "quadrotor", "--out", str(ingest)])
     system = load_system("quadrotor")
@@ -80,8 +80,8 @@ def _not_above(p: float, stayed: int, n: int) -> bool:
     return bool(binom.cdf(stayed, n, p) >= 0.01)
 
 
-def _check(root: Path, flights: int, calibrating: int, coverage: float) -> dict:
-    c = _campaign(root, flights, calibrating, coverage)
+def _check(root: Path, flights: int, calibrating: int, coverage: float, duration: float) -> dict:
+    c = _campaign(root, flights, calibrating, coverage, duration)
     ps = c["per-sample"]
     F = np.array([np.mean(z <= ps["m"]) for z in ps["samples"]])
     tolerance = 3 * F.std(ddof=1) / math.sqrt(len(F))
@@ -112,11 +112,13 @@ def _check(root: Path, flights: int, calibrating: int, coverage: float) -> dict:
 
 
 def test_twenty_flights_are_covered_as_stated(tmp_path: Path) -> None:
-    # measured: per-sample m 2.72 (10 calibration flights at 0.9), 98.6% of a new
-    # flight's samples inside against 80% at the training flight's own 0.9 quantile;
-    # whole-flight m 3.83, stated p 0.909: 7 of 9 new flights inside throughout, 9 of 9
-    # flown again on the true plant stayed in K
-    print(_check(tmp_path, 20, 10, 0.9))
+    # 30 s flights (half the paper's: half the time): measured per-sample m 3.91 (10
+    # calibration flights at 0.9), 99.0% of a new flight's samples inside against 58% at
+    # the training flight's own 0.9 quantile (one 30 s flight covers less of the
+    # envelope than one of 60 s, where they were 2.72, 98.6% and 80%); whole-flight m
+    # 6.68, stated p 0.909: 9 of 9 new flights inside throughout, 9 of 9 flown again on
+    # the true plant stayed in K
+    print(_check(tmp_path, 20, 10, 0.9, 30.0))
 
 
 @pytest.mark.slow
@@ -124,4 +126,4 @@ def test_a_hundred_flights_are_covered_as_stated(tmp_path: Path) -> None:
     # measured: per-sample m 2.45 (40 calibration flights at 0.95), 96.7% inside against
     # 86% at the training flight's own quantile; whole-flight m 4.51, stated p 0.951: 55
     # of 59 new flights inside throughout, 59 of 59 stayed in K (153 s)
-    print(_check(tmp_path, 100, 40, 0.95))
+    print(_check(tmp_path, 100, 40, 0.95, 60.0))
