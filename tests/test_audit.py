@@ -145,7 +145,9 @@ def hostile(tmp_path_factory) -> Path:
     messages = SENSORS["quadrotor_default"](QUAD, truth, np.random.default_rng(1), EPOCH_NS)
     log = write_log(messages, root / "hostile.mcap", "mcap", {"flight_id": NASTY})
     out = root / "h"
-    res = CliRunner().invoke(app, ["audit", str(log), "--system", "quadrotor", "--out", str(out)])
+    # a coarse grid: what is checked is how the name is shown, not the kernels
+    args = ["audit", str(log), "--system", "quadrotor", "--grid", "31,31,15", "--out", str(out)]
+    res = CliRunner().invoke(app, args)
     assert res.exit_code in (0, 1), res.output
     return out
 
