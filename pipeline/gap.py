@@ -22,8 +22,9 @@ Per disturbance channel, on the valid residual samples of every ingested flight:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import polars as pl
@@ -87,12 +88,38 @@ def load_flights(system: System, ingested: IngestResult) -> list[FlightData]:
     return out
 
 
-def prediction(model: list[Candidate], params: list[np.ndarray], data: FlightData) -> np.ndarray:
+class Featured(Protocol):
+    """Anything with a feature along a flight: a candidate effect, a timing shift."""
+
+    def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray: ...
+
+
+def prediction(model: Sequence[Featured], params: list[np.ndarray], data: FlightData) -> np.ndarray:
     """The features of ``model`` with ``params`` summed along the flight (N,)."""
     out = np.zeros(len(data.t))
     for cand, p in zip(model, params, strict=True):
         out += cand.feature(data, p)
     return out
+
+
+class _KeptFeatures:
+    """A candidate whose last few features per flight are kept by their parameters' bytes:
+    a finite-difference column of a fit moves one candidate's parameters, and the other
+    candidates' features are the ones just computed."""
+
+    def __init__(self, candidate: Candidate, keep: int = 4) -> None:
+        self.candidate, self.keep = candidate, keep
+        self._kept: dict[int, dict[bytes, np.ndarray]] = {}
+
+    def feature(self, data: FlightData, p: np.ndarray) -> np.ndarray:
+        """The candidate's feature on ``data`` (N,), computed once per parameter value."""
+        mine = self._kept.setdefault(id(data), {})
+        key = p.tobytes()
+        if key not in mine:
+            if len(mine) >= self.keep:
+                del mine[next(iter(mine))]
+            mine[key] = self.candidate.feature(data, p)
+        return mine[key]
 
 
 def fit(
@@ -109,31 +136,14 @@ def fit(
     def split(x: np.ndarray) -> list[np.ndarray]:
         return np.split(x, np.cumsum(sizes)[:-1])
 
-    # A finite-difference column moves one candidate's parameters: the others' features
-    # are the ones just computed, kept here by their parameters' bytes (a few per pair)
-    kept: dict[tuple[int, int], dict[bytes, np.ndarray]] = {}
-
-    def feature(c: int, i: int, p: np.ndarray) -> np.ndarray:
-        mine = kept.setdefault((c, i), {})
-        key = p.tobytes()
-        if key not in mine:
-            if len(mine) >= 4:
-                del mine[next(iter(mine))]
-            mine[key] = model[c].feature(flights[i], p)
-        return mine[key]
-
-    def predicted(ps: list[np.ndarray], i: int) -> np.ndarray:
-        out = np.zeros(len(flights[i].t))  # summed in the model's order, as prediction()
-        for c, p in enumerate(ps):
-            out += feature(c, i, p)
-        return out
+    kept = [_KeptFeatures(c) for c in model]
 
     def residual(x: np.ndarray) -> np.ndarray:
         ps = split(x)
         return np.concatenate(
             [
-                (f.D[:, channel] - predicted(ps, i))[r]
-                for i, (f, r) in enumerate(zip(flights, rows, strict=True))
+                (f.D[:, channel] - prediction(kept, ps, f))[r]
+                for f, r in zip(flights, rows, strict=True)
             ]
         )
 
