@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from reachaudit.cli import app
 from reachaudit.core.executors import ProcessExecutor, SerialExecutor, make_executor, run_stage
 from reachaudit.core.progress import Reporter
 from reachaudit.pipeline.containers import LogError
@@ -188,12 +190,10 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """Four short simulated quadrotor flights with drag, which the gap diagnosis names
     (so that its safety check has work)."""
     out = tmp_path_factory.mktemp("campaign")
-    subprocess.run(
-        [sys.executable, "-m", "reachaudit", "simulate", "--system", "quadrotor", "--flights",
-         "4", "--duration", "12", "--seed", "11", "--effect", "linear_drag=0.5",
-         "--out", str(out)],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    res = CliRunner().invoke(app, ["simulate", "--system", "quadrotor", "--flights", "4",
+                                   "--duration", "12", "--seed", "11", "--effect",
+                                   "linear_drag=0.5", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
     return sorted(out.glob("*.mcap"))
 
 
@@ -219,10 +219,11 @@ def _executor_args(kind: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def serial_audit(campaign: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("serial")
-    done = _cli("audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
-                *_executor_args("serial"), "--no-reports")  # fmt: skip
-    assert done.returncode in (0, 1), done.stderr
+    out = tmp_path_factory.mktemp("serial")  # in this process: the serial executor's place
+    args = ["audit", *map(str, campaign), "--grid", GRID, "--out", str(out),
+            *_executor_args("serial"), "--no-reports"]  # fmt: skip
+    done = CliRunner().invoke(app, args)
+    assert done.exit_code in (0, 1), done.output
     return out
 
 
