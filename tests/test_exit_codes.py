@@ -145,10 +145,10 @@ def test_sigterm_is_an_interruption(tmp_path: Path) -> None:
     small kernel first compiles what the large one runs: on a machine with nothing
     compiled yet, a SIGTERM during Numba's first compilation was not acted on (a known
     gap, in the issue's note)."""
-    warm = subprocess.run([sys.executable, "-m", "reachaudit", "kernel", "--grid", "11,11,11",
-                           "--out", str(tmp_path / "warm.npz"), "--keep-unusable"],
-                          capture_output=True, text=True, timeout=900)  # fmt: skip
-    assert warm.returncode == 0, warm.stderr
+    # in this process: Numba's disk cache is what the stopped one shares
+    small = ["kernel", "--grid", "11,11,11", "--out", str(tmp_path / "warm.npz"), "--keep-unusable"]
+    warm = runner.invoke(app, small)
+    assert warm.exit_code == 0, warm.output
     proc = subprocess.Popen(
         [sys.executable, "-m", "reachaudit", "kernel", "--grid", "101,101,81", "--out",
          str(tmp_path / "k.npz"), "--json"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
