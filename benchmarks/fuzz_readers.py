@@ -24,6 +24,7 @@ short slice in the default test run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import shutil
@@ -255,14 +256,20 @@ def peak_rss_mib() -> float:
     return int(line.split()[1]) / 1024
 
 
-def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
-    """Ingest each input; report ok / refused / crash with the worker's peak RSS."""
+def _worker(k: int, tasks: mp.Queue, results: mp.Queue) -> None:
+    """Read every seed log once (imports and compilation are not an input's time), say
+    so (``(None, "ready", k, 0)``), then ingest each input; report ok / refused / crash
+    with the worker's peak RSS."""
     from reachaudit.core.errors import ReachauditError
     from reachaudit.pipeline.ingest import ingest_one
     from reachaudit.pipeline.profiles import load_profile
     from reachaudit.systems import load_system
 
     loaded = {k: (load_system(k[0]), load_profile(k[1])) for k in set(SEEDS.values())}
+    for seed, key in SEEDS.items():
+        with contextlib.suppress(ReachauditError):  # read or refused: compiled either way
+            ingest_one(*loaded[key], CORPUS / seed)
+    results.put((None, "ready", k, 0.0))
     while (item := tasks.get()) is not None:
         case, path = item
         system, profile = loaded[SEEDS[case.seed_log]]
@@ -278,8 +285,14 @@ def _worker(tasks: mp.Queue, results: mp.Queue) -> None:
         results.put((case, outcome, detail[:300], peak_rss_mib()))
 
 
+#: The longest a worker may take to import and read the seed logs [s] (compiling them on
+#: a machine that has not yet): longer is a broken harness, not a hang.
+STARTUP_S = 600.0
+
+
 def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) -> dict:
-    """Fuzz ``inputs`` inputs over ``workers`` processes; the summary."""
+    """Fuzz ``inputs`` inputs over ``workers`` processes, each input's ``timeout`` [s]
+    counted from when a ready worker takes it; the summary."""
     ctx = mp.get_context("spawn")
     seeds = sorted(SEEDS)
     cases = [Case(seeds[i % len(seeds)], i) for i in range(inputs)]
@@ -292,13 +305,15 @@ def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) ->
         results: mp.Queue = ctx.Queue()
         pool: list[tuple[mp.Process, mp.Queue]] = []
 
-        def spawn() -> tuple[mp.Process, mp.Queue]:
+        def spawn(k: int) -> tuple[mp.Process, mp.Queue]:
             q: mp.Queue = ctx.Queue()
-            p = ctx.Process(target=_worker, args=(q, results), daemon=True)
+            p = ctx.Process(target=_worker, args=(k, q, results), daemon=True)
             p.start()
+            starting[k] = time.monotonic()
             return p, q
 
-        pool = [spawn() for _ in range(workers)]
+        starting: dict[int, float] = {}  # worker -> when it was started, until it is ready
+        pool = [spawn(k) for k in range(workers)]
         pending = list(reversed(cases))
         running: dict[int, tuple[Case, float, Path]] = {}
 
@@ -311,13 +326,15 @@ def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) ->
                 pool[k][1].put((case, str(path)))
                 running[k] = (case, time.monotonic(), folder)
 
-        for k in range(workers):
-            feed(k)
-        while running:
+        while running or starting:
             try:
                 case, outcome, detail, rss = results.get(timeout=0.5)
             except Exception:  # queue.Empty: look for hangs
                 now = time.monotonic()
+                for k, since in starting.items():
+                    if now - since > STARTUP_S or not pool[k][0].is_alive():
+                        message = f"fuzz worker {k} died or was not ready after {now - since:.0f} s"
+                        raise RuntimeError(message) from None
                 for k, (case, since, folder) in list(running.items()):
                     if now - since > timeout:
                         pool[k][0].kill()
@@ -325,8 +342,12 @@ def campaign(inputs: int, workers: int, timeout: float, crashes: Path | None) ->
                         found.append({"input": f"{case.seed_log}#{case.number}", "hang": "yes"})
                         _keep(folder, crashes, case)
                         del running[k]
-                        pool[k] = spawn()
-                        feed(k)
+                        if pending:  # a fresh worker, fed once it is ready
+                            pool[k] = spawn(k)
+                continue
+            if case is None:  # a worker has read the seeds: its inputs' clocks start now
+                del starting[detail]
+                feed(detail)
                 continue
             k = next(k for k, (c, _, _) in running.items() if c == case)
             folder = running.pop(k)[2]
