@@ -15,6 +15,14 @@ from reachaudit.pipeline.learn import fresh_searches
 RNG = np.random.default_rng(3)
 
 
+@pytest.fixture(autouse=True)
+def _same_draws() -> None:
+    """Every test draws from a generator of its own, seeded alike: the draws (and so the
+    data each test checks) do not depend on the order in which the tests run."""
+    global RNG
+    RNG = np.random.default_rng(3)
+
+
 def _data(n: int, noise: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     X = RNG.uniform([0.2, -3.0], [3.0, 3.0], (n, 2))
     f = 0.5 * np.exp(-X[:, 0]) * 4 - 0.2 * X[:, 1]
