@@ -256,10 +256,10 @@ def peak_rss_mib() -> float:
     return int(line.split()[1]) / 1024
 
 
-def _worker(k: int, tasks: mp.Queue, results: mp.Queue) -> None:
+def _worker(worker: int, tasks: mp.Queue, results: mp.Queue) -> None:
     """Read every seed log once (imports and compilation are not an input's time), say
-    so (``(None, "ready", k, 0)``), then ingest each input; report ok / refused / crash
-    with the worker's peak RSS."""
+    so (``(None, "ready", worker, 0)``), then ingest each input; report ok / refused /
+    crash with the worker's peak RSS."""
     from reachaudit.core.errors import ReachauditError
     from reachaudit.pipeline.ingest import ingest_one
     from reachaudit.pipeline.profiles import load_profile
@@ -269,7 +269,7 @@ def _worker(k: int, tasks: mp.Queue, results: mp.Queue) -> None:
     for seed, key in SEEDS.items():
         with contextlib.suppress(ReachauditError):  # read or refused: compiled either way
             ingest_one(*loaded[key], CORPUS / seed)
-    results.put((None, "ready", k, 0.0))
+    results.put((None, "ready", worker, 0.0))
     while (item := tasks.get()) is not None:
         case, path = item
         system, profile = loaded[SEEDS[case.seed_log]]

@@ -107,7 +107,7 @@ class _KeptFeatures:
     a finite-difference column of a fit moves one candidate's parameters, and the other
     candidates' features are the ones just computed."""
 
-    def __init__(self, candidate: Candidate, keep: int = 4) -> None:
+    def __init__(self, candidate: Featured, keep: int = 4) -> None:
         self.candidate, self.keep = candidate, keep
         self._kept: dict[int, dict[bytes, np.ndarray]] = {}
 
